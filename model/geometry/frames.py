@@ -1,0 +1,68 @@
+"""The one world <-> model similarity transform and the model domain grid.
+
+World coordinates are meters in the table frame (z up, table at z = 0). Model coordinates are
+``x_model = (x_world - center) / scale``. The transform is fixed for a dataset and a trained model
+(never per frame: the centroid of a partial cloud is biased by occlusion) and travels in the exported
+manifest. With ``scale = 0.15`` m the paper's mask radii (0.15-0.25 model units = 2.25-3.75 cm)
+remove patches comparable to the band's 2.5 cm tube radius.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ModelFrame:
+    """World (meters) <-> model units, and the cubic model domain [-half_extent, half_extent]^3."""
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.12)
+    """World point (m) mapped to the model origin."""
+    scale: float = 0.15
+    """Meters per model unit."""
+    half_extent: float = 1.6
+    """Half side of the cubic model domain, in model units (1.6 units = 0.24 m)."""
+
+    def to_model(self, points_world: np.ndarray, center: np.ndarray | None = None) -> np.ndarray:
+        """(..., 3) meters -> model units; ``center`` overrides the frame's centre (per session)."""
+        c = np.asarray(self.center if center is None else center, dtype=np.float64)
+        return ((np.asarray(points_world, dtype=np.float64) - c) / self.scale).astype(np.float32)
+
+    def to_world(self, points_model: np.ndarray, center: np.ndarray | None = None) -> np.ndarray:
+        """(..., 3) model units -> meters."""
+        c = np.asarray(self.center if center is None else center, dtype=np.float64)
+        return (np.asarray(points_model, dtype=np.float64) * self.scale + c).astype(np.float32)
+
+    def voxel_size(self, resolution: int) -> float:
+        """Grid spacing in model units of a ``resolution``^3 lattice spanning the domain (ends included)."""
+        if resolution < 2:
+            raise ValueError(f"resolution must be >= 2, got {resolution}")
+        return 2.0 * self.half_extent / (resolution - 1)
+
+    def grid_axis(self, resolution: int) -> np.ndarray:
+        """The lattice coordinates along one axis, model units: ``resolution`` values in [-h, h]."""
+        return np.linspace(-self.half_extent, self.half_extent, resolution, dtype=np.float64)
+
+    @property
+    def origin(self) -> np.ndarray:
+        """Model coordinates of the grid's first corner."""
+        return np.full(3, -self.half_extent, dtype=np.float64)
+
+    def contains(self, points_model: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Boolean mask of model-space points inside the domain shrunk by ``margin``."""
+        return np.all(np.abs(points_model) <= self.half_extent - margin, axis=-1)
+
+    def to_dict(self) -> dict:
+        return {"center": list(self.center), "scale": self.scale, "half_extent": self.half_extent}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelFrame:
+        return cls(center=tuple(float(v) for v in d["center"]), scale=float(d["scale"]),
+                   half_extent=float(d["half_extent"]))
+
+
+DEFAULT_FRAME = ModelFrame()
+
+__all__ = ["DEFAULT_FRAME", "ModelFrame", "asdict"]
