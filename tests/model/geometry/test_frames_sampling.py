@@ -1,0 +1,27 @@
+import numpy as np
+import pytest
+
+from model.geometry.frames import DEFAULT_FRAME, ModelFrame
+from model.geometry.sampling import fixed_count
+
+
+def test_model_frame_round_trip_and_domain():
+    f = DEFAULT_FRAME
+    p = np.random.default_rng(0).uniform(-0.2, 0.3, size=(100, 3))
+    np.testing.assert_allclose(f.to_world(f.to_model(p)), p, atol=1e-6)
+    assert f.scale * f.half_extent == pytest.approx(0.24)
+    assert f.voxel_size(129) == pytest.approx(3.2 / 128)
+    assert f.grid_axis(5)[0] == -f.half_extent and f.grid_axis(5)[-1] == f.half_extent
+    assert ModelFrame.from_dict(f.to_dict()) == f
+    np.testing.assert_allclose(f.to_model(p, center=np.zeros(3)), p / 0.15, rtol=1e-6)
+
+
+def test_fixed_count_subsets_and_repeats():
+    rng = np.random.default_rng(0)
+    pts = np.arange(30, dtype=np.float32).reshape(10, 3)
+    few = fixed_count(pts, 4, rng)
+    assert few.shape == (4, 3) and len({tuple(r) for r in few}) == 4
+    many = fixed_count(pts, 25, rng)
+    assert many.shape == (25, 3) and {tuple(r) for r in many} == {tuple(r) for r in pts}
+    with pytest.raises(ValueError, match="empty"):
+        fixed_count(pts[:0], 4, rng)
