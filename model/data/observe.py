@@ -46,8 +46,9 @@ def random_direction(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def mask_augment(points: np.ndarray, normals: np.ndarray, rng: np.random.Generator,
-                 cfg: MaskingConfig = MaskingConfig()) -> MaskedView:
+def mask_augment(
+    points: np.ndarray, normals: np.ndarray, rng: np.random.Generator, cfg: MaskingConfig = MaskingConfig()
+) -> MaskedView:
     """Partial observation of a complete cloud ``points`` (N, 3) with unit ``normals`` (N, 3)."""
     v = random_direction(rng)
     visible = points[normals @ v < 0.0]

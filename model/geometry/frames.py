@@ -59,8 +59,11 @@ class ModelFrame:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelFrame:
-        return cls(center=tuple(float(v) for v in d["center"]), scale=float(d["scale"]),
-                   half_extent=float(d["half_extent"]))
+        return cls(
+            center=tuple(float(v) for v in d["center"]),
+            scale=float(d["scale"]),
+            half_extent=float(d["half_extent"]),
+        )
 
 
 DEFAULT_FRAME = ModelFrame()

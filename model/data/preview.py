@@ -1,0 +1,81 @@
+"""A PNG for people: a few frames of a sequence with the complete cloud and both observation kinds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from model.data.dataset import BandDataset
+from model.data.observe import mask_augment
+from model.data.simulator import ActionKind
+
+
+def _scatter(ax, pts: np.ndarray, color, title: str, half: float, s: float = 0.6) -> None:
+    if len(pts):
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=s, c=color, depthshade=False, linewidths=0)
+    ax.set_xlim(-half, half)
+    ax.set_ylim(-half, half)
+    ax.set_zlim(-half, half)
+    ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=28, azim=-60)
+    ax.set_title(title, fontsize=8)
+    ax.tick_params(labelsize=5)
+
+
+def write_preview(
+    data: str | Path, out: str | Path, sequence: int = -1, frames: list[int] | None = None, seed: int = 0
+) -> None:
+    """Rows: complete cloud (coloured by normal), masked observation, depth-camera observation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ds = BandDataset(data)
+    seq = ds.sequences[sequence]
+    n = len(seq)
+    if frames is None:
+        # Frames that show the variety: the most stretched, a contact, a twist, and the first.
+        st = seq.state
+        stretch = (ds.band.tube_radius / st.radii) ** 2
+        picks = [0, int(np.argmax(stretch.max(axis=1)))]
+        for want in (
+            np.flatnonzero(st.contacts > 0),
+            np.flatnonzero(st.action == ActionKind.TWIST),
+            np.flatnonzero(st.action == ActionKind.BEND),
+        ):
+            if len(want):
+                picks.append(int(want[len(want) // 2]))
+        frames = list(dict.fromkeys(picks))[:5]
+    frames = [f % n for f in frames]
+    rows = 3 if seq.has_camera else 2
+    fig = plt.figure(figsize=(3.0 * len(frames), 3.0 * rows), dpi=110)
+    half = ds.frame.half_extent
+    rng = np.random.default_rng(seed)
+    for j, f in enumerate(frames):
+        pts, nrm = seq.surface(f)
+        label = ActionKind(int(seq.state.action[f])).name.lower()
+        genus_hint = 1 + int(seq.state.contacts[f])
+        ax = fig.add_subplot(rows, len(frames), j + 1, projection="3d")
+        _scatter(
+            ax,
+            pts,
+            0.5 * (nrm + 1.0),
+            f"{seq.directory.name} f{f} ({label}, contacts->genus {genus_hint})",
+            half,
+        )
+        view = mask_augment(pts, nrm, rng)
+        ax = fig.add_subplot(rows, len(frames), len(frames) + j + 1, projection="3d")
+        _scatter(
+            ax, view.points, "tab:orange", f"masked: {len(view.points)} pts, K={len(view.radii)}", half, 1.2
+        )
+        if seq.has_camera:
+            cam = ds.frame.to_model(seq.camera_points(f))
+            ax = fig.add_subplot(rows, len(frames), 2 * len(frames) + j + 1, projection="3d")
+            _scatter(ax, cam, "tab:blue", f"depth camera: {len(cam)} pts", half, 1.2)
+    fig.suptitle(f"{ds.root} (model units; domain +-{half})", fontsize=9)
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)

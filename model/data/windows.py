@@ -1,0 +1,111 @@
+"""Sliding windows of partial observations with the complete target of the window's last frame.
+
+A window ending at frame t holds the T partial observations of frames t-T+1 .. t (each brought to a
+fixed point count) and the complete cloud of frame t with its normals and the band's centerline (the
+INR-DOM skeleton loss needs it). Items are numpy dicts, deterministic given (seed, index), so the
+same index gives the same sample in every epoch, worker and process: training draws fresh
+augmentations by passing a different ``epoch``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from model.data.dataset import BandDataset, Sequence
+from model.data.observe import MaskingConfig, mask_augment
+from model.geometry.sampling import fixed_count
+
+
+@dataclass(frozen=True)
+class WindowConfig:
+    """How windows are cut and what each sample holds."""
+
+    window: int = 4
+    """T: frames per window."""
+    obs_points: int = 512
+    """Points per partial observation fed to the encoder."""
+    surface_points: int = 2048
+    """Complete-cloud points per target (subset of the stored cloud)."""
+    observation: str = "masking"
+    """'masking' (the paper's augmentation) or 'camera' (the fixed depth camera)."""
+    stride: int = 1
+    """Step between consecutive window ends."""
+    min_obs_points: int = 16
+    """A frame seeing fewer points reuses the nearest earlier frame that saw enough."""
+    masking: MaskingConfig = MaskingConfig()
+    """Augmentation parameters (paper values)."""
+
+
+class WindowDataset:
+    """Windows over the given sequences of a :class:`BandDataset`."""
+
+    def __init__(
+        self,
+        data: BandDataset,
+        split: str,
+        cfg: WindowConfig = WindowConfig(),
+        seed: int = 0,
+        frames: slice | None = None,
+    ):
+        if cfg.observation not in ("masking", "camera"):
+            raise ValueError(f"observation must be 'masking' or 'camera', got {cfg.observation!r}")
+        self.data = data
+        self.cfg = cfg
+        self.seed = seed
+        self.epoch = 0
+        self.sequences: list[Sequence] = data.split(split)
+        if not self.sequences:
+            raise ValueError(f"split {split!r} has no sequences")
+        if cfg.observation == "camera" and not all(s.has_camera for s in self.sequences):
+            raise ValueError(f"split {split!r} lacks camera observations")
+        ends = []
+        for s in self.sequences:
+            t = np.arange(cfg.window - 1, len(s), cfg.stride)
+            if frames is not None:
+                t = t[frames]
+            ends.append(np.stack([np.full_like(t, s.index), t], axis=1))
+        self.index = np.concatenate(ends)  # (W, 2): sequence index, last frame
+        self._by_index = {s.index: s for s in self.sequences}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def observation(self, seq: Sequence, f: int, rng: np.random.Generator) -> np.ndarray:
+        """The raw partial cloud of frame ``f`` in model units (M, 3)."""
+        if self.cfg.observation == "camera":
+            return self.data.frame.to_model(seq.camera_points(f))
+        pts, nrm = seq.surface(f)
+        return mask_augment(pts, nrm, rng, self.cfg.masking).points
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        si, t = (int(v) for v in self.index[i])
+        seq = self._by_index[si]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        obs = []
+        last_good = None
+        for f in range(t - self.cfg.window + 1, t + 1):
+            pts = self.observation(seq, f, rng)
+            if len(pts) >= self.cfg.min_obs_points:
+                last_good = pts
+            elif last_good is not None:
+                pts = last_good
+            else:  # nothing usable yet: look back before the window
+                g = f - 1
+                while len(pts) < self.cfg.min_obs_points and g >= 0:
+                    pts = self.observation(seq, g, rng)
+                    g -= 1
+            obs.append(fixed_count(pts, self.cfg.obs_points, rng))
+        surf, nrm = seq.surface(t)
+        pick = rng.choice(len(surf), size=min(self.cfg.surface_points, len(surf)), replace=False)
+        tube = seq.tube(t)
+        return {
+            "observations": np.stack(obs).astype(np.float32),  # (T, N, 3)
+            "surface_points": surf[pick],  # (S, 3)
+            "surface_normals": nrm[pick],  # (S, 3)
+            "centerline": tube.points.astype(np.float32),  # (M, 3)
+            "centerline_radii": tube.radii.astype(np.float32),  # (M,)
+            "sequence": np.int64(si),
+            "frame": np.int64(t),
+        }

@@ -1,0 +1,83 @@
+import json
+
+import numpy as np
+import pytest
+
+from model.data.dataset import BandDataset, GenerateConfig, generate
+from model.data.windows import WindowConfig, WindowDataset
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    generate(
+        out,
+        GenerateConfig(sequences=2, frames=24, seed=7, surface_points=1024, workers=1, chunk=12),
+        progress=False,
+    )
+    return out
+
+
+def test_generate_writes_the_documented_format(tiny):
+    meta = json.loads((tiny / "dataset.json").read_text())
+    assert meta["format"] == "parco-band" and meta["version"] == 1
+    assert [s["split"] for s in meta["sequences"]] == ["train", "val"]
+    assert [s["camera"] for s in meta["sequences"]] == [False, True]
+    ds = BandDataset(tiny)
+    seq = ds.sequences[1]
+    st = seq.state
+    assert st.nodes.shape == (24, 48, 3) and st.radii.shape == (24, 48)
+    assert st.gripper_pos.shape == (24, 2, 3) and st.gripper_rot.shape == (24, 2, 2 + 1, 3)
+    pts, nrm = seq.surface(5)
+    assert pts.shape == nrm.shape == (1024, 3)
+    np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-5)
+    # The stored cloud is on the exact surface, to float16 precision (~1e-3 model units).
+    assert np.abs(seq.tube(5).sdf(pts)).max() < 3e-3
+    cam = seq.camera_points(5)
+    assert cam.ndim == 2 and cam.shape[1] == 3 and len(cam) > 100
+    assert not ds.sequences[0].has_camera
+
+
+def test_generation_is_reproducible(tiny, tmp_path):
+    again = tmp_path / "again"
+    generate(
+        again,
+        GenerateConfig(sequences=2, frames=24, seed=7, surface_points=1024, workers=2, chunk=5),
+        progress=False,
+    )
+    a, b = BandDataset(tiny), BandDataset(again)
+    for sa, sb in zip(a.sequences, b.sequences, strict=True):
+        np.testing.assert_array_equal(sa.state.nodes, sb.state.nodes)
+        np.testing.assert_array_equal(
+            np.load(sa.directory / "surface.npy"), np.load(sb.directory / "surface.npy")
+        )
+    np.testing.assert_array_equal(a.sequences[1].camera_points(20), b.sequences[1].camera_points(20))
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="parco data generate"):
+        BandDataset(tmp_path)
+
+
+@pytest.mark.parametrize("observation", ["masking", "camera"])
+def test_windows_are_deterministic_and_shaped(tiny, observation):
+    cfg = WindowConfig(window=4, obs_points=128, surface_points=256, observation=observation)
+    ds = WindowDataset(BandDataset(tiny), "val", cfg, seed=3)
+    assert len(ds) == 24 - 3
+    a, b = ds[5], ds[5]
+    assert a["observations"].shape == (4, 128, 3)
+    assert a["surface_points"].shape == a["surface_normals"].shape == (256, 3)
+    assert a["centerline"].shape == (192, 3) and a["centerline_radii"].shape == (192,)
+    assert int(a["frame"]) == 5 + 3
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    ds.epoch = 1
+    if observation == "masking":
+        assert not np.array_equal(ds[5]["observations"], a["observations"])
+    # The target is the window's last frame, in model units inside the domain.
+    assert np.all(np.abs(a["surface_points"]) < 1.6)
+
+
+def test_camera_windows_need_camera_data(tiny):
+    with pytest.raises(ValueError, match="camera"):
+        WindowDataset(BandDataset(tiny), "train", WindowConfig(observation="camera"))
