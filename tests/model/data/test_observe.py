@@ -21,7 +21,9 @@ def test_masking_follows_the_paper():
     for _ in range(300):
         view = mask_augment(pts, nrm, rng, cfg)
         # Everything kept faces the sensor and lies outside every mask.
-        idx = np.flatnonzero(np.isin(pts.view([("", pts.dtype)] * 3), view.points.view([("", pts.dtype)] * 3)))
+        idx = np.flatnonzero(
+            np.isin(pts.view([("", pts.dtype)] * 3), view.points.view([("", pts.dtype)] * 3))
+        )
         assert np.all(nrm[idx] @ view.view_dir < 0)
         d = np.linalg.norm(view.points[:, None] - view.centers[None], axis=-1)
         assert np.all(d > view.radii)
