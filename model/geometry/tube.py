@@ -19,29 +19,43 @@ from scipy.interpolate import CubicSpline
 from scipy.spatial import cKDTree
 
 
-def round_cone_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+def round_cone_sdf(
+    p: np.ndarray, a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray, grad: bool = False
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Exact signed distance from points ``p`` (..., 3) to round cones (a, ra) -> (b, rb) (..., 3)/(...).
 
     The round cone is the convex hull of the sphere of radius ``ra`` at ``a`` and ``rb`` at ``b``
-    (requires |ra - rb| < |b - a|). Closed form after Inigo Quilez's ``sdRoundCone``.
+    (requires |ra - rb| < |b - a|). In the plane of the axis and the point, with y along the axis from
+    ``a`` and x the distance from it, the side is the line with unit normal (cos phi, sin phi),
+    sin phi = (ra - rb) / |b - a|, touching both spheres; a point whose foot on that line falls before
+    the tangent point of sphere a (or past that of sphere b) is nearest to that sphere.
+    With ``grad``, also the unit gradient (..., 3).
     """
     ba = b - a
-    l2 = np.sum(ba * ba, axis=-1)
-    rr = ra - rb
-    a2 = l2 - rr * rr
-    il2 = 1.0 / l2
+    length = np.sqrt(np.sum(ba * ba, axis=-1))
+    e = ba / length[..., None]
     pa = p - a
-    y = np.sum(pa * ba, axis=-1)
-    z = y - l2
-    w = pa * l2[..., None] - ba * y[..., None]
-    x2 = np.sum(w * w, axis=-1)
-    y2 = y * y * l2
-    z2 = z * z * l2
-    k = np.sign(rr) * rr * rr * x2
-    d_b = np.sqrt(x2 + z2) * il2 - rb  # nearest feature: the sphere at b
-    d_a = np.sqrt(x2 + y2) * il2 - ra  # the sphere at a
-    d_side = (np.sqrt(np.maximum(x2 * a2 * il2, 0.0)) + y * rr) * il2 - ra  # the conical side
-    return np.where(np.sign(z) * a2 * z2 > k, d_b, np.where(np.sign(y) * a2 * y2 < k, d_a, d_side))
+    y = np.sum(pa * e, axis=-1)
+    w = pa - y[..., None] * e
+    x = np.sqrt(np.sum(w * w, axis=-1))
+    sin_phi = (ra - rb) / length
+    cos_phi = np.sqrt(1.0 - sin_phi * sin_phi)
+    s = y * cos_phi - x * sin_phi  # position of the foot along the side line; tangent points at 0, L cos
+    pb = p - b
+    dist_a = np.sqrt(np.sum(pa * pa, axis=-1))
+    dist_b = np.sqrt(np.sum(pb * pb, axis=-1))
+    near_a, near_b = s < 0.0, s > length * cos_phi
+    d = np.where(near_a, dist_a - ra, np.where(near_b, dist_b - rb, x * cos_phi + y * sin_phi - ra))
+    if not grad:
+        return d
+    u = w / np.maximum(x, 1e-300)[..., None]
+    g_side = cos_phi[..., None] * u + sin_phi[..., None] * e
+    g = np.where(
+        near_a[..., None],
+        pa / np.maximum(dist_a, 1e-300)[..., None],
+        np.where(near_b[..., None], pb / np.maximum(dist_b, 1e-300)[..., None], g_side),
+    )
+    return d, g
 
 
 @dataclass(frozen=True)
@@ -76,6 +90,41 @@ class Tube:
         a, b, _, _ = self.segments
         return float(np.linalg.norm(b - a, axis=1).sum())
 
+    def _search(self) -> tuple[cKDTree, float]:
+        a, b, ra, rb = self.segments
+        reach = 0.5 * np.linalg.norm(b - a, axis=1).max() + max(ra.max(), rb.max())
+        return cKDTree(0.5 * (a + b)), reach
+
+    def _nearest(self, q: np.ndarray, band: float | None, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance (Q,) and nearest segment (Q,; -1 where only a lower bound was computed)."""
+        a, b, ra, rb = self.segments
+        m = len(a)
+        tree, reach = self._search()
+        k = min(k, m)
+        d = np.empty(len(q))
+        seg = np.full(len(q), -1, dtype=np.int64)
+        todo = np.arange(len(q))
+        if band is not None:
+            # Distance to a segment is at least |p - midpoint| - reach: far points need no more.
+            d1, _ = tree.query(q, k=1)
+            far = d1 - reach > band
+            d[far] = d1[far] - reach
+            todo = np.flatnonzero(~far)
+        if len(todo):
+            dk, idx = tree.query(q[todo], k=k)
+            dk, idx = dk.reshape(len(todo), k), idx.reshape(len(todo), k)
+            dc = round_cone_sdf(q[todo, None, :], a[idx], b[idx], ra[idx], rb[idx])  # (n, k)
+            j = np.argmin(dc, axis=1)
+            best = dc[np.arange(len(todo)), j]
+            near_seg = idx[np.arange(len(todo)), j]
+            # Segments beyond the k-th candidate are at least dk[:, -1] - reach away; where that does
+            # not settle the minimum, fall back to all segments.
+            unsure = best > dk[:, -1] - reach
+            if unsure.any() and k < m:
+                best[unsure], near_seg[unsure] = self._brute_force(q[todo[unsure]])
+            d[todo], seg[todo] = best, near_seg
+        return d, seg
+
     def sdf(self, points: np.ndarray, band: float | None = None, k: int = 12) -> np.ndarray:
         """Signed distance (Q,) at query points (Q, 3): negative inside.
 
@@ -83,52 +132,25 @@ class Tube:
         instead of the exact value (sign still exact), which is all that sphere tracing and meshing need.
         """
         q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        a, b, ra, rb = self.segments
-        m = len(a)
-        mid = 0.5 * (a + b)
-        half_len = 0.5 * np.linalg.norm(b - a, axis=1).max()
-        r_max = max(ra.max(), rb.max())
-        k = min(k, m)
-        tree = cKDTree(mid)
-        out = np.empty(len(q), dtype=np.float64)
-        todo = np.arange(len(q))
-        if band is not None:
-            # Distance to a segment is at least |p - mid| - half_len - r_max: far points need no more.
-            d1, _ = tree.query(q, k=1)
-            lower = d1 - half_len - r_max
-            far = lower > band
-            out[far] = lower[far]
-            todo = np.flatnonzero(~far)
-        if len(todo):
-            dk, idx = tree.query(q[todo], k=k)
-            dk = dk.reshape(len(todo), k)
-            idx = idx.reshape(len(todo), k)
-            d = round_cone_sdf(q[todo, None, :], a[idx], b[idx], ra[idx], rb[idx]).min(axis=1)
-            # Segments beyond the k-th candidate are at least this far; where that does not settle the
-            # minimum, fall back to all segments.
-            unsure = d > dk[:, -1] - half_len - r_max
-            if unsure.any() and k < m:
-                u = todo[unsure]
-                d[unsure] = self._brute_force(q[u])
-            out[todo] = d
-        return out.reshape(np.shape(points)[:-1])
+        return self._nearest(q, band, k)[0].reshape(np.shape(points)[:-1])
 
-    def _brute_force(self, q: np.ndarray, chunk: int = 4096) -> np.ndarray:
-        a, b, ra, rb = self.segments
-        out = np.empty(len(q))
-        for i in range(0, len(q), chunk):
-            out[i : i + chunk] = round_cone_sdf(q[i : i + chunk, None, :], a, b, ra, rb).min(axis=1)
-        return out
-
-    def sdf_gradient(self, points: np.ndarray, eps: float | None = None) -> np.ndarray:
-        """Unit outward normals (Q, 3) from central differences of the exact SDF."""
+    def sdf_and_normal(self, points: np.ndarray, k: int = 12) -> tuple[np.ndarray, np.ndarray]:
+        """Exact signed distance (Q,) and its unit gradient (Q, 3), the outward normal on the surface."""
         q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        eps = 1e-3 * float(self.radii.mean()) if eps is None else eps
-        offsets = np.eye(3) * eps
-        stacked = np.concatenate([q + o for o in offsets] + [q - o for o in offsets])
-        d = self.sdf(stacked).reshape(6, len(q))
-        g = (d[:3] - d[3:]).T / (2 * eps)
-        return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+        d, seg = self._nearest(q, None, k)
+        a, b, ra, rb = self.segments
+        _, g = round_cone_sdf(q, a[seg], b[seg], ra[seg], rb[seg], grad=True)
+        return d, g
+
+    def _brute_force(self, q: np.ndarray, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+        a, b, ra, rb = self.segments
+        d = np.empty(len(q))
+        seg = np.empty(len(q), dtype=np.int64)
+        for i in range(0, len(q), chunk):
+            dc = round_cone_sdf(q[i : i + chunk, None, :], a, b, ra, rb)
+            seg[i : i + chunk] = np.argmin(dc, axis=1)
+            d[i : i + chunk] = dc[np.arange(len(dc)), seg[i : i + chunk]]
+        return d, seg
 
     def sample_surface(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """``n`` area-uniform points on the tube's surface (n, 3) and their outward unit normals (n, 3).
@@ -173,10 +195,9 @@ class Tube:
             # Candidates lie on the spline's tube, within ~1e-3 r of the exact (polyline) surface;
             # anything deeper is buried in another part of the band (self-contact).
             tol = 2e-3 * float(r.mean())
-            d = self.sdf(p)
+            d, normal = self.sdf_and_normal(p)
             ok = d > -tol
-            p, d = p[ok], d[ok]
-            normal = self.sdf_gradient(p)
+            p, d, normal = p[ok], d[ok], normal[ok]
             p = p - d[:, None] * normal
             on = np.abs(self.sdf(p)) < 0.1 * tol  # projection lands exactly except at contact seams
             p, normal = p[on], normal[on]

@@ -149,7 +149,7 @@ def test_points_lie_on_the_band_and_face_the_camera(ring):
     d = ring.sdf(p)
     assert np.abs(d).max() < CLEAN.hit_tol + 1e-5
     view = (p - EYE) / np.linalg.norm(p - EYE, axis=1, keepdims=True)
-    facing = np.sum(ring.sdf_gradient(p) * view, axis=1)
+    facing = np.sum(ring.sdf_and_normal(p)[1] * view, axis=1)
     assert facing.max() < 0.02
     # The near side is seen, the far side (same band, hidden by its own tube) is not.
     assert np.median(facing) < -0.3
