@@ -271,15 +271,19 @@ class Sequence:
         return tube
 
     def gt_mesh(self, f: int, resolution: int) -> Mesh:
-        """Marching-cubes mesh of frame ``f``'s exact SDF over the model domain, model units.
+        """Ground-truth mesh of frame ``f`` at ``resolution``, model units (see ``ground_truth_mesh``)."""
+        return ground_truth_mesh(self.tube(f), self.frame, resolution)
 
-        This is the ground truth that evaluation compares against: its genus is the frame's genus at
-        that resolution (a contact thinner than a voxel may not show).
-        """
-        tube = self.tube(f)
-        band = 2.0 * self.frame.voxel_size(resolution)
-        mesh, _ = mesh_sdf(lambda p: tube.sdf(p, band=band).astype(np.float32), self.frame, resolution)
-        return mesh
+
+def ground_truth_mesh(tube: Tube, frame: ModelFrame, resolution: int) -> Mesh:
+    """Marching-cubes mesh of a model-unit tube's exact SDF over the model domain.
+
+    This is the ground truth that evaluation compares against: its genus is the frame's genus at that
+    resolution (a contact thinner than about a voxel may not show).
+    """
+    band = 2.0 * frame.voxel_size(resolution)
+    mesh, _ = mesh_sdf(lambda p: tube.sdf(p, band=band).astype(np.float32), frame, resolution)
+    return mesh
 
 
 class BandDataset:
