@@ -148,6 +148,19 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-charts", action="store_true", help="skip the chart and the coloured meshes")
     e.add_argument("--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=_evaluate)
+
+    # Registered by their own packages; each imports its heavy modules only when run.
+    from bench.run import add_parser as add_bench
+    from export.cli import add_parser as add_export
+
+    add_export(sub)
+    add_bench(sub)
+    try:
+        from service.cli import add_parser as add_serve
+    except ImportError:  # the service package is being built
+        pass
+    else:
+        add_serve(sub)
     return p
 
 

@@ -20,6 +20,13 @@ TORCH_FREE = [
     "model.data.observe",
     "model.data.dataset",
     "model.data.windows",
+    "export",
+    "export.cli",
+    "export.manifest",
+    "service",
+    "service.engine",
+    "service.engine.engine",
+    "bench.run",
 ]
 
 

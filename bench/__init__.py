@@ -1,0 +1,1 @@
+"""Benchmarks of the inference engine (``bench.run``: ``parco bench`` / ``make bench``)."""

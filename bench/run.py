@@ -1,0 +1,468 @@
+"""``parco bench`` / ``make bench``: the engine's speed figures, all from one run, as JSON and a table.
+
+(a) sparse vs dense mesh extraction at 128 and 256 with the engine's decoder: time, SDF evaluations,
+    and the difference between the two meshes (vertex Chamfer, in voxels);
+(b) decoder throughput (queries/s, GFLOP/s) of the engine's numpy path, of decoder.onnx in onnxruntime
+    and of the torch model in eager mode, as a share of an sgemm peak measured in the same run (numpy
+    float32 matmul of the decoder's (block, H) x (H, H) shape, the best of the engine's two threading
+    set-ups);
+(c) streaming: adding one frame to a window of cached codes vs re-encoding the whole window, per T';
+(d) end to end: a window of world-frame clouds -> GLB bytes at 128.
+
+Targets (ratios within the run): sparse >= 10x faster than dense at 128 and >= 30x at 256 with a mesh
+difference < 0.5 voxel; frame ingest independent of T'; decoder >= 50% of the sgemm peak.
+
+The machine is shared, so every timed quantity is the best of ``--repeats`` interleaved rounds. The
+bench may import torch (for the eager baseline and the fallback model); the engine it measures does not.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from model.geometry.frames import ModelFrame
+from model.geometry.metrics import chamfer_distance
+
+DEFAULT_OUT = Path("bench/results.json")
+FALLBACK_DIR = Path("runs/bench-fallback")
+"""Where the stand-in model is cached between runs when no bundled model exists (git-ignored)."""
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def rest_band(frame: ModelFrame):
+    """The band at rest as an exact tube, in model units."""
+    from model.data.band import DEFAULT_BAND
+    from model.geometry.tube import Tube
+
+    nodes = DEFAULT_BAND.rest_nodes()
+    tube = Tube.from_nodes(nodes, np.full(len(nodes), DEFAULT_BAND.tube_radius))
+    return tube.transformed(frame.scale, np.asarray(frame.center))
+
+
+def band_clouds(frame: ModelFrame, T: int, seed: int = 0, n_surface: int = 4096) -> list[np.ndarray]:
+    """T partial observations (world meters) of the band at rest: area-uniform samples of the tube,
+    seen from a random side with the training's spherical masks (``mask_augment``)."""
+    from model.data.observe import mask_augment
+
+    rng = np.random.default_rng(seed)
+    tube = rest_band(frame)  # model units: the masks are sized there
+    clouds = []
+    for _ in range(T):
+        pts, nrm = tube.sample_surface(n_surface, rng)
+        clouds.append(frame.to_world(mask_augment(pts, nrm, rng).points))
+    return clouds
+
+
+def fallback_bundle(out: Path, steps: int = 300) -> str:
+    """Export a stand-in when no bundled model exists: the cpu() preset at random init, with the bare
+    decoder (FiLM shifts 0) fitted to the rest band's exact SDF by L1 regression, so the field has the
+    band's size and genus-1 shape and the meshing figures are representative."""
+    import torch
+
+    from export.onnx_export import export_model
+    from model.config import cpu
+    from model.network import build_model
+
+    frame = ModelFrame()
+    cfg = cpu()
+    model = build_model(cfg, fit_init=False)
+    dec = model.decoder
+    rng = np.random.default_rng(0)
+    tube = rest_band(frame)
+    h = frame.half_extent
+    surf, _ = tube.sample_surface(20000, rng)
+    x = np.concatenate([rng.uniform(-h, h, (20000, 3)), surf + rng.normal(0, 0.05, surf.shape)])
+    x_t = torch.from_numpy(x.astype(np.float32))
+    y_t = torch.from_numpy(tube.sdf(x).astype(np.float32))
+    zero = torch.zeros(1, cfg.decoder.n_hidden, cfg.decoder.hidden)
+    params = [p for n, p in dec.named_parameters() if not n.startswith("modulators.")]
+    opt = torch.optim.Adam(params, lr=5e-4)
+    gen = torch.Generator().manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # on the shared 2-core machine one thread fits ~5x faster than two (measured)
+    try:
+        for _ in range(steps):
+            i = torch.randint(0, len(x_t), (1024,), generator=gen)
+            loss = (dec.sdf_shifted(x_t[i][None], zero)[0] - y_t[i]).abs().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+    finally:
+        torch.set_num_threads(threads)
+    export_model(model.eval(), cfg, frame, out, metrics={"fallback_fit_l1": loss.item()})
+    return (
+        f"fallback: cpu() preset, random init, decoder fitted to the rest band's SDF "
+        f"({steps} steps, L1 {loss.item():.4f} model units)"
+    )
+
+
+def _best(fn: Callable[[], Any], repeats: int, warmup: bool = True) -> tuple[float, Any]:
+    """Minimum wall time of ``repeats`` calls (after one untimed warm-up call) and the last result."""
+    out = fn() if warmup else None
+    best = float("inf")
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+# ----------------------------------------------------------------------------- parts
+
+
+def bench_meshing(engine, field, resolutions: list[int], repeats: int) -> list[dict]:
+    """(a) sparse vs dense at each resolution; dense is timed once (it takes seconds to a minute)."""
+    rows = []
+    for r in resolutions:
+        voxel = engine.frame.voxel_size(r)
+        t_sparse, sparse = _best(lambda r=r: engine.mesh(field, r, "sparse"), repeats)
+        t_dense, dense = _best(lambda r=r: engine.mesh(field, r, "dense"), 1, warmup=False)  # seconds long
+        row = {
+            "resolution": r,
+            "sparse_s": t_sparse,
+            "dense_s": t_dense,
+            "speedup": t_dense / t_sparse,
+            "sparse_evals": sparse.stats.n_evaluations,
+            "dense_evals": dense.stats.n_evaluations,
+            "eval_ratio": dense.stats.n_evaluations / max(sparse.stats.n_evaluations, 1),
+            "sparse_eval_s": sparse.stats.seconds_eval,
+            "dense_eval_s": dense.stats.seconds_eval,
+            "sparse_extract_s": sparse.stats.seconds_extract,
+            "vertices": len(sparse.mesh.vertices),
+            "genus": sparse.topology.genus,
+            "watertight": sparse.topology.watertight,
+            "empty": sparse.is_empty,
+        }
+        if sparse.is_empty or dense.is_empty:
+            row["chamfer_voxels"] = 0.0 if sparse.is_empty and dense.is_empty else float("inf")
+        else:  # world meters -> model units -> voxels
+            cd = chamfer_distance(sparse.mesh.vertices, dense.mesh.vertices) / engine.frame.scale
+            row["chamfer_voxels"] = cd / voxel
+        rows.append(row)
+    return rows
+
+
+def bench_decoder(engine, field, cfg, n_queries: int, repeats: int) -> dict:
+    """(b) queries/s and GFLOP/s of each evaluator against the same-run sgemm peak."""
+    import threading
+
+    import torch
+
+    from model.network import build_model
+    from service.engine import Engine, EngineConfig
+
+    rng = np.random.default_rng(0)
+    h = engine.frame.half_extent
+    x = rng.uniform(-h, h, (n_queries, 3)).astype(np.float32)
+    p = field.params
+    H, block = p.hidden, engine.cfg.block
+    flops = p.flops_per_query
+
+    a = rng.standard_normal((block, H)).astype(np.float32)
+    w = np.ascontiguousarray(p.weights[1])
+    n_mm = max(1, n_queries // block) * (len(p.weights) - 1)  # as many hidden-layer products as the decoder
+
+    def sgemm_main() -> None:  # one Python thread, numpy's default BLAS threads
+        o = np.empty_like(a)
+        for _ in range(n_mm):
+            np.matmul(a, w, out=o)
+
+    local = threading.local()
+
+    def sgemm_pool() -> None:  # the engine's set-up: pool threads with one BLAS thread each
+        def run(s: int, e: int) -> None:
+            if not hasattr(local, "o"):
+                local.o = np.empty_like(a)
+            np.matmul(a, w, out=local.o)
+
+        engine.pool.map(run, n_mm * block, block)
+
+    # torch eager: the same architecture rebuilt from the manifest's config; speed does not depend on
+    # the weights' values, only on their shapes.
+    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    model = build_model(cfg, fit_init=False).eval()
+    xt = torch.from_numpy(x)[None]
+    zt = torch.from_numpy(field.z)[None]
+
+    def torch_eager() -> None:
+        with torch.no_grad():
+            for s in range(0, n_queries, 65536):
+                model.sdf(xt[:, s : s + 65536], zt)
+
+    ort_engine = Engine(engine.bundle, EngineConfig(backend="onnxruntime"))
+    ort_field = ort_engine.field(field.z)
+    cases = {
+        "sgemm_main": sgemm_main,
+        "sgemm_pool": sgemm_pool,
+        "engine_numpy": lambda: field.sdf(x),
+        "onnxruntime": lambda: ort_field.sdf(x),
+        "torch_eager": torch_eager,
+    }
+    best = {k: float("inf") for k in cases}
+    for fn in cases.values():
+        fn()  # warm up
+    for _ in range(repeats):  # interleaved so a busy neighbour slows all of them alike
+        for k, fn in cases.items():
+            t0 = time.perf_counter()
+            fn()
+            best[k] = min(best[k], time.perf_counter() - t0)
+    ort_engine.close()
+    peak = max(2 * block * H * H * n_mm / best[k] / 1e9 for k in ("sgemm_main", "sgemm_pool"))
+    out: dict[str, Any] = {
+        "n_queries": n_queries,
+        "block": block,
+        "hidden": H,
+        "layers": len(p.weights),
+        "flops_per_query": flops,
+        "sgemm_peak_gflops": peak,
+        "sgemm_main_gflops": 2 * block * H * H * n_mm / best["sgemm_main"] / 1e9,
+        "sgemm_pool_gflops": 2 * block * H * H * n_mm / best["sgemm_pool"] / 1e9,
+        "blas_per_thread": engine.pool.blas_per_thread,
+        "workers": engine.pool.workers,
+    }
+    for k in ("engine_numpy", "onnxruntime", "torch_eager"):
+        qps = n_queries / best[k]
+        gflops = qps * flops / 1e9
+        out[k] = {"queries_per_s": qps, "gflops": gflops, "share_of_peak": gflops / peak}
+    return out
+
+
+def bench_streaming(engine, clouds: list[np.ndarray], repeats: int) -> list[dict]:
+    """(c) per window length T': one new frame into a full stream of T' cached codes (encode it,
+    aggregate, modulate) vs re-encoding the whole window. Millisecond timings, so many interleaved
+    rounds, best kept."""
+    cases = []
+    for t in range(1, engine.window + 1):
+        window = clouds[:t]
+        stream = engine.stream(window=t)
+        for c in window:
+            stream.add_frame(c)
+
+        def add_one(stream=stream, new=window[-1]) -> None:
+            stream.add_frame(new)  # the oldest code drops out: the stream stays at t frames
+            stream.field()
+
+        def full(window=window) -> None:
+            engine.field(engine.aggregate(engine.encode_window(window)))
+
+        cases.append((t, add_one, full))
+    best = {(t, k): float("inf") for t, _, _ in cases for k in ("add", "full")}
+    for _, add_one, full in cases:  # warm up
+        add_one()
+        full()
+    for _ in range(10 * repeats):
+        for t, add_one, full in cases:
+            for k, fn in (("add", add_one), ("full", full)):
+                t0 = time.perf_counter()
+                fn()
+                best[t, k] = min(best[t, k], time.perf_counter() - t0)
+    return [
+        {
+            "frames": t,
+            "add_frame_s": best[t, "add"],
+            "reencode_s": best[t, "full"],
+            "ratio": best[t, "full"] / best[t, "add"],
+        }
+        for t, _, _ in cases
+    ]
+
+
+def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int) -> dict:
+    """(d) clouds (world m) -> GLB bytes at 128, sparse."""
+
+    def run():
+        rec = engine.reconstruct(clouds, resolution=128)
+        t0 = time.perf_counter()
+        glb = rec.to_bytes("glb")
+        return rec, glb, time.perf_counter() - t0
+
+    t, (rec, glb, t_glb) = _best(run, repeats)
+    return {
+        "frames": len(clouds),
+        "resolution": 128,
+        "seconds": t,
+        "glb_bytes": len(glb),
+        "stages": {**{k: v for k, v in rec.timings.items() if k != "total"}, "glb": t_glb},
+        "vertices": len(rec.mesh.vertices),
+        "genus": rec.topology.genus,
+    }
+
+
+# ----------------------------------------------------------------------------- driver
+
+
+def run_bench(
+    model_dir: str | Path | None = None,
+    resolutions: tuple[int, ...] = (128, 256),
+    n_queries: int = 131072,
+    repeats: int = 3,
+    out: str | Path | None = DEFAULT_OUT,
+) -> dict:
+    """Run every part on one engine and return (and write) the results."""
+    from service.engine import DEFAULT_MODEL_DIR, Engine
+
+    t_start = time.perf_counter()
+    model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
+    if (model_dir / "manifest.json").exists():
+        source = str(model_dir)
+    else:
+        model_dir = FALLBACK_DIR
+        note = model_dir / "source.txt"
+        if not (model_dir / "manifest.json").exists() or not note.exists():
+            note.parent.mkdir(parents=True, exist_ok=True)
+            note.write_text(fallback_bundle(model_dir))
+        source = f"{note.read_text()} [cached in {model_dir}]"
+    engine = Engine.load(model_dir)
+    clouds = band_clouds(engine.frame, engine.window)
+    field = engine.field(engine.aggregate(engine.encode_window(clouds)))
+    results: dict[str, Any] = {
+        "model": source,
+        "method": engine.manifest.method,
+        "window": engine.window,
+        "points_per_frame": engine.points_per_frame,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine(),
+            "numpy": np.__version__,
+        },
+    }
+    parts = {
+        "decoder": lambda: bench_decoder(engine, field, engine.bundle.config, n_queries, repeats),
+        "streaming": lambda: bench_streaming(engine, clouds, repeats),
+        "end_to_end": lambda: bench_end_to_end(engine, clouds, repeats),
+        "meshing": lambda: bench_meshing(engine, field, list(resolutions), max(1, repeats - 1)),
+    }
+    results["part_seconds"] = {}
+    for name, part in parts.items():
+        t0 = time.perf_counter()
+        results[name] = part()
+        results["part_seconds"][name] = time.perf_counter() - t0
+    engine.close()
+    results["targets"] = targets(results)
+    results["seconds"] = time.perf_counter() - t_start
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(results, indent=2) + "\n")
+    return results
+
+
+def targets(r: dict) -> dict:
+    """The issue's targets, each with the measured value and whether it is met."""
+    t: dict[str, Any] = {}
+    need = {128: 10.0, 256: 30.0}
+    for row in r["meshing"]:
+        res = row["resolution"]
+        if res in need:
+            t[f"sparse_speedup_{res}"] = {
+                "value": row["speedup"],
+                "target": f">= {need[res]:g}",
+                "met": row["speedup"] >= need[res] and row["chamfer_voxels"] < 0.5,
+            }
+    adds = [row["add_frame_s"] for row in r["streaming"]]
+    spread = max(adds) / min(adds)
+    t["ingest_independent_of_T"] = {
+        "value": spread,
+        "target": "max/min add-frame time over T' <= 1.5",
+        "met": spread <= 1.5,
+    }
+    share = r["decoder"]["engine_numpy"]["share_of_peak"]
+    t["decoder_share_of_sgemm_peak"] = {"value": share, "target": ">= 0.5", "met": share >= 0.5}
+    return t
+
+
+def format_table(r: dict) -> str:
+    """The results as the plain-text table ``parco bench`` prints (and the README shows)."""
+    lines = [f"model: {r['model']}  (method {r['method']}, T={r['window']}, N={r['points_per_frame']})", ""]
+    lines.append(
+        "(a) mesh extraction      R   sparse s   dense s  speedup   sparse evals    dense evals"
+        "  diff (voxels)  genus  watertight"
+    )
+    for m in r["meshing"]:
+        lines.append(
+            f"                      {m['resolution']:4d}  {m['sparse_s']:9.3f} {m['dense_s']:9.2f}"
+            f"  {m['speedup']:6.1f}x  {m['sparse_evals']:13,d}  {m['dense_evals']:13,d}"
+            f"  {m['chamfer_voxels']:13.4f}  {m['genus']:5d}  {m['watertight']!s:>10}"
+        )
+    d = r["decoder"]
+    lines += [
+        "",
+        f"(b) decoder ({d['n_queries']:,} queries, {d['flops_per_query'] / 1e3:.0f} kFLOP each; "
+        f"sgemm peak {d['sgemm_peak_gflops']:.1f} GFLOP/s of ({d['block']}, {d['hidden']}) x "
+        f"({d['hidden']}, {d['hidden']}))",
+        "                         queries/s   GFLOP/s   share of peak",
+    ]
+    for k, name in (
+        ("engine_numpy", "engine (numpy)"),
+        ("onnxruntime", "onnxruntime"),
+        ("torch_eager", "torch eager"),
+    ):
+        lines.append(
+            f"    {name:18s}  {d[k]['queries_per_s']:12,.0f}  {d[k]['gflops']:8.1f}"
+            f"   {100 * d[k]['share_of_peak']:9.1f} %"
+        )
+    lines += ["", "(c) streaming  T'   add one frame ms   re-encode window ms   ratio"]
+    for s in r["streaming"]:
+        lines.append(
+            f"              {s['frames']:3d}   {1e3 * s['add_frame_s']:16.2f}   "
+            f"{1e3 * s['reencode_s']:19.2f}   {s['ratio']:5.1f}x"
+        )
+    e = r["end_to_end"]
+    stages = ", ".join(f"{k} {1e3 * v:.0f}" for k, v in e["stages"].items())
+    lines += [
+        "",
+        f"(d) end to end: {e['frames']} clouds -> GLB at {e['resolution']}: "
+        f"{1e3 * e['seconds']:.0f} ms "
+        f"({stages} ms; {e['glb_bytes'] / 1e3:.0f} kB, {e['vertices']:,} vertices)",
+        "",
+        "targets:",
+    ]
+    for k, v in r["targets"].items():
+        lines.append(f"    {k:32s} {v['value']:8.2f}  ({v['target']})  {'met' if v['met'] else 'MISSED'}")
+    lines.append(f"\nbench took {r['seconds']:.0f} s")
+    return "\n".join(lines)
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``parco bench`` on a ``parco`` subparsers object."""
+    p = subparsers.add_parser(
+        "bench",
+        help="time meshing, the decoder, streaming and end-to-end latency",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument(
+        "--model",
+        default=None,
+        help="bundle folder (default: service/bundled/; a stand-in model if that is empty)",
+    )
+    p.add_argument("--out", default=str(DEFAULT_OUT), help=f"JSON results file (default {DEFAULT_OUT})")
+    p.add_argument("--resolutions", type=int, nargs="+", default=[128, 256], help="meshing resolutions")
+    p.add_argument("--queries", type=int, default=131072, help="queries per decoder timing")
+    p.add_argument("--repeats", type=int, default=3, help="timed rounds per figure (best is kept)")
+    p.set_defaults(func=main)
+    return p
+
+
+def main(args: argparse.Namespace) -> None:
+    r = run_bench(args.model, tuple(args.resolutions), args.queries, args.repeats, args.out)
+    print(format_table(r))
+    if args.out:
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":  # python -m bench.run [options], the same as parco bench [options]
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m bench.run")
+    add_parser(ap.add_subparsers(dest="command", required=True))
+    main(ap.parse_args(["bench", *sys.argv[1:]]))

@@ -1,0 +1,382 @@
+"""Checkpoint -> ONNX bundle: the one place where the torch model becomes what the service runs.
+
+A window's surface is queried millions of times per mesh while its frames change once per frame, so the
+network is cut where the data rate changes:
+
+    encoder.onnx       points (N, 3)            -> code (d)          once per incoming frame, dynamic N
+    aggregator.onnx    codes (T', d)            -> z (d)             once per window, 1 <= T' <= T
+    modulator.onnx     z (d)                    -> SIREN parameters  once per window
+    decoder.onnx       points (Q, 3), params    -> sdf (Q)           per query batch, dynamic Q
+    decoder_grad.onnx  points (Q, 3), params    -> sdf (Q), grad (Q, 3)   normals at mesh vertices
+
+The modulator emits every weight and bias of the window's sine MLP (FiLM shifts already added, omega
+already folded in), so the decoder graphs hold no weights and are the same function for every method:
+ParCo-SDF's shifted SIREN and INR-DOM's hypernetwork SIREN both export through them. The decoder graphs
+call ``model.decoder.siren_sdf`` / ``siren_sdf_and_grad``, the same code training runs.
+
+``manifest.json`` (``export.manifest``) records the config, window, point count, world->model frame,
+domain, versions, the checkpoint's metrics and a sha256 per file. Every export is checked: onnx.checker
+on each graph, then onnxruntime against torch on a random window (max abs SDF difference <= 1e-4).
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from export.cli import DEFAULT_OPSET  # one definition, shared with the CLI
+from export.manifest import (
+    AGGREGATOR,
+    DECODER,
+    DECODER_GRAD,
+    ENCODER,
+    MODULATOR,
+    FileEntry,
+    Manifest,
+    SirenLayout,
+    sha256_file,
+)
+from model.config import ParcoConfig
+from model.decoder import siren_sdf, siren_sdf_and_grad
+from model.geometry.frames import ModelFrame
+
+PARITY_TOL = 1e-4
+"""Max abs SDF difference (model units) allowed between onnxruntime and torch at export."""
+
+
+class ExportError(RuntimeError):
+    """The exported graphs fail a check (onnx.checker or onnxruntime vs torch parity)."""
+
+
+# ----------------------------------------------------------------------------- graphs
+
+
+class EncoderGraph(nn.Module):
+    """One frame: points (N, 3) model units -> code (d)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.frame_encoder = model.frame_encoder
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        return self.frame_encoder(points[None])[0]
+
+
+class AggregatorGraph(nn.Module):
+    """A window's codes (T', d), oldest first -> z (d) at the newest frame."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, codes: torch.Tensor) -> torch.Tensor:
+        return self.model.aggregate(codes[None])[0]
+
+
+def siren_parameters(model: nn.Module, z: torch.Tensor) -> list[torch.Tensor]:
+    """The window's sine MLP as plain tensors: z (B, d) -> [w0 (B, H, 3), b0 (B, H), ..., w_out (B, 1, H),
+    b_out (B, 1)], omegas folded into the weights. ``siren_sdf`` of these with omegas 1 is ``model.sdf``."""
+    B = z.shape[0]
+    params: list[torch.Tensor] = []
+    if hasattr(model, "decoder"):  # ParCo-SDF: fixed weights, biases shifted by the FiLM modulators
+        dec = model.decoder
+        shifts = dec.shifts(z)  # (B, L, H)
+        for i, (lin, om) in enumerate(zip([dec.first, *dec.hidden], dec.omegas, strict=True)):
+            w = lin.weight if om == 1.0 else om * lin.weight
+            params += [w.expand(B, *w.shape), lin.bias + shifts[:, i]]
+        params += [dec.out.weight.expand(B, 1, -1), dec.out.bias.expand(B, 1)]
+    else:  # INR-DOM: every weight predicted per sample by the hypernetwork
+        layers = model.hyper(z)  # [(W (B, out, in), b (B, 1, out))], output layer last
+        for (w, b), om in zip(layers[:-1], model.hyper.omegas, strict=True):
+            params += [w if om == 1.0 else om * w, b[:, 0]]
+        w_out, b_out = layers[-1]
+        params += [w_out, b_out[:, 0]]
+    return params
+
+
+class ModulatorGraph(nn.Module):
+    """z (d) -> the window's SIREN parameters (``SirenLayout.param_names``)."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(p[0] for p in siren_parameters(self.model, z[None]))
+
+
+def _split_params(params: tuple[torch.Tensor, ...]):
+    """Decoder inputs -> the (weights, biases, out_w, out_b, omegas) that ``siren_sdf`` takes, batch 1."""
+    n = (len(params) - 2) // 2
+    weights = list(params[0 : 2 * n : 2])
+    biases = [b[None] for b in params[1 : 2 * n : 2]]  # (1, H): broadcasts over (1, Q, H)
+    return weights, biases, params[-2], params[-1], [1.0] * n
+
+
+class DecoderGraph(nn.Module):
+    """points (Q, 3), SIREN parameters -> signed distance (Q)."""
+
+    def forward(self, points: torch.Tensor, *params: torch.Tensor) -> torch.Tensor:
+        return siren_sdf(points[None], *_split_params(params))[0]
+
+
+class DecoderGradGraph(nn.Module):
+    """points (Q, 3), SIREN parameters -> signed distance (Q), spatial gradient (Q, 3)."""
+
+    def forward(self, points: torch.Tensor, *params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        f, g = siren_sdf_and_grad(points[None], *_split_params(params))
+        return f[0], g[0]
+
+
+def siren_layout(model: nn.Module, code_dim: int) -> SirenLayout:
+    with torch.no_grad():
+        params = siren_parameters(model, torch.zeros(1, code_dim))
+    n = (len(params) - 2) // 2
+    names = [s for i in range(n) for s in (f"w{i}", f"b{i}")] + ["w_out", "b_out"]
+    return SirenLayout(
+        n_layers=n,
+        hidden=int(params[1].shape[-1]),
+        param_names=names,
+        param_shapes=[list(p.shape[1:]) for p in params],
+    )
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def _jsonable(x: Any) -> Any:
+    """Metrics as saved by training (numpy / torch scalars, tuples) -> plain JSON values."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, torch.Tensor):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.ndarray | np.generic):
+        return _jsonable(x.tolist())
+    if isinstance(x, float) and not np.isfinite(x):
+        return str(x)
+    return x
+
+
+def _export_graph(
+    module: nn.Module,
+    args: tuple[torch.Tensor, ...],
+    path: Path,
+    input_names: list[str],
+    output_names: list[str],
+    dynamic_axes: dict[str, dict[int, str]],
+    opset: int,
+) -> None:
+    with warnings.catch_warnings(), torch.no_grad():
+        # The TorchScript exporter is deprecated in favour of dynamo, which is ~7x slower here and gives
+        # the same graphs for these modules; tracing warnings are about shapes we pass as dynamic axes.
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        torch.onnx.export(
+            module.eval(),
+            args,
+            str(path),
+            dynamo=False,
+            opset_version=opset,
+            input_names=input_names,
+            output_names=output_names,
+            dynamic_axes=dynamic_axes,
+            do_constant_folding=True,
+        )
+
+
+def _random_window(cfg: ParcoConfig, gen: torch.Generator) -> torch.Tensor:
+    """(T, N, 3) noisy points of the rest band (a torus in model units) for the export self-check."""
+    T, N = cfg.data.window, cfg.data.points_per_frame
+    u, v = (torch.rand(T, N, generator=gen) * 2 * torch.pi for _ in range(2))
+    n = torch.stack([torch.cos(u) * torch.cos(v), torch.sin(u) * torch.cos(v), torch.sin(v)], -1)
+    c = torch.stack([torch.cos(u), torch.sin(u), torch.zeros_like(u)], -1) * 0.5
+    return c + n * 0.167 + 0.01 * torch.randn(T, N, 3, generator=gen)
+
+
+def check_bundle(
+    model: nn.Module, cfg: ParcoConfig, out: Path, manifest: Manifest, n_queries: int = 4096, seed: int = 0
+) -> dict[str, float]:
+    """onnx.checker on every graph, then onnxruntime vs torch on a random window; returns the max abs
+    differences and raises ExportError if the SDF differs by more than ``PARITY_TOL``."""
+    import onnx
+    import onnxruntime as ort
+
+    sessions = {}
+    for role, entry in manifest.files.items():
+        onnx.checker.check_model(onnx.load(str(out / entry.path)), full_check=True)
+        sessions[role] = ort.InferenceSession(str(out / entry.path), providers=["CPUExecutionProvider"])
+    gen = torch.Generator().manual_seed(seed)
+    window = _random_window(cfg, gen)  # (T, N, 3)
+    h = manifest.domain["half_extent"]
+    x = (torch.rand(n_queries, 3, generator=gen) * 2 - 1) * h  # (Q, 3)
+    with torch.no_grad():
+        codes_t = model.encode_frames(window[None])[0]  # (T, d)
+        z_t = model.aggregate(codes_t[None])[0]
+        f_t, g_t = model.sdf_and_grad(x[None], z_t[None])
+    codes = np.stack([sessions[ENCODER].run(None, {"points": w.numpy()})[0] for w in window])
+    z = sessions[AGGREGATOR].run(None, {"codes": codes})[0]
+    params = sessions[MODULATOR].run(None, {"z": z})
+    feed = {"points": x.numpy(), **dict(zip(manifest.siren.param_names, params, strict=True))}
+    f = sessions[DECODER].run(None, feed)[0]
+    f2, g = sessions[DECODER_GRAD].run(None, feed)
+    diffs = {
+        "code": float(np.abs(codes - codes_t.numpy()).max()),
+        "z": float(np.abs(z - z_t.numpy()).max()),
+        "sdf": float(np.abs(f - f_t[0].numpy()).max()),
+        "sdf_grad_graph": float(np.abs(f2 - f_t[0].numpy()).max()),
+        "grad": float(np.abs(g - g_t[0].numpy()).max()),
+        "n_queries": n_queries,
+    }
+    if not max(diffs["sdf"], diffs["sdf_grad_graph"]) <= PARITY_TOL:
+        raise ExportError(
+            f"onnxruntime and torch SDFs differ by {max(diffs['sdf'], diffs['sdf_grad_graph'])}"
+            f" > {PARITY_TOL} model units on a random window"
+        )
+    return diffs
+
+
+def export_model(
+    model: nn.Module,
+    cfg: ParcoConfig,
+    frame: ModelFrame,
+    out: str | Path,
+    metrics: dict[str, Any] | None = None,
+    checkpoint: dict[str, Any] | None = None,
+    opset: int = DEFAULT_OPSET,
+    check: bool = True,
+) -> Manifest:
+    """Write the five graphs and ``manifest.json`` for ``model`` into ``out``; returns the manifest."""
+    import onnx
+
+    if opset < 17:
+        raise ValueError(f"opset must be >= 17, got {opset}")
+    if abs(frame.half_extent - cfg.data.domain_half_extent) > 1e-9:
+        raise ValueError(
+            f"frame half extent {frame.half_extent} != config's domain {cfg.data.domain_half_extent}"
+        )
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    d, T, N = cfg.encoder.code_dim, cfg.data.window, cfg.data.points_per_frame
+    layout = siren_layout(model, d)
+    cloud = torch.rand(N, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1  # tracing input
+    with torch.no_grad():
+        z0 = torch.zeros(d)
+        params0 = ModulatorGraph(model)(z0)
+    q_axis = {"points": {0: "n_queries"}, "sdf": {0: "n_queries"}, "grad": {0: "n_queries"}}
+    graphs = {
+        ENCODER: (EncoderGraph(model), (cloud,), ["points"], ["code"], {"points": {0: "n_points"}}),
+        AGGREGATOR: (
+            AggregatorGraph(model),
+            (torch.randn(T, d),),
+            ["codes"],
+            ["z"],
+            {"codes": {0: "n_frames"}},
+        ),
+        MODULATOR: (ModulatorGraph(model), (z0,), ["z"], layout.param_names, {}),
+        DECODER: (
+            DecoderGraph(),
+            (torch.zeros(64, 3), *params0),
+            ["points", *layout.param_names],
+            ["sdf"],
+            q_axis,
+        ),
+        DECODER_GRAD: (
+            DecoderGradGraph(),
+            (torch.zeros(64, 3), *params0),
+            ["points", *layout.param_names],
+            ["sdf", "grad"],
+            q_axis,
+        ),
+    }
+    files = {}
+    for role, (module, args, ins, outs, axes) in graphs.items():
+        path = out / f"{role}.onnx"
+        _export_graph(
+            module, args, path, ins, outs, {k: v for k, v in axes.items() if k in ins + outs}, opset
+        )
+        files[role] = FileEntry(
+            path=path.name, sha256=sha256_file(path), bytes=path.stat().st_size, inputs=ins, outputs=outs
+        )
+    h = frame.half_extent
+    versions = {
+        "torch": torch.__version__,
+        "onnx": onnx.__version__,
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "exporter": "torch.onnx.export (TorchScript, dynamo=False)",
+    }
+    try:
+        import onnxruntime
+
+        versions["onnxruntime"] = onnxruntime.__version__
+    except ImportError:  # pragma: no cover - onnxruntime is a base dependency
+        pass
+    manifest = Manifest(
+        method=cfg.method,
+        config=cfg.to_dict(),
+        window=T,
+        points_per_frame=N,
+        code_dim=d,
+        frame=frame.to_dict(),
+        domain={"half_extent": h, "min": [-h] * 3, "max": [h] * 3, "units": "model"},
+        siren=layout,
+        files=files,
+        opset=opset,
+        versions=versions,
+        metrics=_jsonable(metrics or {}),
+        checkpoint=_jsonable(checkpoint or {}),
+        created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    )
+    if check:
+        manifest.export_check = check_bundle(model, cfg, out, manifest)
+    tmp = out / "manifest.json.tmp"
+    tmp.write_text(manifest.to_json())
+    tmp.replace(out / "manifest.json")  # written last: a bundle with a manifest is complete
+    return manifest
+
+
+def export_checkpoint(
+    checkpoint: str | Path, out: str | Path, opset: int = DEFAULT_OPSET, check: bool = True
+) -> Manifest:
+    """``parco export``: rebuild the model from a self-describing checkpoint and export it."""
+    from model.checkpoint import load_model
+
+    checkpoint = Path(checkpoint)
+    model, cfg, blob = load_model(checkpoint)
+    frame = ModelFrame.from_dict(blob["frame"])
+    source = {
+        "file": checkpoint.name,
+        "sha256": sha256_file(checkpoint),
+        "step": int(blob.get("step", 0)),
+        "saved_at": blob.get("saved_at", ""),
+    }
+    return export_model(
+        model, cfg, frame, out, metrics=blob.get("metrics"), checkpoint=source, opset=opset, check=check
+    )
+
+
+__all__ = [
+    "DEFAULT_OPSET",
+    "PARITY_TOL",
+    "AggregatorGraph",
+    "DecoderGradGraph",
+    "DecoderGraph",
+    "EncoderGraph",
+    "ExportError",
+    "ModulatorGraph",
+    "check_bundle",
+    "export_checkpoint",
+    "export_model",
+    "siren_layout",
+    "siren_parameters",
+]

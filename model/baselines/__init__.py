@@ -1,0 +1,1 @@
+"""Baselines the paper compares against, re-implemented here (torch): INR-DOM (``inr_dom``)."""

@@ -1,0 +1,417 @@
+"""Configuration of the network, its losses, the data it is fed and its training, plus named presets.
+
+Every component has a dataclass with a one-line docstring under each field. A ``ParcoConfig`` holds
+them all and travels inside every checkpoint (``to_dict``/``from_dict``), so export and evaluation
+rebuild the exact model without the training script. Presets are whole objects (``paper()``,
+``cpu()``); command-line tweaks go through ``apply_overrides``, which rejects unknown or mistyped keys.
+
+This module never imports torch: the service and the data engine may read a config too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+Method = Literal["parco", "parco_no_temporal", "inr_dom"]
+METHODS: tuple[str, ...] = get_args(Method)
+
+
+@dataclass
+class EncoderConfig:
+    """Per-observation encoder: learnable Fourier features, then a DGCNN, then global pooling."""
+
+    n_fourier: int = 32
+    """Number of Fourier bases m (B is m x 3); the lifted point has 2m features (paper: 32)."""
+    fourier_std: float = 1.0
+    """Std of the Gaussian init of B, in cycles per model unit (ours; the paper gives no value)."""
+    k: int = 20
+    """Neighbours per point in each EdgeConv k-NN graph (DGCNN default 20); needs points >= k."""
+    edge_widths: tuple[int, ...] = (64, 64, 128, 256)
+    """Output width of each EdgeConv layer (DGCNN classification widths)."""
+    first_graph: Literal["xyz", "features"] = "xyz"
+    """Space of the first k-NN graph: raw coordinates (as DGCNN's first layer) or the Fourier features."""
+    emb_dim: int = 1024
+    """Width of the pointwise MLP applied to the concatenated EdgeConv outputs before pooling."""
+    pooling: Literal["max", "max_mean"] = "max_mean"
+    """Global pooling over points: max, or max and mean concatenated (DGCNN)."""
+    head_hidden: int = 512
+    """Hidden width of the MLP mapping the pooled feature to the frame code."""
+    norm: Literal["layer", "none"] = "layer"
+    """Per-point LayerNorm after each EdgeConv and the pointwise MLP (batch-independent, unlike BN)."""
+    code_dim: int = 256
+    """Latent dimensionality d of a frame code and of z^t (the paper does not give d)."""
+
+
+@dataclass
+class AggregatorConfig:
+    """Self-attention over the window's stacked frame codes; the output at the newest frame is z^t."""
+
+    n_layers: int = 2
+    """Number of self-attention layers (paper: unspecified)."""
+    n_heads: int = 1
+    """Attention heads; 1 is the paper's single softmax(QK^T / sqrt(d)) V."""
+    block: Literal["transformer", "plain"] = "transformer"
+    """"transformer": pre-LN residual attention + output projection + FFN; "plain": Z <- Attn(Z) only."""
+    ffn_mult: int = 2
+    """FFN hidden width as a multiple of d (transformer blocks only)."""
+    positional: Literal["learned", "none"] = "learned"
+    """Frame-order encoding: a learned embedding indexed from the window's end (0 = newest frame)."""
+    max_window: int = 16
+    """Longest window the positional embedding supports; windows of 1..max_window frames work."""
+    causal: bool = False
+    """Mask attention so a frame only sees older frames (changes only intermediate layers' outputs)."""
+
+
+@dataclass
+class DecoderConfig:
+    """FiLM (shift-only) conditioned SIREN: omega_0 on the first layer only, linear output."""
+
+    hidden: int = 256
+    """Width of every hidden layer (paper: 256)."""
+    n_hidden: int = 5
+    """Number of sine hidden layers, each shifted by its own modulator (paper: 5)."""
+    omega_0: float = 8.0
+    """Frequency factor of the first layer only (paper: 8)."""
+    mod_hidden: int = 256
+    """Hidden width of each modulator MLP (paper: two hidden layers of 256, ReLU)."""
+    mod_layers: int = 2
+    """Hidden layers of each modulator MLP (paper: 2)."""
+    mod_init_scale: float = 1e-3
+    """Scale of the modulators' last-layer init; near zero so the decoder starts unconditioned."""
+    init: Literal["siren", "sphere"] = "siren"
+    """"siren": SIREN init; "sphere" (ours): SIREN init, then a short fit of the bare net to a sphere SDF."""
+    sphere_radius: float = 0.8
+    """Radius (model units) of the sphere fitted when init == "sphere"."""
+    sphere_fit_steps: int = 200
+    """Adam steps of that sphere fit (about 10 s on 2 CPU cores)."""
+
+
+@dataclass
+class InrDomConfig:
+    """Our re-implementation of the INR-DOM baseline: hypernetwork-predicted SIREN + skeleton loss."""
+
+    encoder: Literal["dgcnn", "pointnet"] = "dgcnn"
+    """Single-frame encoder: the same DGCNN as ParCo-SDF (its EncoderConfig), or a PointNet."""
+    pointnet_widths: tuple[int, ...] = (64, 128, 256)
+    """Pointwise MLP widths of the PointNet encoder (encoder == "pointnet")."""
+    siren_hidden: int = 128
+    """Width of the predicted SIREN's hidden layers."""
+    siren_layers: int = 3
+    """Number of hidden sine layers of the predicted SIREN."""
+    first_omega: float = 30.0
+    """omega_0 of the predicted SIREN's first layer (original SIREN: 30)."""
+    hidden_omega: float = 30.0
+    """omega of its hidden layers (original SIREN applies omega to every layer)."""
+    hyper_hidden: int = 256
+    """Hidden width of the hypernetwork trunk."""
+    hyper_layers: int = 2
+    """Hidden layers of the hypernetwork trunk (ReLU)."""
+    hyper_init_scale: float = 0.1
+    """Heads' weight std relative to each layer's SIREN scale: at init z moves the SIREN init this much."""
+
+
+@dataclass
+class LossConfig:
+    """Weights of L = L_surface + lambda_eik L_eik + lambda_z L_z (+ our optional additions)."""
+
+    lambda_surface: float = 3000.0
+    """Weight of Focal(|f(p)|, 0) on surface points (paper: 3000)."""
+    lambda_normal: float = 50.0
+    """Weight of Focal(grad f(p)/|grad f(p)| . n_p, 1) on surface points (paper: 50)."""
+    lambda_eik: float = 50.0
+    """Weight of the Eikonal term mean | |grad f(x)| - 1 | on off-surface queries (paper: 50)."""
+    lambda_z: float = 1e-3
+    """Weight of the latent penalty ||z||^2, mean over the batch (paper: 0.001)."""
+    alpha: float = 2.0
+    """Focal exponent: (exp(|r|) - 1)^alpha |r| (paper: 2)."""
+    lambda_off: float = 0.0
+    """Ours, not the paper's: SIREN's off-surface term mean exp(-off_decay |f(x)|) on off-surface queries."""
+    off_decay: float = 100.0
+    """Decay of that off-surface term (SIREN: 100)."""
+    lambda_sdf: float = 0.0
+    """Ours, not the paper's: mean |f(x) - sdf_gt(x)| on queries whose ground truth is supplied."""
+    lambda_skeleton: float = 3000.0
+    """INR-DOM only: weight of Focal(f(c_i), -r_i) at centerline samples c_i with tube radius r_i."""
+
+
+@dataclass
+class DataConfig:
+    """What one training sample holds; produced by the data pipeline, consumed by the losses."""
+
+    window: int = 8
+    """Observation window length T (frames per sample; the paper does not give T)."""
+    min_window: int = 8
+    """Shortest window in variable-length training (each batch draws one T' in [min_window, window])."""
+    points_per_frame: int = 512
+    """Points per partial observation fed to the encoder (resampled with replacement if fewer)."""
+    surface_points: int = 2048
+    """Complete-surface points (with normals) per sample for L_surface."""
+    offsurface_points: int = 2048
+    """Off-surface queries per sample for L_eik: half uniform in the domain, half near the surface."""
+    near_std: float = 0.05
+    """Std (model units) of the Gaussian offset of the near-surface half of the off-surface queries."""
+    domain_half_extent: float = 1.6
+    """Half side of the cubic model domain (model units); equals ModelFrame.half_extent."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and bookkeeping."""
+
+    batch: int = 8
+    """Samples (windows) per step."""
+    lr: float = 1e-4
+    """Peak Adam learning rate."""
+    schedule: Literal["cosine", "constant"] = "cosine"
+    """Learning-rate schedule after warm-up: cosine decay to min_lr, or constant."""
+    warmup_steps: int = 500
+    """Linear warm-up steps from 0 to lr."""
+    min_lr: float = 1e-6
+    """Final learning rate of the cosine schedule."""
+    steps: int = 100_000
+    """Total optimisation steps."""
+    weight_decay: float = 0.0
+    """AdamW weight decay."""
+    grad_clip: float = 1.0
+    """Clip the global gradient norm to this (0 disables)."""
+    seed: int = 0
+    """Seed of torch, numpy and the data sampler."""
+    val_interval: int = 2000
+    """Steps between validations."""
+    ckpt_interval: int = 5000
+    """Steps between checkpoints."""
+    log_interval: int = 100
+    """Steps between training-log lines."""
+    device: str = "cuda"
+    """torch device string ("cpu", "cuda", "cuda:0")."""
+    num_threads: int = 0
+    """torch.set_num_threads on CPU (0 keeps torch's default)."""
+
+
+@dataclass
+class ParcoConfig:
+    """Everything needed to build, train and rebuild one model."""
+
+    method: Method = "parco"
+    """"parco", "parco_no_temporal" (ParCo-SDF^-T: only the newest frame's code is used) or "inr_dom"."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """Frame encoder (shared by all methods unless INR-DOM uses its PointNet)."""
+    aggregator: AggregatorConfig = field(default_factory=AggregatorConfig)
+    """Temporal aggregation (ParCo-SDF methods)."""
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    """FiLM-SIREN decoder (ParCo-SDF methods)."""
+    inr_dom: InrDomConfig = field(default_factory=InrDomConfig)
+    """INR-DOM baseline network (method == "inr_dom")."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Loss weights."""
+    data: DataConfig = field(default_factory=DataConfig)
+    """Sample layout."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    """Optimisation."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return to_dict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ParcoConfig:
+        return from_dict(cls, d)
+
+    def validate(self) -> ParcoConfig:
+        """Raise ValueError on inconsistent settings; returns self."""
+        _check_literals(self)
+        d, a, e = self.data, self.aggregator, self.encoder
+        errors = []
+        if d.min_window < 1 or d.min_window > d.window:
+            errors.append(f"data.min_window={d.min_window} must be in [1, data.window={d.window}]")
+        if d.window > a.max_window:
+            errors.append(f"data.window={d.window} exceeds aggregator.max_window={a.max_window}")
+        if e.k > d.points_per_frame:
+            errors.append(f"encoder.k={e.k} exceeds data.points_per_frame={d.points_per_frame}")
+        if self.encoder.code_dim % self.aggregator.n_heads:
+            errors.append(f"encoder.code_dim={self.encoder.code_dim} not divisible by aggregator.n_heads")
+        if not self.encoder.edge_widths:
+            errors.append("encoder.edge_widths must name at least one EdgeConv layer")
+        if errors:
+            raise ValueError("invalid config: " + "; ".join(errors))
+        return self
+
+    def with_method(self, method: str) -> ParcoConfig:
+        """A copy for another method, keeping every size."""
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+        cfg = from_dict(ParcoConfig, to_dict(self))
+        cfg.method = method  # type: ignore[assignment]
+        return cfg
+
+
+# ----------------------------------------------------------------------------- presets
+
+
+def paper() -> ParcoConfig:
+    """Paper sizes where the paper gives them (m=32, 5x256 SIREN, omega_0=8, 2x256 modulators, loss
+    weights), DGCNN classification sizes elsewhere; T=8, 512 points/frame, 2048+2048 queries, batch 8.
+    Meant for a GPU (about 14 s/step on the 2-core CPU)."""
+    return ParcoConfig().validate()
+
+
+def cpu() -> ParcoConfig:
+    """Trains a useful model in under 2 h on 2 CPU cores: ~0.5 s per step of 8 windows (measured with
+    ``python -m model.network --preset cpu``), 10k steps. The decoder stays at the paper's size and the
+    loss is the paper's; the window (T=4), points per frame (256), queries (512 + 512 per sample) and
+    the DGCNN (k=10, widths 32-32-64-128) shrink. The decoder starts from the sphere fit (ours, an init
+    only): after 400 steps on random tori it left 98% of far-outside points positive against 82% for
+    the bare SIREN init, whose stray zero level sets the paper's loss removes only slowly."""
+    cfg = ParcoConfig(
+        encoder=EncoderConfig(k=10, edge_widths=(32, 32, 64, 128), emb_dim=256, head_hidden=256),
+        aggregator=AggregatorConfig(max_window=8),
+        decoder=DecoderConfig(init="sphere"),
+        data=DataConfig(window=4, min_window=4, points_per_frame=256, surface_points=512,
+                        offsurface_points=512),
+        train=TrainConfig(batch=8, lr=1e-4, warmup_steps=200, steps=10_000, val_interval=500,
+                          ckpt_interval=1000, log_interval=50, device="cpu", num_threads=2),
+    )
+    return cfg.validate()
+
+
+PRESETS: dict[str, typing.Callable[[], ParcoConfig]] = {"paper": paper, "cpu": cpu}
+
+
+def get_preset(name: str, method: str = "parco") -> ParcoConfig:
+    """A named preset (``paper`` or ``cpu``) for ``method``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+    cfg = PRESETS[name]()
+    return cfg if method == "parco" else cfg.with_method(method).validate()
+
+
+# ----------------------------------------------------------------------------- (de)serialisation
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain dict (tuples become lists) that ``json.dumps`` accepts."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            v = to_dict(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[f.name] = v
+    return out
+
+
+def from_dict(cls: type, d: dict[str, Any]) -> Any:
+    """Inverse of ``to_dict``; unknown keys are an error, missing keys take the defaults."""
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise KeyError(f"{cls.__name__}: unknown keys {sorted(unknown)}; valid keys are {sorted(names)}")
+    kwargs = {}
+    for name, v in d.items():
+        t = hints[name]
+        if dataclasses.is_dataclass(t):
+            kwargs[name] = from_dict(t, v)
+        elif _is_tuple(t):
+            kwargs[name] = tuple(v)
+        else:
+            kwargs[name] = v
+    return cls(**kwargs)
+
+
+def to_json(cfg: ParcoConfig) -> str:
+    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
+
+
+def from_json(text: str) -> ParcoConfig:
+    return from_dict(ParcoConfig, json.loads(text))
+
+
+# ----------------------------------------------------------------------------- overrides
+
+
+def apply_overrides(cfg: ParcoConfig, overrides: typing.Iterable[str]) -> ParcoConfig:
+    """A copy of ``cfg`` with ``"section.field=value"`` overrides applied (``"method=inr_dom"`` at top level).
+
+    Values are parsed by the field's type: ints, floats, booleans (true/false/1/0/yes/no), tuples as
+    comma-separated ints (``encoder.edge_widths=32,32,64``), and strings checked against the field's
+    allowed choices. Unknown sections or fields, and unparsable values, raise ValueError naming them.
+    """
+    cfg = from_dict(ParcoConfig, to_dict(cfg))
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        key, raw = (s.strip() for s in item.split("=", 1))
+        parts = key.split(".")
+        target: Any = cfg
+        for depth, part in enumerate(parts):
+            valid = [f.name for f in dataclasses.fields(target)]
+            if part not in valid:
+                where = ".".join(parts[:depth]) or "top level"
+                hint = difflib.get_close_matches(part, valid, n=1)
+                sugg = f" (did you mean {hint[0]!r}?)" if hint else ""
+                raise ValueError(f"unknown config key {key!r}: no field {part!r} at {where}{sugg}; "
+                                 f"valid: {valid}")
+            if depth < len(parts) - 1:
+                target = getattr(target, part)
+                if not dataclasses.is_dataclass(target):
+                    raise ValueError(f"config key {key!r}: {'.'.join(parts[: depth + 1])} is not a section")
+        name = parts[-1]
+        t = get_type_hints(type(target))[name]
+        if dataclasses.is_dataclass(t):
+            raise ValueError(f"config key {key!r} is a section; set one of its fields instead")
+        setattr(target, name, _parse(key, raw, t))
+    return cfg.validate()
+
+
+def _is_tuple(t: Any) -> bool:
+    return t is tuple or get_origin(t) is tuple
+
+
+def _parse(key: str, raw: str, t: Any) -> Any:
+    try:
+        if get_origin(t) is Literal:
+            if raw not in get_args(t):
+                raise ValueError(f"expected one of {list(get_args(t))}")
+            return raw
+        if _is_tuple(t):
+            items = [s for s in raw.strip("()[] ").split(",") if s.strip()]
+            return tuple(int(s) for s in items)
+        if t is bool:
+            low = raw.lower()
+            if low in ("true", "1", "yes", "on"):
+                return True
+            if low in ("false", "0", "no", "off"):
+                return False
+            raise ValueError("expected a boolean (true/false)")
+        if t is int:
+            return int(raw)
+        if t is float:
+            return float(raw)
+        if t is str:
+            return raw
+    except ValueError as e:
+        raise ValueError(f"bad value {raw!r} for config key {key!r}: {e}") from None
+    raise ValueError(f"config key {key!r} has an unsupported type {t!r}")
+
+
+def _check_literals(cfg: Any) -> None:
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        t = get_type_hints(type(cfg))[f.name]
+        if dataclasses.is_dataclass(v):
+            _check_literals(v)
+        elif get_origin(t) is Literal and v not in get_args(t):
+            raise ValueError(f"{type(cfg).__name__}.{f.name}={v!r}: expected one of {list(get_args(t))}")
+
+
+__all__ = [
+    "METHODS", "PRESETS", "AggregatorConfig", "DataConfig", "DecoderConfig", "EncoderConfig",
+    "InrDomConfig", "LossConfig", "ParcoConfig", "TrainConfig", "apply_overrides", "cpu", "from_dict",
+    "from_json", "get_preset", "paper", "to_dict", "to_json",
+]

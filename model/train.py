@@ -1,0 +1,338 @@
+"""Training: ``parco train --preset cpu --data data/default --out runs/parco``.
+
+One loop for all three methods. Each step draws a batch of training windows (the paper's masked
+augmentation, fresh every step), samples off-surface queries, evaluates the losses of
+``model/losses.py`` and takes a clipped AdamW step. Everything random is a function of (seed, step),
+so ``--resume`` continues the exact run from the last checkpoint. Validation on the held-out sequence
+reports the loss terms and, on a few windows, the genus match and Chamfer distance of meshes.
+
+Outputs in ``--out``: ``last.pt`` (resumable), ``best.pt`` (lowest validation Chamfer, a release
+checkpoint), ``log.jsonl`` (every logged step and validation), ``curve.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.checkpoint import read_checkpoint, save_checkpoint
+from model.config import ParcoConfig
+from model.data.dataset import BandDataset
+from model.data.windows import WindowConfig, WindowDataset
+from model.geometry.frames import ModelFrame
+from model.geometry.tube import Tube
+from model.losses import sample_offsurface, sdf_losses
+from model.network import build_model, count_parameters
+
+# Settings a resumed run may change: how long it runs, how often it reports, where it runs.
+RESUMABLE = ("steps", "val_interval", "ckpt_interval", "log_interval", "device", "num_threads")
+
+
+def _resume_key(cfg: ParcoConfig) -> dict[str, Any]:
+    d = cfg.to_dict()
+    d["train"] = {k: v for k, v in d["train"].items() if k not in RESUMABLE}
+    return d
+
+
+def window_config(cfg: ParcoConfig, observation: str = "masking") -> WindowConfig:
+    """The data layout a config trains on."""
+    return WindowConfig(
+        window=cfg.data.window,
+        obs_points=cfg.data.points_per_frame,
+        surface_points=cfg.data.surface_points,
+        observation=observation,
+    )
+
+
+def lr_at(step: int, cfg: ParcoConfig) -> float:
+    t = cfg.train
+    if step < t.warmup_steps:
+        return t.lr * (step + 1) / t.warmup_steps
+    if t.schedule == "constant":
+        return t.lr
+    progress = min(1.0, (step - t.warmup_steps) / max(1, t.steps - t.warmup_steps))
+    return t.min_lr + 0.5 * (t.lr - t.min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+def collate(items: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
+
+
+class Batches:
+    """Training batches as a pure function of (seed, step), prepared one step ahead in a thread."""
+
+    def __init__(self, ds: WindowDataset, cfg: ParcoConfig, start: int, steps: int):
+        self.ds, self.cfg = ds, cfg
+        self.q: queue.Queue = queue.Queue(maxsize=2)
+        self.thread = threading.Thread(target=self._work, args=(start, steps), daemon=True)
+        self.thread.start()
+
+    def make(self, step: int) -> dict[str, torch.Tensor]:
+        cfg, ds = self.cfg, self.ds
+        rng = np.random.default_rng([cfg.train.seed, step])
+        ds.epoch = step  # fresh augmentations every step, reproducibly
+        idx = rng.choice(len(ds), size=cfg.train.batch, replace=len(ds) < cfg.train.batch)
+        batch = collate([ds[int(i)] for i in idx])
+        t_win = int(rng.integers(cfg.data.min_window, cfg.data.window + 1))
+        batch["observations"] = batch["observations"][:, -t_win:]  # (B, T', N, 3)
+        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        batch["offsurface"] = sample_offsurface(
+            batch["surface_points"],
+            cfg.data.offsurface_points,
+            cfg.data.domain_half_extent,
+            cfg.data.near_std,
+            gen,
+        )
+        if cfg.loss.lambda_sdf > 0:
+            batch["sdf_gt"] = exact_sdf(batch["centerline"], batch["centerline_radii"], batch["offsurface"])
+        return batch
+
+    def _work(self, start: int, steps: int) -> None:
+        for step in range(start, steps):
+            self.q.put((step, self.make(step)))
+
+    def __iter__(self):
+        while True:
+            yield self.q.get()
+
+
+def exact_sdf(centerline: torch.Tensor, radii: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+    """Ground-truth SDF (B, Q) of each sample's band at its queries, from the dense tube it carries."""
+    out = [
+        Tube(c.numpy().astype(np.float64), r.numpy().astype(np.float64)).sdf(q.numpy())
+        for c, r, q in zip(centerline, radii, queries, strict=True)
+    ]
+    return torch.from_numpy(np.stack(out).astype(np.float32))
+
+
+def compute_losses(
+    model: torch.nn.Module, batch: dict[str, torch.Tensor], cfg: ParcoConfig, device: torch.device
+) -> dict[str, torch.Tensor]:
+    b = {k: v.to(device) for k, v in batch.items() if torch.is_tensor(v)}
+    z = model.encode(b["observations"])  # (B, d)
+    skeleton = cfg.method == "inr_dom"
+    return sdf_losses(
+        model.sdf_and_grad,
+        z,
+        b["surface_points"],
+        b["surface_normals"],
+        b["offsurface"],
+        cfg.loss,
+        sdf_gt=b.get("sdf_gt"),
+        centerline=b["centerline"] if skeleton else None,
+        centerline_radii=b["centerline_radii"] if skeleton else None,
+    )
+
+
+@dataclass
+class Validator:
+    """Held-out validation: loss terms on fixed windows, and mesh metrics on a few of them."""
+
+    ds: WindowDataset
+    cfg: ParcoConfig
+    frame: ModelFrame
+    n_loss: int = 16
+    n_mesh: int = 6
+    resolution: int = 64
+
+    def __post_init__(self) -> None:
+        self.loss_idx = np.linspace(0, len(self.ds) - 1, self.n_loss).astype(int)
+        self.mesh_idx = self.loss_idx[:: max(1, self.n_loss // self.n_mesh)][: self.n_mesh]
+
+    def __call__(self, model: torch.nn.Module, device: torch.device) -> dict[str, float]:
+        from model.evaluate import reconstruct_window, score_mesh
+
+        model.eval()
+        self.ds.epoch = 0
+        totals: dict[str, float] = {}
+        for chunk in np.array_split(self.loss_idx, max(1, len(self.loss_idx) // self.cfg.train.batch)):
+            batch = collate([self.ds[int(i)] for i in chunk])
+            gen = torch.Generator().manual_seed(int(chunk[0]))
+            batch["offsurface"] = sample_offsurface(
+                batch["surface_points"],
+                self.cfg.data.offsurface_points,
+                self.cfg.data.domain_half_extent,
+                self.cfg.data.near_std,
+                gen,
+            )
+            if self.cfg.loss.lambda_sdf > 0:
+                batch["sdf_gt"] = exact_sdf(
+                    batch["centerline"], batch["centerline_radii"], batch["offsurface"]
+                )
+            losses = compute_losses(model, batch, self.cfg, device)
+            for k, v in losses.items():
+                totals[k] = totals.get(k, 0.0) + float(v.detach()) * len(chunk)
+        out = {f"val_{k}": v / len(self.loss_idx) for k, v in totals.items()}
+        scores = []
+        for i in self.mesh_idx:
+            item = self.ds[int(i)]
+            seq = self.ds.data.sequences[int(item["sequence"])]
+            mesh, _ = reconstruct_window(model, item["observations"], self.frame, self.resolution, device)
+            scores.append(score_mesh(mesh, seq, int(item["frame"]), self.resolution))
+        out["val_cd_mm"] = float(np.mean([s["cd_mm"] for s in scores]))
+        out["val_genus_match"] = float(np.mean([s["genus_match"] for s in scores]))
+        model.train()
+        return out
+
+
+def plot_curve(log_path: Path, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r["kind"] == "train"]
+    val = [r for r in rows if r["kind"] == "val"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=100)
+    for key in ("total", "surface", "eikonal", "sdf", "skeleton"):
+        pts = [(r["step"], r[key]) for r in train if key in r]
+        if pts:
+            axes[0].plot(*zip(*pts, strict=True), label=key, lw=0.8)
+    axes[0].set_yscale("log")
+    axes[0].set_title("training loss terms (weighted total, raw terms)")
+    axes[0].legend(fontsize=7)
+    if val:
+        s = [r["step"] for r in val]
+        axes[1].plot(s, [r["val_total"] for r in val], "o-", ms=3)
+        axes[1].set_yscale("log")
+        axes[1].set_title("held-out loss")
+        axes[2].plot(s, [r["val_cd_mm"] for r in val], "o-", ms=3, label="Chamfer (mm)")
+        ax2 = axes[2].twinx()
+        ax2.plot(s, [r["val_genus_match"] for r in val], "s--", ms=3, color="tab:red", label="genus match")
+        ax2.set_ylim(0, 1.05)
+        axes[2].set_title("held-out meshes (res 64)")
+        axes[2].legend(loc="upper left", fontsize=7)
+        ax2.legend(loc="upper right", fontsize=7)
+    for ax in axes:
+        ax.set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+def train(
+    cfg: ParcoConfig,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    resume: bool = False,
+    max_minutes: float | None = None,
+    progress: bool = True,
+    val_windows: int = 16,
+    val_meshes: int = 6,
+    val_resolution: int = 64,
+) -> dict[str, Any]:
+    """Train ``cfg`` on a dataset folder; returns the final validation metrics.
+
+    Validation uses ``val_windows`` held-out windows for the loss terms and meshes ``val_meshes`` of
+    them at ``val_resolution`` for the genus match and Chamfer distance.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = torch.device(cfg.train.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("train.device is cuda but no CUDA device is available; pass --device cpu")
+    if device.type == "cpu" and cfg.train.num_threads:
+        torch.set_num_threads(cfg.train.num_threads)
+    torch.manual_seed(cfg.train.seed)
+    data = BandDataset(data_dir)
+    train_ds = WindowDataset(data, "train", window_config(cfg), seed=cfg.train.seed)
+    val_ds = WindowDataset(data, "val", window_config(cfg), seed=cfg.train.seed + 1)
+    model = build_model(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    start, best = 0, math.inf
+    log_path = out / "log.jsonl"
+    if resume and (out / "last.pt").exists():
+        blob = read_checkpoint(out / "last.pt")
+        if _resume_key(ParcoConfig.from_dict(blob["config"])) != _resume_key(cfg):
+            raise ValueError(
+                f"{out / 'last.pt'} was trained with another config; resume with the same one "
+                f"(only {', '.join(RESUMABLE)} may change)"
+            )
+        model.load_state_dict(blob["model"])
+        opt.load_state_dict(blob["optimizer"])
+        start, best = blob["step"], blob["extra"].get("best", math.inf)
+    elif log_path.exists():
+        log_path.unlink()
+    validate = Validator(val_ds, cfg, data.frame, val_windows, val_meshes, val_resolution)
+    n_params = count_parameters(model)
+    t_start = time.perf_counter()
+    log = log_path.open("a")
+    last_val: dict[str, float] = {}
+    bad_steps = 0
+
+    def checkpoint(step: int) -> None:
+        save_checkpoint(
+            out / "last.pt",
+            model,
+            cfg,
+            data.frame,
+            step,
+            metrics=last_val,
+            optimizer=opt,
+            extra={"best": best, "n_params": n_params},
+        )
+
+    bar = tqdm(total=cfg.train.steps, initial=start, desc=cfg.method, disable=not progress, smoothing=0.05)
+    step = start
+    model.train()
+    for step, batch in Batches(train_ds, cfg, start, cfg.train.steps):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, cfg)
+        losses = compute_losses(model, batch, cfg, device)
+        total = losses["total"]
+        opt.zero_grad(set_to_none=True)
+        if not torch.isfinite(total):
+            # A non-finite loss skips the step; a run of them means the run diverged.
+            bad_steps += 1
+            if bad_steps > 20:
+                checkpoint(step)
+                raise FloatingPointError(f"{bad_steps} consecutive non-finite losses at step {step}")
+            bar.update(1)
+            continue
+        bad_steps = 0
+        total.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip or float("inf"))
+        if torch.isfinite(gnorm):
+            opt.step()
+        done = step + 1
+        bar.update(1)
+        if done % cfg.train.log_interval == 0 or done == start + 1:
+            row = {
+                "kind": "train",
+                "step": done,
+                "lr": lr_at(step, cfg),
+                "grad_norm": float(gnorm),
+                "elapsed_s": round(time.perf_counter() - t_start, 1),
+                **{k: float(v.detach()) for k, v in losses.items()},
+            }
+            log.write(json.dumps(row) + "\n")
+            log.flush()
+            bar.set_postfix(loss=f"{row['total']:.3g}", eik=f"{row['eikonal']:.3f}")
+        out_of_time = max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes
+        if done % cfg.train.val_interval == 0 or done == cfg.train.steps or out_of_time:
+            last_val = validate(model, device)
+            log.write(json.dumps({"kind": "val", "step": done, **last_val}) + "\n")
+            log.flush()
+            if last_val["val_cd_mm"] < best:
+                best = last_val["val_cd_mm"]
+                save_checkpoint(out / "best.pt", model, cfg, data.frame, done, metrics=last_val, strip=True)
+            plot_curve(log_path, out / "curve.png")
+            tqdm.write(f"step {done}: " + ", ".join(f"{k}={v:.4g}" for k, v in last_val.items()))
+        if done % cfg.train.ckpt_interval == 0 or done == cfg.train.steps or out_of_time:
+            checkpoint(done)
+        if done >= cfg.train.steps or out_of_time:
+            break
+    bar.close()
+    log.close()
+    return last_val

@@ -1,0 +1,63 @@
+"""The torch-free inference engine: an exported bundle (``bundle``) evaluated with onnxruntime and
+numpy (``engine``, ``siren``), with typed errors the HTTP service maps to status codes (``errors``).
+
+    engine = Engine.load()                       # service/bundled/, sha256-checked
+    rec = engine.reconstruct(clouds_in_meters)   # window (oldest first) -> world-frame mesh
+    glb = rec.to_bytes("glb")
+"""
+
+from service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
+from service.engine.engine import (
+    BACKENDS,
+    MAX_POINTS,
+    MAX_RESOLUTION,
+    METHODS,
+    MIN_POINTS,
+    MIN_RESOLUTION,
+    Engine,
+    EngineConfig,
+    FrameStream,
+    PreparedFrame,
+    Reconstruction,
+    SDFField,
+)
+from service.engine.errors import (
+    BundleError,
+    BundleIntegrityError,
+    EngineError,
+    InvalidCenterError,
+    InvalidInputError,
+    InvalidMeshRequestError,
+    InvalidPointsError,
+    InvalidWindowError,
+    TooFewPointsError,
+    TooManyPointsError,
+)
+
+__all__ = [
+    "BACKENDS",
+    "DEFAULT_MODEL_DIR",
+    "MAX_POINTS",
+    "MAX_RESOLUTION",
+    "METHODS",
+    "MIN_POINTS",
+    "MIN_RESOLUTION",
+    "Bundle",
+    "BundleError",
+    "BundleIntegrityError",
+    "Engine",
+    "EngineConfig",
+    "EngineError",
+    "FrameStream",
+    "InvalidCenterError",
+    "InvalidInputError",
+    "InvalidMeshRequestError",
+    "InvalidPointsError",
+    "InvalidWindowError",
+    "PreparedFrame",
+    "Reconstruction",
+    "SDFField",
+    "TooFewPointsError",
+    "TooManyPointsError",
+    "load_bundle",
+]

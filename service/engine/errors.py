@@ -1,0 +1,59 @@
+"""The engine's typed errors. Caller mistakes derive from ``InvalidInputError`` (the HTTP service
+answers them with a 4xx and the message, which names the problem); a bad model bundle is a
+``BundleError`` (the service refuses to start)."""
+
+from __future__ import annotations
+
+
+class EngineError(Exception):
+    """Base of every error the engine raises on purpose."""
+
+
+class InvalidInputError(EngineError, ValueError):
+    """The request is wrong; the message says what and how to fix it."""
+
+
+class InvalidPointsError(InvalidInputError):
+    """A point cloud is not a finite (N, 3) array of meters, or lies outside the model domain."""
+
+
+class TooFewPointsError(InvalidPointsError):
+    """Fewer points than the engine's ``min_points`` (after cropping to the model domain)."""
+
+
+class TooManyPointsError(InvalidPointsError):
+    """More points than the engine's ``max_points`` (the service maps this to 413)."""
+
+
+class InvalidCenterError(InvalidInputError):
+    """A per-request / per-session centre is not a finite 3-vector of meters."""
+
+
+class InvalidWindowError(InvalidInputError):
+    """A window is empty, longer than the model's T, or its codes have the wrong width."""
+
+
+class InvalidMeshRequestError(InvalidInputError):
+    """Unknown meshing method or format, or a resolution outside the supported range."""
+
+
+class BundleError(EngineError):
+    """A model bundle is missing, malformed, or not loadable by onnxruntime."""
+
+
+class BundleIntegrityError(BundleError):
+    """A bundle file's sha256 does not match its manifest (tampered with, truncated or replaced)."""
+
+
+__all__ = [
+    "BundleError",
+    "BundleIntegrityError",
+    "EngineError",
+    "InvalidCenterError",
+    "InvalidInputError",
+    "InvalidMeshRequestError",
+    "InvalidPointsError",
+    "InvalidWindowError",
+    "TooFewPointsError",
+    "TooManyPointsError",
+]

@@ -1,0 +1,55 @@
+"""The benchmark runs end to end on a small bundle and reports every figure the issue asks for."""
+
+import json
+
+import torch
+
+from bench.run import format_table, run_bench
+from export.onnx_export import export_model
+from model.config import apply_overrides, cpu
+from model.geometry.frames import ModelFrame
+from model.network import build_model
+
+SMALL = [
+    "encoder.edge_widths=16,16,32",
+    "encoder.emb_dim=64",
+    "encoder.head_hidden=64",
+    "encoder.code_dim=64",
+    "encoder.k=8",
+    "decoder.hidden=64",
+    "decoder.mod_hidden=64",
+    "decoder.init=sphere",
+    "decoder.sphere_fit_steps=100",
+    "aggregator.max_window=4",
+    "data.points_per_frame=128",
+]
+
+
+def test_bench_reports_every_part(tmp_path):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        cfg = apply_overrides(cpu(), SMALL)
+        export_model(build_model(cfg).eval(), cfg, ModelFrame(), tmp_path / "bundle")
+        r = run_bench(
+            tmp_path / "bundle", resolutions=(24, 33), n_queries=8192, repeats=1, out=tmp_path / "r.json"
+        )
+    finally:
+        torch.set_num_threads(threads)
+    assert json.loads((tmp_path / "r.json").read_text()) == json.loads(json.dumps(r))
+    assert [m["resolution"] for m in r["meshing"]] == [24, 33]
+    for m in r["meshing"]:
+        assert m["dense_evals"] == m["resolution"] ** 3 > m["sparse_evals"] > 0
+        assert not m["empty"] and m["chamfer_voxels"] < 0.5
+    d = r["decoder"]
+    for k in ("engine_numpy", "onnxruntime", "torch_eager"):
+        assert d[k]["queries_per_s"] > 0 and 0 < d[k]["share_of_peak"] < 5
+    assert d["sgemm_peak_gflops"] > 0 and d["flops_per_query"] == 2 * (3 * 64 + 4 * 64 * 64 + 64)
+    assert [s["frames"] for s in r["streaming"]] == [1, 2, 3, 4]
+    assert r["end_to_end"]["glb_bytes"] > 1000 and r["end_to_end"]["frames"] == 4
+    # The meshing targets are stated at R = 128 and 256 only, which this small run does not mesh.
+    assert set(r["targets"]) == {"ingest_independent_of_T", "decoder_share_of_sgemm_peak"}
+    assert all(isinstance(t["met"], bool) for t in r["targets"].values())
+    table = format_table(r)
+    for heading in ("(a) mesh extraction", "(b) decoder", "(c) streaming", "(d) end to end", "targets:"):
+        assert heading in table

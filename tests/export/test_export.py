@@ -1,0 +1,172 @@
+"""Export contracts: the bundle's files and manifest, onnx.checker, and onnxruntime == torch on real
+data windows for several point counts N, window lengths T' and query counts Q."""
+
+import argparse
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from export.cli import add_parser
+from export.manifest import GRAPHS, Manifest, sha256_file
+from export.onnx_export import export_checkpoint, export_model
+from model.checkpoint import save_checkpoint
+from model.config import apply_overrides, cpu
+from model.data.dataset import BandDataset, GenerateConfig, generate
+from model.data.windows import WindowConfig, WindowDataset
+from model.geometry.frames import ModelFrame
+from model.network import build_model
+
+SMALL = [
+    "encoder.edge_widths=16,16,32",
+    "encoder.emb_dim=64",
+    "encoder.head_hidden=64",
+    "encoder.code_dim=64",
+    "encoder.k=8",
+    "decoder.hidden=64",
+    "decoder.mod_hidden=64",
+    "aggregator.max_window=4",
+    "data.points_per_frame=128",
+]
+TOL = 1e-4  # model units
+
+
+def small_cfg(*extra: str):
+    return apply_overrides(cpu(), SMALL + list(extra))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Small matrices: on the shared 2-core machine a second torch thread only adds contention."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    generate(
+        root,
+        GenerateConfig(sequences=2, frames=12, surface_points=1024, workers=1, camera="none"),
+        progress=False,
+    )
+    return BandDataset(root)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    cfg = small_cfg()
+    model = build_model(cfg, fit_init=False).eval()
+    out = tmp_path_factory.mktemp("bundle")
+    manifest = export_model(
+        model,
+        cfg,
+        ModelFrame(),
+        out,
+        metrics={"val": {"chamfer_mm": np.float32(1.5)}},
+        checkpoint={"step": 7},
+    )
+    return model, cfg, out, manifest
+
+
+def sessions(out, manifest):
+    return {
+        r: ort.InferenceSession(str(out / manifest.files[r].path), providers=["CPUExecutionProvider"])
+        for r in GRAPHS
+    }
+
+
+def test_bundle_files_manifest_and_checker(exported):
+    _, cfg, out, manifest = exported
+    assert sorted(p.name for p in out.iterdir()) == sorted([f"{g}.onnx" for g in GRAPHS] + ["manifest.json"])
+    for role in GRAPHS:
+        entry = manifest.files[role]
+        onnx.checker.check_model(onnx.load(str(out / entry.path)), full_check=True)
+        assert entry.sha256 == sha256_file(out / entry.path)
+        assert entry.bytes == (out / entry.path).stat().st_size
+        assert onnx.load(str(out / entry.path)).opset_import[0].version == manifest.opset >= 17
+    m = Manifest.read(out)  # the JSON round trip
+    assert m == manifest
+    raw = json.loads((out / "manifest.json").read_text())
+    assert raw["window"] == cfg.data.window == 4 and raw["points_per_frame"] == 128 and raw["code_dim"] == 64
+    assert raw["frame"] == ModelFrame().to_dict()
+    assert raw["domain"]["half_extent"] == 1.6 and raw["domain"]["min"] == [-1.6] * 3
+    assert raw["config"] == cfg.to_dict() and raw["method"] == "parco"
+    assert raw["versions"]["torch"] == torch.__version__ and raw["versions"]["onnx"] == onnx.__version__
+    assert raw["metrics"] == {"val": {"chamfer_mm": 1.5}} and raw["checkpoint"] == {"step": 7}
+    assert raw["export_check"]["sdf"] <= TOL
+    assert raw["siren"]["n_layers"] == cfg.decoder.n_hidden and raw["siren"]["hidden"] == 64
+
+
+def test_dynamic_axes(exported):
+    _, cfg, out, manifest = exported
+    s = sessions(out, manifest)
+    assert s["encoder"].get_inputs()[0].shape == ["n_points", 3]
+    assert s["aggregator"].get_inputs()[0].shape == ["n_frames", cfg.encoder.code_dim]
+    assert s["decoder"].get_inputs()[0].shape == ["n_queries", 3]
+    assert s["decoder_grad"].get_outputs()[1].shape == ["n_queries", 3]
+
+
+@pytest.mark.parametrize("n_points", [64, 128, 300])
+def test_onnxruntime_matches_torch_on_data_windows(exported, data, n_points):
+    model, _, out, manifest = exported
+    s = sessions(out, manifest)
+    windows = WindowDataset(data, "train", WindowConfig(window=4, obs_points=n_points, surface_points=512))
+    names = manifest.siren.param_names
+    rng = np.random.default_rng(n_points)
+    for i, n_frames, n_queries in [(0, 1, 1), (5, 2, 37), (len(windows) - 1, 3, 600), (3, 4, 3000)]:
+        item = windows[i]
+        obs = item["observations"][-n_frames:]  # (T', N, 3) model units, oldest first
+        q = np.concatenate([item["surface_points"], rng.uniform(-1.6, 1.6, (n_queries, 3))])[:n_queries]
+        q = q.astype(np.float32)
+        with torch.no_grad():
+            codes_t = model.encode_frames(torch.from_numpy(obs)[None])[0]
+            z_t = model.aggregate(codes_t[None])
+            f_t, g_t = model.sdf_and_grad(torch.from_numpy(q)[None], z_t)
+        codes = np.stack([s["encoder"].run(None, {"points": o})[0] for o in obs])
+        z = s["aggregator"].run(None, {"codes": codes})[0]
+        params = dict(zip(names, s["modulator"].run(None, {"z": z}), strict=True))
+        f = s["decoder"].run(None, {"points": q, **params})[0]
+        f2, g = s["decoder_grad"].run(None, {"points": q, **params})
+        assert codes.shape == (n_frames, 64) and z.shape == (64,) and f.shape == (n_queries,)
+        assert np.abs(codes - codes_t.numpy()).max() <= TOL
+        assert np.abs(z - z_t[0].numpy()).max() <= TOL
+        assert np.abs(f - f_t[0].numpy()).max() <= TOL, (n_points, n_frames, n_queries)
+        assert np.abs(f2 - f_t[0].numpy()).max() <= TOL
+        assert np.abs(g - g_t[0].numpy()).max() <= 1e-3 * max(1.0, g_t.abs().max().item())
+
+
+def test_aggregator_uses_the_window(exported):
+    """The exported aggregator is not the newest code passed through: older frames change z."""
+    _, _, out, manifest = exported
+    s = sessions(out, manifest)
+    codes = np.random.default_rng(0).standard_normal((3, 64)).astype(np.float32)
+    z3 = s["aggregator"].run(None, {"codes": codes})[0]
+    z1 = s["aggregator"].run(None, {"codes": codes[-1:]})[0]
+    assert np.abs(z3 - z1).max() > 1e-3
+
+
+def test_export_checkpoint_command_and_inr_dom(tmp_path):
+    """``parco export`` from a saved checkpoint; the INR-DOM baseline goes through the same graphs."""
+    cfg = small_cfg("method=inr_dom", "inr_dom.siren_hidden=32", "inr_dom.hyper_hidden=32")
+    model = build_model(cfg, fit_init=False).eval()
+    frame = ModelFrame(center=(0.0, 0.01, 0.1))
+    ckpt = save_checkpoint(
+        tmp_path / "m.pt", model, cfg, frame, step=12, metrics={"val_cd": 0.25}, strip=True
+    )
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers(dest="command", required=True))
+    args = ap.parse_args(["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "b")])
+    args.func(args)
+    m = Manifest.read(tmp_path / "b")
+    assert m.method == "inr_dom" and m.frame == frame.to_dict() and m.metrics == {"val_cd": 0.25}
+    assert m.checkpoint["step"] == 12 and m.checkpoint["sha256"] == sha256_file(ckpt)
+    assert m.export_check["sdf"] <= TOL and m.siren.hidden == 32
+    # Re-exporting the same checkpoint gives the same graphs, byte for byte.
+    m2 = export_checkpoint(ckpt, tmp_path / "c", check=False)
+    assert {r: e.sha256 for r, e in m2.files.items()} == {r: e.sha256 for r, e in m.files.items()}

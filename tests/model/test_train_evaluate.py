@@ -1,0 +1,120 @@
+"""A reduced-config end-to-end run: generate tiny data, train a few steps, resume, evaluate."""
+
+import csv
+import json
+
+import pytest
+import torch
+
+from model.checkpoint import load_model, read_checkpoint
+from model.config import apply_overrides, get_preset
+from model.data.dataset import GenerateConfig, generate
+from model.evaluate import EvalConfig, evaluate
+from model.train import train
+
+TINY = [
+    "encoder.edge_widths=16,16",
+    "encoder.emb_dim=32",
+    "encoder.head_hidden=32",
+    "encoder.code_dim=32",
+    "encoder.k=6",
+    "decoder.hidden=32",
+    "decoder.mod_hidden=32",
+    "decoder.init=siren",
+    "data.window=3",
+    "data.min_window=2",
+    "data.points_per_frame=64",
+    "data.surface_points=128",
+    "data.offsurface_points=128",
+    "train.batch=2",
+    "train.warmup_steps=2",
+    "train.val_interval=6",
+    "train.ckpt_interval=3",
+    "train.log_interval=1",
+    "train.device=cpu",
+    "train.lr=3e-4",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    generate(
+        out,
+        GenerateConfig(sequences=2, frames=16, seed=3, surface_points=512, workers=1, chunk=8),
+        progress=False,
+    )
+    return out
+
+
+def rows(path):
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+FAST_VAL = {"val_windows": 4, "val_meshes": 1, "val_resolution": 24}
+
+
+@pytest.mark.parametrize("method", ["parco", "parco_no_temporal", "inr_dom"])
+def test_training_lowers_the_loss(tiny_data, tmp_path, method):
+    cfg = apply_overrides(get_preset("cpu", method), [*TINY, "train.steps=6"])
+    out = tmp_path / method
+    metrics = train(cfg, tiny_data, out, progress=False, **FAST_VAL)
+    assert {"val_total", "val_cd_mm", "val_genus_match"} <= set(metrics)
+    log = [r for r in rows(out / "log.jsonl") if r["kind"] == "train"]
+    assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6]
+    assert all({"surface", "eikonal", "latent", "total"} <= set(r) for r in log)
+    if method == "inr_dom":
+        assert all("skeleton" in r for r in log)
+    assert log[-1]["total"] < log[0]["total"]
+    assert (out / "curve.png").stat().st_size > 1000
+    blob = read_checkpoint(out / "last.pt")
+    assert blob["step"] == 6 and "optimizer" in blob
+    assert read_checkpoint(out / "best.pt").get("optimizer") is None  # release checkpoints are stripped
+
+
+def test_resume_is_exact_and_checks_the_config(tiny_data, tmp_path):
+    cfg = apply_overrides(
+        get_preset("cpu"), [*TINY, "train.steps=6", "train.ckpt_interval=3", "train.val_interval=100"]
+    )
+    train(cfg, tiny_data, tmp_path / "full", progress=False, **FAST_VAL)
+    # Stop after 3 steps (a shorter run of the same schedule), then resume to 6: same weights as one run.
+    blob_cfg = cfg.to_dict()
+    train(apply_overrides(cfg, ["train.steps=3"]), tiny_data, tmp_path / "split", progress=False, **FAST_VAL)
+    blob = read_checkpoint(tmp_path / "split" / "last.pt")
+    assert blob["step"] == 3
+    with pytest.raises(ValueError, match="another config"):
+        train(cfg.with_method("inr_dom"), tiny_data, tmp_path / "split", resume=True, progress=False)
+    blob["config"] = blob_cfg
+    torch.save(blob, tmp_path / "split" / "last.pt")
+    train(cfg, tiny_data, tmp_path / "split", resume=True, progress=False, **FAST_VAL)
+    steps = [r["step"] for r in rows(tmp_path / "split" / "log.jsonl") if r["kind"] == "train"]
+    assert steps == [1, 2, 3, 4, 5, 6]
+    a, _, _ = load_model(tmp_path / "full" / "last.pt")
+    b, _, _ = load_model(tmp_path / "split" / "last.pt")
+    for (k, va), (_, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        torch.testing.assert_close(va, vb, msg=k, atol=1e-5, rtol=1e-4)
+
+
+def test_evaluate_writes_per_frame_rows_and_summary(tiny_data, tmp_path):
+    cfg = apply_overrides(get_preset("cpu"), [*TINY, "train.steps=3", "train.val_interval=3"])
+    train(cfg, tiny_data, tmp_path / "run", progress=False, **FAST_VAL)
+    summary = evaluate(
+        [tmp_path / "run" / "last.pt"],
+        tiny_data,
+        tmp_path / "eval",
+        EvalConfig(resolution=32, stride=7),
+        progress=False,
+    )
+    for kind in ("masking", "camera"):
+        s = summary["methods"]["parco"][kind]
+        assert s["frames"] == 2 and 0.0 <= s["tsr"] <= 1.0
+        assert {"cd_mm_mean", "cd_mm_std", "fscore_5mm", "empty_meshes"} <= set(s)
+    with (tmp_path / "eval" / "frames.csv").open() as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 4
+    assert {"method", "observation", "frame", "genus", "gt_genus", "genus_match", "cd_mm", "fscore"} <= set(
+        table[0]
+    )
+    assert all(r["gt_genus"] == "1" for r in table)  # tiny sequences start from the rest ring
+    assert (tmp_path / "eval" / "comparison.png").exists()
+    assert json.loads((tmp_path / "eval" / "summary.json").read_text()) == json.loads(json.dumps(summary))
