@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: serve test lint format data preview clean
+.PHONY: serve test lint format data preview bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,9 @@ data: $(VENV)/.serve-stamp
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png
+
+bench: $(VENV)/.dev-stamp
+	$(BIN)/parco bench --out bench/results.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info
