@@ -260,20 +260,24 @@ def paper() -> ParcoConfig:
 
 
 def cpu() -> ParcoConfig:
-    """Trains a useful model in under 2 h on 2 CPU cores: ~0.5 s per step of 8 windows (measured with
-    ``python -m model.network --preset cpu``), 10k steps. The decoder stays at the paper's size and the
-    loss is the paper's; the window (T=4), points per frame (256), queries (512 + 512 per sample) and
-    the DGCNN (k=10, widths 32-32-64-128) shrink. The decoder starts from the sphere fit (ours, an init
-    only): after 400 steps on random tori it left 98% of far-outside points positive against 82% for
-    the bare SIREN init, whose stray zero level sets the paper's loss removes only slowly."""
+    """Trains a useful model in about 1-2 h on 2 CPU cores: ~0.5 s per step of 8 windows on a quiet
+    machine (measured with ``python -m model.network --preset cpu``), 4000 steps. The decoder stays at
+    the paper's size and the paper's loss terms and weights are kept; the window (T=4), points per frame
+    (256), queries (512 + 512 per sample) and the DGCNN (k=10, widths 32-32-64-128) shrink. Two
+    additions of ours, both to make the short CPU budget count: the decoder starts from the sphere fit
+    (an init only: after 400 steps on random tori it left 98% of far-outside points positive against
+    82% for the bare SIREN init, whose stray zero level sets the paper's loss removes only slowly), and
+    exact-SDF supervision at the off-surface queries (lambda_sdf = 50; the simulator knows the exact
+    SDF, which the paper's Isaac Sim data did not offer)."""
     cfg = ParcoConfig(
         encoder=EncoderConfig(k=10, edge_widths=(32, 32, 64, 128), emb_dim=256, head_hidden=256),
         aggregator=AggregatorConfig(max_window=8),
         decoder=DecoderConfig(init="sphere"),
+        loss=LossConfig(lambda_sdf=50.0),
         data=DataConfig(window=4, min_window=4, points_per_frame=256, surface_points=512,
                         offsurface_points=512),
-        train=TrainConfig(batch=8, lr=1e-4, warmup_steps=200, steps=10_000, val_interval=500,
-                          ckpt_interval=1000, log_interval=50, device="cpu", num_threads=2),
+        train=TrainConfig(batch=8, lr=1e-4, warmup_steps=200, steps=4000, val_interval=500,
+                          ckpt_interval=500, log_interval=50, device="cpu", num_threads=2),
     )
     return cfg.validate()
 
