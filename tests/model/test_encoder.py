@@ -96,11 +96,10 @@ def test_frame_encoder_exports_to_onnx_with_dynamic_point_count(tmp_path):
             return self.enc(p[None])[0]
 
     wrap = PerFrame().eval()
-    n = torch.export.Dim("N", min=SMALL_ENC.k, max=100_000)
-    prog = torch.onnx.export(wrap, (torch.rand(50, 3),), dynamic_shapes={"p": {0: n}}, dynamo=True,
-                             opset_version=18, verbose=False)
     path = tmp_path / "enc.onnx"
-    prog.save(str(path))
+    # The TorchScript exporter, as export/onnx_export.py uses (the dynamo one needs onnxscript).
+    torch.onnx.export(wrap, (torch.rand(50, 3),), str(path), input_names=["p"], output_names=["code"],
+                      dynamic_axes={"p": {0: "N"}}, opset_version=17, dynamo=False)
     sess = ort.InferenceSession(str(path))
     for count in (37, 211):
         p = torch.rand(count, 3) * 3 - 1.5
