@@ -155,12 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_export(sub)
     add_bench(sub)
-    try:
-        from service.cli import add_parser as add_serve
-    except ImportError:  # the service package is being built
-        pass
-    else:
-        add_serve(sub)
+    from service.cli import add_parser as add_serve
+
+    add_serve(sub)
     return p
 
 

@@ -1,0 +1,168 @@
+"""``parco-client``: replay a recorded sequence into a session and save its meshes; show the model.
+
+A recording is either
+
+* an ``.npz`` file of clouds in world meters, one array per frame, shape (N_i, 3), named so that
+  sorting the names gives the time order (``frame_0000``, ``frame_0001``, ...). Optional arrays:
+  ``center`` (3,) meters, the session's centre; ``frame_idx`` (F,) int, the frames' indices (default
+  0, 1, ...). Write one with ``np.savez("rec.npz", **{f"frame_{i:04d}": c for i, c in enumerate(clouds)})``;
+* or a dataset folder written by ``parco data generate`` (it holds dataset.json): the depth camera's
+  partial clouds of one sequence (``--sequence``, default the held-out one), frames ``--start``..``--stop``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from clients.client import ParcoClient
+from clients.exceptions import ParcoError
+
+
+def read_recording(
+    path: str | Path, sequence: int = -1, start: int = 0, stop: int | None = None
+) -> tuple[list[int], Iterator[np.ndarray], list[float] | None, int]:
+    """(frame indices, clouds (lazily), centre or None, frame count) of an .npz or a dataset folder."""
+    path = Path(path)
+    if path.is_dir():
+        from model.data.dataset import BandDataset
+
+        seq = BandDataset(path).sequences[sequence]
+        if not seq.has_camera:
+            raise ValueError(
+                f"{seq.directory} has no camera observations; generate with --camera all, or pick "
+                "the held-out sequence (--sequence -1)"
+            )
+        idx = list(range(len(seq)))[start:stop]
+        return idx, (seq.camera_points(f) for f in idx), None, len(idx)
+    with np.load(path, allow_pickle=False) as z:
+        names = sorted(n for n in z.files if n not in ("center", "frame_idx"))
+        clouds = [np.asarray(z[n]) for n in names][start:stop]
+        center = z["center"].astype(float).tolist() if "center" in z.files else None
+        idx = (
+            z["frame_idx"].astype(int).tolist()[start:stop]
+            if "frame_idx" in z.files
+            else list(range(len(names)))[start:stop]
+        )
+    if len(idx) != len(clouds):
+        raise ValueError(f"{path}: frame_idx has {len(idx)} entries for {len(clouds)} clouds")
+    return idx, iter(clouds), center, len(clouds)
+
+
+def stream(args: argparse.Namespace) -> dict:
+    from tqdm import tqdm
+
+    idx, clouds, center, n = read_recording(args.file, args.sequence, args.start, args.stop)
+    if n == 0:
+        raise ValueError(f"{args.file}: no frames to replay")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    records = []
+    with ParcoClient(args.url, timeout=args.timeout, api_key=args.api_key) as client:
+        client.wait_ready(timeout=args.timeout)
+        with (
+            client.create_session(window=args.window, center=center) as session,
+            tqdm(total=n, unit="frame", desc="stream", disable=args.quiet) as bar,
+        ):
+            for k, (f, cloud) in enumerate(zip(idx, clouds, strict=True)):
+                t0 = time.perf_counter()
+                ack = session.push(cloud, frame_idx=f)
+                rec = {
+                    "frame_idx": f,
+                    "points": len(cloud),
+                    "push_s": time.perf_counter() - t0,
+                    "frames_held": ack.frames_held,
+                }
+                if k % args.every == args.every - 1 or k == n - 1:
+                    t0 = time.perf_counter()
+                    data, info = session.mesh_with_info(args.format, args.resolution)
+                    rec["mesh_s"] = time.perf_counter() - t0
+                    name = out / f"mesh_{f:06d}.{args.format}"
+                    name.write_bytes(data)
+                    rec.update(
+                        file=name.name,
+                        bytes=len(data),
+                        genus=info.genus,
+                        components=info.components,
+                        watertight=info.watertight,
+                        empty=info.empty,
+                        faces=info.n_faces,
+                    )
+                    bar.set_postfix(
+                        push_ms=f"{rec['push_s'] * 1e3:.0f}",
+                        mesh_ms=f"{rec['mesh_s'] * 1e3:.0f}",
+                        genus=info.genus,
+                    )
+                records.append(rec)
+                bar.update(1)
+    push = np.array([r["push_s"] for r in records])
+    mesh = np.array([r["mesh_s"] for r in records if "mesh_s" in r])
+    summary = {
+        "frames": len(records),
+        "meshes": len(mesh),
+        "out": str(out),
+        "push_ms": {"median": float(np.median(push) * 1e3), "p90": float(np.percentile(push, 90) * 1e3)},
+        "mesh_ms": {"median": float(np.median(mesh) * 1e3), "p90": float(np.percentile(mesh, 90) * 1e3)},
+        "resolution": args.resolution,
+        "format": args.format,
+        "records": records,
+    }
+    (out / "stream.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="parco-client", description="Client of the ParCo-SDF inference service.")
+    p.add_argument("--url", default=None, help="service URL (default: $PARCO_URL or http://127.0.0.1:8000)")
+    p.add_argument("--api-key", default=None, help="API key (default: $PARCO_API_KEY)")
+    p.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
+    sub = p.add_subparsers(dest="command", required=True)
+    s = sub.add_parser(
+        "stream",
+        help="replay a recorded sequence into a session and save meshes",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    s.add_argument("file", help="recording: an .npz of frame arrays, or a dataset folder")
+    s.add_argument("--out", required=True, help="folder for the meshes and stream.json (timings, topology)")
+    s.add_argument("--format", choices=["glb", "ply", "obj"], default="glb", help="mesh format (default glb)")
+    s.add_argument("--resolution", type=int, default=128, help="mesh resolution (default 128)")
+    s.add_argument(
+        "--every", type=int, default=1, help="save a mesh every n-th frame (and the last; default 1)"
+    )
+    s.add_argument("--window", type=int, default=None, help="session window (default: the model's T)")
+    s.add_argument("--sequence", type=int, default=-1, help="dataset folder: sequence index (default -1)")
+    s.add_argument("--start", type=int, default=0, help="first frame to replay")
+    s.add_argument("--stop", type=int, default=None, help="stop before this frame")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    m = sub.add_parser("model", help="print the loaded model and the service's limits")
+    m.set_defaults(command="model")
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "stream":
+            if args.every < 1:
+                raise ValueError("--every must be >= 1")
+            summary = stream(args)
+            print(json.dumps({k: v for k, v in summary.items() if k != "records"}, indent=2))
+        else:
+            with ParcoClient(args.url, timeout=args.timeout, api_key=args.api_key) as client:
+                print(json.dumps(client.model(), indent=2))
+    except (ParcoError, ValueError, FileNotFoundError) as e:
+        sys.exit(f"parco-client: {e}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
+
+
+__all__ = ["build_parser", "main", "read_recording", "stream"]

@@ -1,0 +1,198 @@
+"""The app factory: ``create_app(settings, engine, clock)`` builds the FastAPI application.
+
+The model loads in the lifespan on a background thread (``/readyz`` is 503 until it is; an injected
+engine makes the app ready at once), a sweeper ends idle sessions, and one ASGI middleware gives every
+request an id (``X-Request-ID``), records its metrics, drains an unread request body before an early
+error response (so a client still uploading sees the 413 / 404 rather than a reset connection), and
+answers anything unexpected with a logged traceback and a generic 500 problem.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib.metadata
+import logging
+import time
+import uuid
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.routing import APIRoute
+from starlette.requests import ClientDisconnect
+
+from service.engine import Engine, EngineConfig
+from service.errors import install_handlers, problem_response
+from service.routes import ROUTERS
+from service.sessions import Clock, Service
+from service.settings import Settings
+
+log = logging.getLogger("parco.service")
+API_DESCRIPTION = """\
+Stream partial point clouds of a rubber band (N x 3, world meters) into a session and download the
+reconstructed surface (GLB / PLY / OBJ) or its signed distance field, from the last T frames.
+
+Point bodies: `application/json` `{"points": [[x, y, z], ...], "frame_idx": 17}`, `application/x-npy`
+(float32/float64, (N, 3)), `application/octet-stream` (raw little-endian float32 triples), or
+`application/ply` / `model/ply`. Binary bodies carry `frame_idx` in the query string.
+
+Errors are RFC 9457 problem details (`application/problem+json`) whose `detail` names the problem; every
+response carries `X-Request-ID`. 429 / 503 come with `Retry-After`.
+"""
+
+
+def version() -> str:
+    """The installed package's version (also the client's User-Agent version)."""
+    try:
+        return importlib.metadata.version("parco-sdf")
+    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        return "0.0.0"
+
+
+def engine_config(settings: Settings) -> EngineConfig:
+    return EngineConfig(
+        backend=settings.backend,
+        workers=settings.engine_threads,
+        encoder_threads=settings.encoder_threads,
+        min_points=settings.min_points,
+        max_points=settings.max_points,
+    )
+
+
+class RequestContext:
+    """Pure ASGI middleware: request id, metrics, body draining, and the catch-all 500."""
+
+    def __init__(self, app: Any, service: Service):
+        self.app, self.service = app, service
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        rid = headers.get("x-request-id", "")[:128] or uuid.uuid4().hex
+        scope.setdefault("state", {})["request_id"] = rid
+        t0 = time.perf_counter()
+        body_done = (
+            scope["method"] in ("GET", "HEAD", "DELETE", "OPTIONS") and "content-length" not in headers
+        )
+        started, status = False, 500
+        limit = 4 * self.service.settings.max_body_bytes
+
+        async def tracked_receive() -> dict:
+            nonlocal body_done
+            message = await receive()
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                body_done = True
+            return message
+
+        async def drain() -> bool:
+            """Read what is left of the body (discarding it); False if it is too large to bother."""
+            nonlocal body_done
+            try:
+                declared = int(headers.get("content-length", "0"))
+            except ValueError:
+                declared = limit + 1
+            if declared > limit:
+                return False
+            seen = 0
+            while not body_done and seen <= limit:
+                seen += len((await tracked_receive()).get("body", b""))
+            return body_done
+
+        async def tracked_send(message: dict) -> None:
+            nonlocal started, status
+            if message["type"] == "http.response.start":
+                started, status = True, message["status"]
+                extra = [(b"x-request-id", rid.encode("latin-1"))]
+                if not body_done and not await drain():
+                    extra.append((b"connection", b"close"))
+                message = {**message, "headers": [*message.get("headers", []), *extra]}
+            await send(message)
+
+        try:
+            await self.app(scope, tracked_receive, tracked_send)
+        except ClientDisconnect:  # the client went away mid-request: nobody to answer
+            log.info("client disconnected during %s %s (request %s)", scope["method"], scope.get("path"), rid)
+            status = 499
+        except Exception:
+            log.exception("unhandled error in %s %s (request %s)", scope["method"], scope.get("path"), rid)
+            if started:
+                raise
+            response = problem_response(
+                None,
+                500,
+                None,
+                "Internal Server Error",
+                "unexpected server error; it has been logged with request id " + rid,
+                path=scope.get("path", ""),
+                request_id=rid,
+            )
+            await response(scope, tracked_receive, tracked_send)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            m = self.service.metrics
+            m.requests.inc(route=path, method=scope["method"], status=str(status))
+            m.request_seconds.observe(time.perf_counter() - t0, route=path, method=scope["method"])
+
+
+def create_app(
+    settings: Settings | None = None, engine: Engine | None = None, clock: Clock = time.time
+) -> FastAPI:
+    """The service on ``settings`` (default: from the environment). Pass ``engine`` to skip loading the
+    bundle (tests, embedding) and ``clock`` (epoch seconds) to control session expiry."""
+    settings = settings or Settings()
+    service = Service(settings, clock, engine)
+
+    async def load() -> None:
+        try:
+            e = await asyncio.to_thread(Engine.load, settings.model_dir, engine_config(settings))
+        except Exception as e:  # a bad bundle: not ready, and liveness fails so an orchestrator restarts us
+            log.exception("cannot load the model from %s", settings.model_dir)
+            service.load_error = f"{type(e).__name__}: {e}"
+            return
+        service.set_engine(e)
+        log.info("model %s loaded from %s", service.model_id, settings.model_dir)
+
+    async def sweep() -> None:
+        while True:
+            await asyncio.sleep(settings.sweep_interval_s)
+            try:
+                service.store.sweep()
+            except Exception:  # pragma: no cover - keep sweeping whatever one pass did
+                log.exception("session sweep failed")
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        tasks = [asyncio.create_task(sweep())]
+        if service.engine is None:
+            tasks.append(asyncio.create_task(load()))
+        try:
+            yield
+        finally:
+            for t in tasks:
+                t.cancel()
+            for t in tasks:
+                with contextlib.suppress(asyncio.CancelledError):
+                    await t
+            service.pool.close()
+            if engine is None and service.engine is not None:
+                service.engine.close()
+
+    app = FastAPI(
+        title="ParCo-SDF inference service", version=version(), description=API_DESCRIPTION, lifespan=lifespan
+    )
+    app.state.service = service
+    install_handlers(app)
+    for router in ROUTERS:
+        for route in router.routes:  # each docstring's first line is its OpenAPI summary
+            if isinstance(route, APIRoute) and not route.summary and route.description:
+                route.summary = route.description.strip().splitlines()[0]
+        app.include_router(router)
+    app.add_middleware(RequestContext, service=service)
+    return app
+
+
+__all__ = ["RequestContext", "create_app", "engine_config"]

@@ -1,0 +1,7 @@
+"""The HTTP routes, one module per resource; ``ROUTERS`` is what ``service.app`` mounts."""
+
+from service.routes import frames, mesh, reconstruct, sdf, sessions, system
+
+ROUTERS = [sessions.router, frames.router, mesh.router, sdf.router, reconstruct.router, system.router]
+
+__all__ = ["ROUTERS"]

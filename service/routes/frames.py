@@ -1,0 +1,109 @@
+"""``/v1/sessions/{id}/frames``: push one partial point cloud into a session's window.
+
+Frames are ordered by ``frame_idx``: a new, larger index is encoded and appended (the oldest code drops
+out at T); a repeat of a frame still in the window replays its original response (``Parco-Replayed:
+true``) and changes nothing; an older index is refused with 409 and changes nothing. Without an index
+the server numbers the frame ``last + 1``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request, Response
+
+from service.bodies import openapi_points_body, read_points
+from service.engine import InvalidInputError
+from service.errors import Problem, problem_responses, unprocessable
+from service.routes.deps import ServiceDep, SessionDep, require_api_key
+from service.schemas import FrameAck
+from service.sessions import Service, Session
+
+router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Depends(require_api_key)])
+
+
+def _push(
+    service: Service, session: Session, points: np.ndarray, frame_idx: int | None
+) -> tuple[dict[str, Any], str]:
+    with session.mutex:
+        kind, idx = session.classify(frame_idx)
+        if kind == "replay":
+            return session.acks[idx], kind
+        if kind == "stale":
+            raise Problem(
+                409,
+                "stale-frame",
+                "Frame out of order",
+                f"frame_idx {idx} is older than the session's last frame {session.last_frame_idx}; "
+                "frames must arrive in increasing frame_idx order (a repeat of a frame still in "
+                "the window is replayed)",
+                last_frame_idx=session.last_frame_idx,
+            )
+        t0 = time.perf_counter()
+        ack = session.add_frame(points, idx)
+        service.stage("encode", t0)
+        return ack, kind
+
+
+@router.post(
+    "/{session_id}/frames",
+    response_model=FrameAck,
+    openapi_extra=openapi_points_body(),
+    responses={
+        200: {
+            "description": "The frame was added (or replayed: header Parco-Replayed: true).",
+            "headers": {
+                "Parco-Replayed": {
+                    "schema": {"type": "string"},
+                    "description": "true on a repeated frame_idx",
+                }
+            },
+        },
+        **problem_responses(400, 401, 404, 409, 410, 413, 415, 422, 429, 503),
+    },
+)
+async def push_frame(
+    request: Request,
+    response: Response,
+    service: ServiceDep,
+    session: SessionDep,
+    frame_idx: Annotated[
+        int | None,
+        Query(
+            ge=0,
+            description="Frame index for binary bodies (JSON bodies may carry it too); default: last + 1.",
+        ),
+    ] = None,
+) -> dict:
+    """Push one partial point cloud (N x 3, world meters) into the session's window."""
+    s = service.settings
+    try:
+        async with service.pool.admit():
+            t0 = time.perf_counter()
+            body = await read_points(
+                request,
+                s.max_points,
+                s.max_body_bytes,
+                json_fields=("points", "frame_idx"),
+                run=service.pool.run,
+            )
+            if body.frame_idx is not None and frame_idx is not None and body.frame_idx != frame_idx:
+                raise unprocessable(
+                    "invalid-frame-idx",
+                    f"frame_idx is {body.frame_idx} in the body but {frame_idx} in the query string",
+                )
+            service.stage("parse", t0)
+            idx = body.frame_idx if body.frame_idx is not None else frame_idx
+            async with service.store.use(session):
+                ack, kind = await service.pool.run(_push, service, session, body.points, idx)
+    except Problem as e:
+        service.metrics.frames.inc(result="stale" if e.status == 409 else "rejected")
+        raise
+    except InvalidInputError:
+        service.metrics.frames.inc(result="rejected")
+        raise
+    service.metrics.frames.inc(result="replayed" if kind == "replay" else "accepted")
+    response.headers["Parco-Replayed"] = "true" if kind == "replay" else "false"
+    return ack

@@ -1,0 +1,124 @@
+"""``/v1/sessions/{id}/mesh``: the surface of a session's current window as GLB, PLY or OBJ bytes.
+
+The facts of the mesh travel in headers (the body is the file): ``Parco-Frame-Index`` (the newest
+frame it reflects), ``Parco-Empty``, ``Parco-Genus``, ``Parco-Components``, ``Parco-Watertight``,
+``Parco-Vertices``, ``Parco-Faces``, ``Parco-Resolution``, ``Parco-Method`` and ``Server-Timing``.
+A field without a zero crossing is not an error: 200 with a valid empty file and ``Parco-Empty: true``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Response
+
+from service.engine import Reconstruction
+from service.errors import Problem, problem_responses
+from service.routes.deps import (
+    MESH_TYPES,
+    MeshFormat,
+    MeshResolution,
+    Method,
+    ServiceDep,
+    SessionDep,
+    require_api_key,
+)
+from service.sessions import Service, Session
+
+router = APIRouter(prefix="/v1/sessions", tags=["mesh"], dependencies=[Depends(require_api_key)])
+
+MESH_HEADERS = {
+    "Parco-Frame-Index": "Newest frame of the window the mesh reflects (absent for /v1/reconstruct).",
+    "Parco-Empty": "true when the field has no zero crossing (the body is then a valid empty file).",
+    "Parco-Genus": "Total genus over components (1 for an intact band).",
+    "Parco-Components": "Connected components.",
+    "Parco-Watertight": "true when every edge is shared by exactly two faces.",
+    "Parco-Vertices": "Vertex count.",
+    "Parco-Faces": "Triangle count.",
+    "Parco-Resolution": "Lattice points per axis used.",
+    "Parco-Method": "sparse (narrow band) or dense.",
+    "Server-Timing": "Seconds per stage as name;dur=milliseconds.",
+}
+
+
+def mesh_openapi(statuses: tuple[int, ...]) -> dict:
+    """``responses=`` for a mesh body: the three media types, the headers, and the problems."""
+    return {
+        200: {
+            "description": "The mesh file, world meters, vertex normals from the SDF gradient.",
+            "content": {mt: {"schema": {"type": "string", "format": "binary"}} for mt in MESH_TYPES.values()},
+            "headers": {k: {"description": v, "schema": {"type": "string"}} for k, v in MESH_HEADERS.items()},
+        },
+        **problem_responses(*statuses),
+    }
+
+
+def mesh_response(
+    rec: Reconstruction,
+    data: bytes,
+    fmt: str,
+    timings: dict[str, float],
+    name: str,
+    frame_idx: int | None = None,
+) -> Response:
+    topo = rec.topology
+    headers = {
+        "Parco-Empty": str(rec.is_empty).lower(),
+        "Parco-Genus": str(topo.genus),
+        "Parco-Components": str(topo.components),
+        "Parco-Watertight": str(topo.watertight).lower(),
+        "Parco-Vertices": str(topo.n_vertices),
+        "Parco-Faces": str(topo.n_faces),
+        "Parco-Resolution": str(rec.stats.resolution),
+        "Parco-Method": rec.stats.method,
+        "Server-Timing": ", ".join(f"{k};dur={v * 1e3:.1f}" for k, v in timings.items()),
+        "Content-Disposition": f'attachment; filename="{name}.{fmt}"',
+    }
+    if frame_idx is not None:
+        headers["Parco-Frame-Index"] = str(frame_idx)
+    return Response(data, media_type=MESH_TYPES[fmt], headers=headers)
+
+
+def no_frames(session: Session) -> Problem:
+    return Problem(
+        409,
+        "no-frames",
+        "Session has no frames",
+        f"session {session.id} has no frames yet; push a frame to /v1/sessions/{session.id}/frames first",
+    )
+
+
+def _mesh(
+    service: Service, session: Session, resolution: int, method: str, fmt: str
+) -> tuple[Reconstruction, bytes, dict[str, float], int]:
+    with session.mutex:
+        if session.last_frame_idx is None:
+            raise no_frames(session)
+        t0 = time.perf_counter()
+        session.stream.field()  # aggregate + modulate once per new frame (cached by the stream)
+        t1 = service.stage("aggregate", t0)
+        rec = session.mesh(resolution, method)
+        t2 = service.stage("mesh", t1)
+        data = session.mesh_bytes(rec, fmt)
+        t3 = service.stage("serialize", t2)
+        rec.topology  # noqa: B018 - computed here, on the worker thread, not on the event loop
+        t4 = service.stage("topology", t3)
+        timings = {"aggregate": t1 - t0, "mesh": t2 - t1, "serialize": t3 - t2, "topology": t4 - t3}
+        return rec, data, timings, session.last_frame_idx
+
+
+@router.get(
+    "/{session_id}/mesh", response_class=Response, responses=mesh_openapi((401, 404, 409, 410, 422, 429, 503))
+)
+async def get_mesh(
+    service: ServiceDep,
+    session: SessionDep,
+    resolution: MeshResolution,
+    format: Annotated[MeshFormat, Query(description="glb (model/gltf-binary), ply or obj")] = "glb",
+    method: Annotated[Method, Query(description="sparse narrow band (fast) or dense")] = "sparse",
+) -> Response:
+    """The surface of the session's current window (world meters) as GLB, PLY or OBJ."""
+    async with service.pool.admit(), service.store.use(session):
+        rec, data, timings, idx = await service.pool.run(_mesh, service, session, resolution, method, format)
+    return mesh_response(rec, data, format, timings, f"session-{session.id}-frame-{idx}", idx)

@@ -1,0 +1,56 @@
+"""``/v1/reconstruct``: stateless, a whole window of clouds in one request, its newest frame's surface out."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+
+from service.bodies import openapi_window_body, read_window
+from service.routes.deps import EngineDep, MeshFormat, MeshResolution, Method, ServiceDep, require_api_key
+from service.routes.mesh import mesh_openapi, mesh_response
+
+router = APIRouter(prefix="/v1", tags=["reconstruct"], dependencies=[Depends(require_api_key)])
+
+
+@router.post(
+    "/reconstruct",
+    response_class=Response,
+    openapi_extra=openapi_window_body(),
+    responses=mesh_openapi((400, 401, 413, 415, 422, 503)),
+)
+async def reconstruct(
+    request: Request,
+    service: ServiceDep,
+    engine: EngineDep,
+    resolution: MeshResolution,
+    format: Annotated[MeshFormat, Query(description="glb, ply or obj")] = "glb",
+    method: Annotated[Method, Query(description="sparse or dense")] = "sparse",
+) -> Response:
+    """Reconstruct the newest frame's surface from a whole window of clouds (1..T, oldest first)."""
+    s = service.settings
+    async with service.pool.admit():
+        t0 = time.perf_counter()
+        body = await read_window(request, engine.window, s.max_points, s.max_body_bytes, run=service.pool.run)
+        service.stage("parse", t0)
+
+        def run():
+            t0 = time.perf_counter()
+            rec = engine.reconstruct(body.clouds, body.center, resolution, method)
+            t1 = service.stage("reconstruct", t0)
+            data = rec.to_bytes(format)
+            t2 = service.stage("serialize", t1)
+            rec.topology  # noqa: B018 - on the worker thread
+            return (
+                rec,
+                data,
+                {
+                    **{k: v for k, v in rec.timings.items() if k != "total"},
+                    "serialize": t2 - t1,
+                    "topology": service.stage("topology", t2) - t2,
+                },
+            )
+
+        rec, data, timings = await service.pool.run(run)
+    return mesh_response(rec, data, format, timings, "reconstruction")

@@ -1,0 +1,49 @@
+"""``/v1/sessions``: create, inspect and delete streaming sessions."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response
+
+from service.errors import problem_responses, unprocessable
+from service.routes.deps import EngineDep, ServiceDep, SessionDep, require_api_key
+from service.schemas import SessionCreate, SessionInfo
+
+router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_api_key)])
+
+
+@router.post("", status_code=201, response_model=SessionInfo, responses=problem_responses(400, 401, 422, 503))
+async def create_session(
+    service: ServiceDep, engine: EngineDep, response: Response, body: SessionCreate | None = None
+) -> dict:
+    """Create a session: a sliding window of the last `window` frames' codes, centred at `center`."""
+    body = body or SessionCreate()
+    s = service.settings
+    if body.window is not None and body.window > engine.window:
+        raise unprocessable(
+            "invalid-window", f"window must be in [1, {engine.window}] (the model's T), got {body.window}"
+        )
+    ttl = s.idle_ttl_s if body.idle_ttl_s is None else body.idle_ttl_s
+    if ttl > s.max_idle_ttl_s:
+        raise unprocessable(
+            "invalid-idle-ttl",
+            f"idle_ttl_s must be at most {s.max_idle_ttl_s:g} (max_idle_ttl_s), got {ttl:g}",
+        )
+    stream = engine.stream(body.center, body.window)  # validates the centre (422 via the engine's error)
+    session = service.store.create(stream, ttl)
+    response.headers["Location"] = f"/v1/sessions/{session.id}"
+    return session.info(s.max_lifetime_s, service.model_id)
+
+
+@router.get("/{session_id}", response_model=SessionInfo, responses=problem_responses(401, 404, 410, 503))
+async def get_session_info(service: ServiceDep, session: SessionDep) -> dict:
+    """A session's window, frames, times and model (reading it does not count as activity)."""
+    return session.info(service.settings.max_lifetime_s, service.model_id)
+
+
+@router.delete(
+    "/{session_id}", status_code=204, response_class=Response, responses=problem_responses(401, 404, 503)
+)
+async def delete_session(service: ServiceDep, session_id: str) -> Response:
+    """End a session now (idempotent: deleting an ended session is 204 too; it then answers 410)."""
+    service.store.delete(session_id)
+    return Response(status_code=204)

@@ -1,0 +1,129 @@
+"""Request and response schemas of the HTTP API, one pydantic model per resource representation.
+
+Binary bodies (point clouds, meshes, grids) are not modelled here: ``service.bodies`` parses them and
+the routes describe them in OpenAPI with ``openapi_extra`` / ``responses=``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+
+
+class SessionCreate(BaseModel):
+    """Optional settings of a new session (every field may be left out)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    window: int | None = Field(None, ge=1, description="Frames kept, 1..T of the model (default T).")
+    center: Vec3 | None = Field(
+        None,
+        description="World point (m) at the centre of the model's domain "
+        "(default: the manifest's frame centre).",
+    )
+    idle_ttl_s: float | None = Field(
+        None,
+        gt=0,
+        description="Idle time-to-live in seconds (default: the "
+        "server's idle_ttl_s, at most max_idle_ttl_s).",
+    )
+
+
+class SessionInfo(BaseModel):
+    """A session's state."""
+
+    id: str = Field(description="Session id.")
+    window: int = Field(description="Frames the window keeps.")
+    frames_held: int = Field(description="Frames in the window now (<= window).")
+    frames_seen: int = Field(description="Frames accepted since creation.")
+    last_frame_idx: int | None = Field(description="Index of the newest frame, null before the first.")
+    frame_indices: list[int] = Field(description="Indices of the frames in the window, oldest first.")
+    center: list[float] = Field(description="World point (m) mapped to the model origin.")
+    idle_ttl_s: float = Field(description="Idle time-to-live, seconds.")
+    created_at: str = Field(description="Creation time, ISO 8601 UTC.")
+    last_used_at: str = Field(description="Last successful request on the session, ISO 8601 UTC.")
+    expires_at: str = Field(description="When it ends unless used again (idle TTL or maximum lifetime).")
+    model_id: str = Field(description="The loaded model (method and a digest of its graphs).")
+
+
+class FrameAck(BaseModel):
+    """What a push did: the frame's index and the window's fill."""
+
+    session_id: str = Field(description="Session id.")
+    frame_idx: int = Field(description="Index of this frame (given, or numbered by the server).")
+    frames_held: int = Field(description="Frames in the window after this push.")
+    window: int = Field(description="Window length of the session.")
+    frames_seen: int = Field(description="Frames accepted since creation.")
+    points_received: int = Field(description="Points in the body.")
+    points_inside: int = Field(description="Of those, inside the model domain (the rest are dropped).")
+
+
+class SdfQuery(BaseModel):
+    """Signed distances at query points."""
+
+    session_id: str = Field(description="Session id.")
+    frame_idx: int = Field(description="Newest frame of the window the distances reflect.")
+    n_points: int = Field(description="Query points.")
+    outside_domain: int = Field(
+        description="Query points outside the model domain (values there are "
+        "extrapolated by the network, not reconstructed)."
+    )
+    sdf: list[float] = Field(description="Signed distance per point, meters, negative inside.")
+
+
+class SdfGrid(BaseModel):
+    """An SDF grid (JSON form; the .npy form carries the same facts in headers)."""
+
+    session_id: str = Field(description="Session id.")
+    frame_idx: int = Field(description="Newest frame of the window the grid reflects.")
+    resolution: int = Field(description="Lattice points per axis R.")
+    shape: list[int] = Field(description="[R, R, R], indexed [ix, iy, iz].")
+    origin: list[float] = Field(description="World position (m) of grid[0, 0, 0].")
+    voxel_size: float = Field(
+        description="Lattice spacing, meters: grid[i, j, k] is at origin + voxel * (i, j, k)."
+    )
+    sdf: list[float] = Field(description="R^3 signed distances in meters, C order (z fastest).")
+
+
+class ModelInfo(BaseModel):
+    """The loaded model and the limits the service applies."""
+
+    model_config = ConfigDict(protected_namespaces=())
+
+    model_id: str = Field(description="Method and a digest of the graphs' sha256s.")
+    method: str = Field(description="Model family.")
+    window: int = Field(description="Window length T the model was trained on (sessions keep 1..T frames).")
+    points_per_frame: int = Field(
+        description="Points per frame the encoder sees (each cloud is reduced to it)."
+    )
+    code_dim: int = Field(description="Width of a frame code.")
+    frame: dict[str, Any] = Field(description="World (m) -> model transform: center, scale, half_extent.")
+    domain_world: dict[str, list[float]] = Field(
+        description="The model domain in world meters around the default centre: min and max corners."
+    )
+    opset: int = Field(description="ONNX opset.")
+    created_at: str = Field(description="Export time.")
+    versions: dict[str, str] = Field(description="Library versions at export.")
+    metrics: dict[str, Any] = Field(description="The checkpoint's evaluation summary.")
+    checkpoint: dict[str, Any] = Field(description="Where the weights came from.")
+    limits: dict[str, Any] = Field(description="Service limits: points, resolutions, body size, sessions.")
+
+
+class Health(BaseModel):
+    """Liveness."""
+
+    status: str = Field(description='"ok".')
+
+
+class Ready(BaseModel):
+    """Readiness: the model is loaded."""
+
+    status: str = Field(description='"ready".')
+    model_id: str = Field(description="The loaded model.")
+
+
+__all__ = ["FrameAck", "Health", "ModelInfo", "Ready", "SdfGrid", "SdfQuery", "SessionCreate", "SessionInfo"]

@@ -1,0 +1,110 @@
+"""The service's settings: every knob, read from ``PARCO_*`` environment variables and validated at start-up.
+
+``parco serve`` turns each field into a flag (``--max-sessions`` for ``max_sessions``); a flag beats the
+environment, which beats the default. Tests build ``Settings(...)`` directly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from service.engine import BACKENDS, MAX_POINTS, MAX_RESOLUTION, MIN_POINTS, MIN_RESOLUTION
+from service.engine.bundle import DEFAULT_MODEL_DIR
+
+
+class Settings(BaseSettings):
+    """Model, network, limits, lifetimes and threads of one service process."""
+
+    model_config = SettingsConfigDict(env_prefix="PARCO_", extra="forbid", frozen=True)
+
+    # ---- model and network
+    model_dir: Path = Field(
+        DEFAULT_MODEL_DIR, description="Model bundle folder (manifest.json + ONNX graphs)."
+    )
+    host: str = Field("127.0.0.1", description="Interface to listen on (0.0.0.0 in a container).")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port.")
+    api_key: SecretStr | None = Field(
+        None, description="If set, /v1 requests need 'Authorization: Bearer KEY' (401 otherwise)."
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
+        "info", description="Log level."
+    )
+
+    # ---- threads and admission
+    workers: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="Inference threads: requests computing at once. Sessions live in memory, so the service "
+        "is one process.",
+    )
+    max_in_flight: int = Field(
+        16, ge=1, description="Requests admitted at once (computing or waiting); more get 503 + Retry-After."
+    )
+    max_pending_per_session: int = Field(
+        4, ge=1, description="Requests one session may have waiting or running; more get 429 + Retry-After."
+    )
+    retry_after_s: int = Field(1, ge=0, description="Seconds sent in Retry-After with 429 / 503.")
+    engine_threads: int = Field(
+        0, ge=0, description="SDF evaluation threads of the engine (0: min(2, CPUs))."
+    )
+    encoder_threads: int = Field(
+        2, ge=1, description="onnxruntime threads of the encoder / aggregator graphs."
+    )
+    backend: str = Field("numpy", description=f"SDF evaluator: one of {list(BACKENDS)}.")
+
+    # ---- sessions
+    max_sessions: int = Field(
+        64,
+        ge=1,
+        description="Live sessions; creating one more evicts the least "
+        "recently used idle session (410 'evicted').",
+    )
+    idle_ttl_s: float = Field(300.0, gt=0, description="Default idle time-to-live of a session (seconds).")
+    max_idle_ttl_s: float = Field(3600.0, gt=0, description="Largest idle_ttl_s a client may ask for.")
+    max_lifetime_s: float = Field(14400.0, gt=0, description="A session ends this long after creation.")
+    tombstone_ttl_s: float = Field(3600.0, ge=0, description="How long an ended session still answers 410.")
+    max_tombstones: int = Field(10000, ge=0, description="Ended sessions remembered for 410 answers.")
+    sweep_interval_s: float = Field(5.0, gt=0, description="Seconds between background expiry sweeps.")
+
+    # ---- request limits
+    min_points: int = Field(MIN_POINTS, ge=1, description="Fewest points per frame inside the model domain.")
+    max_points: int = Field(MAX_POINTS, ge=1, description="Most points per frame or cloud (413 beyond).")
+    max_query_points: int = Field(1_000_000, ge=1, description="Most query points of one POST .../sdf (413).")
+    max_body_bytes: int = Field(64 * 2**20, ge=1024, description="Largest request body in bytes (413).")
+    min_resolution: int = Field(16, description="Smallest mesh / SDF grid resolution (422 below).")
+    max_resolution: int = Field(256, description="Largest mesh resolution (422 above).")
+    max_sdf_resolution: int = Field(128, description="Largest SDF grid resolution (R^3 values; 422 above).")
+    default_resolution: int = Field(128, description="Mesh resolution when none is given.")
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {list(BACKENDS)}, got {self.backend!r}")
+        if not MIN_RESOLUTION <= self.min_resolution <= self.max_resolution <= MAX_RESOLUTION:
+            raise ValueError(
+                f"need {MIN_RESOLUTION} <= min_resolution <= max_resolution <= {MAX_RESOLUTION}, "
+                f"got {self.min_resolution}, {self.max_resolution}"
+            )
+        if not self.min_resolution <= self.default_resolution <= self.max_resolution:
+            raise ValueError(
+                f"default_resolution={self.default_resolution} is outside "
+                f"[{self.min_resolution}, {self.max_resolution}]"
+            )
+        if not self.min_resolution <= self.max_sdf_resolution <= MAX_RESOLUTION:
+            raise ValueError(
+                f"max_sdf_resolution={self.max_sdf_resolution} is outside "
+                f"[{self.min_resolution}, {MAX_RESOLUTION}]"
+            )
+        if self.min_points > self.max_points:
+            raise ValueError(f"min_points={self.min_points} exceeds max_points={self.max_points}")
+        if self.idle_ttl_s > self.max_idle_ttl_s:
+            raise ValueError(f"idle_ttl_s={self.idle_ttl_s} exceeds max_idle_ttl_s={self.max_idle_ttl_s}")
+        return self
+
+
+__all__ = ["Settings"]

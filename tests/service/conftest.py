@@ -1,0 +1,182 @@
+"""Fixtures of the service tests: a small exported bundle, a tiny simulated sequence seen by the depth
+camera, a controllable clock, and a real uvicorn server on 127.0.0.1 (in a thread) around ``create_app``.
+
+Torch builds the bundle here, in the test process; the server code under test never imports it
+(``test_torch_free_service`` runs it in a subprocess with torch blocked).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import uvicorn
+
+from service.app import create_app
+from service.engine import Engine, EngineConfig
+from service.settings import Settings
+
+# A small random-init model whose field has a surface (sphere init) and depends visibly on its frames
+# (modulators' last layers at 0.3 instead of 1e-3).
+SMALL = [
+    "encoder.edge_widths=16,16,32",
+    "encoder.emb_dim=64",
+    "encoder.head_hidden=64",
+    "encoder.code_dim=64",
+    "encoder.k=8",
+    "decoder.hidden=64",
+    "decoder.mod_hidden=64",
+    "aggregator.max_window=4",
+    "data.points_per_frame=128",
+    "decoder.init=sphere",
+    "decoder.sphere_fit_steps=100",
+    "decoder.mod_init_scale=0.3",
+]
+
+
+@pytest.fixture(scope="session")
+def service_bundle(tmp_path_factory) -> Path:
+    """An exported bundle of the small model (window T = 4)."""
+    import torch
+
+    from export.onnx_export import export_model
+    from model.config import apply_overrides, cpu
+    from model.geometry.frames import ModelFrame
+    from model.network import build_model
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small matrices: a second thread only adds contention on this machine
+    try:
+        torch.manual_seed(0)
+        cfg = apply_overrides(cpu(), SMALL)
+        model = build_model(cfg, fit_init=True).eval()
+        out = tmp_path_factory.mktemp("service_bundle")
+        export_model(model, cfg, ModelFrame(), out)
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+@pytest.fixture(scope="session")
+def service_engine(service_bundle) -> Iterator[Engine]:
+    e = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1))
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="session")
+def band_clouds(tmp_path_factory) -> list[np.ndarray]:
+    """The depth camera's partial clouds (world meters) of a tiny simulated sequence, 8 frames."""
+    from model.data.dataset import BandDataset, GenerateConfig, generate
+
+    root = tmp_path_factory.mktemp("band_data")
+    generate(
+        root,
+        GenerateConfig(sequences=2, frames=8, surface_points=256, workers=1, camera="held_out"),
+        progress=False,
+    )
+    seq = BandDataset(root).split("val")[0]
+    return [seq.camera_points(f).astype(np.float64) for f in range(len(seq))]
+
+
+class FakeClock:
+    """Epoch seconds that only move when told to."""
+
+    def __init__(self, t: float = 1_800_000_000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
+
+def test_settings(bundle: Path, **overrides) -> Settings:
+    """Small limits and resolutions so every test stays fast."""
+    base = dict(
+        model_dir=bundle,
+        min_resolution=16,
+        max_resolution=64,
+        default_resolution=32,
+        max_sdf_resolution=32,
+        max_points=4000,
+        max_query_points=20000,
+        max_body_bytes=1 << 20,
+        workers=2,
+        max_in_flight=32,
+        max_pending_per_session=64,
+        engine_threads=1,
+        encoder_threads=1,
+    )
+    return Settings(**{**base, **overrides})
+
+
+test_settings.__test__ = False  # not a test, despite the name
+
+
+class LiveServer:
+    """uvicorn serving an app on a free 127.0.0.1 port, in a thread."""
+
+    def __init__(self, app):
+        self.app = app
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+
+    def __enter__(self) -> LiveServer:
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(15)
+        with contextlib.suppress(OSError):
+            self.sock.close()
+
+    @property
+    def service(self):
+        return self.app.state.service
+
+
+_SHARED = object()
+
+
+@pytest.fixture
+def live_server(service_bundle, service_engine):
+    """``live_server(engine=..., **settings)``: a context manager running a fresh app on a ``FakeClock``
+    (``server.clock``). ``engine`` defaults to the shared test engine; None loads ``model_dir``."""
+
+    def make(engine=_SHARED, **overrides) -> LiveServer:
+        settings = test_settings(service_bundle, **overrides)
+        clock = FakeClock()
+        app = create_app(settings, engine=service_engine if engine is _SHARED else engine, clock=clock)
+        srv = LiveServer(app)
+        srv.clock = clock
+        return srv
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def server(service_bundle, service_engine) -> Iterator[LiveServer]:
+    """One server per test module with the test settings and a fake clock (time stands still)."""
+    clock = FakeClock()
+    app = create_app(test_settings(service_bundle), engine=service_engine, clock=clock)
+    with LiveServer(app) as s:
+        s.clock = clock
+        yield s

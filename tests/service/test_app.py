@@ -1,0 +1,232 @@
+"""The app around the routes: torch-free serving (``parco serve`` in a subprocess with torch blocked),
+settings from environment and flags, the OpenAPI document, and the Prometheus metrics."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+
+import httpx
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from clients import ParcoClient
+from service.cli import add_parser, settings_from_args
+from service.settings import Settings
+
+BLOCK_TORCH = textwrap.dedent("""
+    import sys
+
+    class Block:
+        def find_spec(self, name, path=None, target=None):
+            if name == "torch" or name.startswith("torch."):
+                raise ImportError("torch is blocked in this test")
+            return None
+
+    sys.meta_path.insert(0, Block())
+""")
+
+
+def test_service_and_client_import_without_torch():
+    code = BLOCK_TORCH + textwrap.dedent("""
+        import importlib
+        for name in ["service.app", "service.cli", "service.routes", "service.bodies", "service.sessions",
+                     "clients", "clients.cli", "clients.client"]:
+            importlib.import_module(name)
+        from service.app import create_app
+        create_app()
+        assert "torch" not in sys.modules
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_parco_serve_runs_torch_free_end_to_end(service_bundle, band_clouds):
+    port = free_port()
+    argv = [
+        "parco",
+        "serve",
+        "--model-dir",
+        str(service_bundle),
+        "--port",
+        str(port),
+        "--max-resolution",
+        "64",
+        "--default-resolution",
+        "32",
+        "--engine-threads",
+        "1",
+        "--log-level",
+        "warning",
+    ]
+    code = (
+        BLOCK_TORCH
+        + f"import runpy; sys.argv = {argv!r}; runpy.run_module('service.cli', run_name='__main__')"
+    )
+    env = {**os.environ, "PARCO_MAX_SESSIONS": "3"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env, text=True
+    )
+    try:
+        with ParcoClient(f"http://127.0.0.1:{port}", timeout=30) as c:
+            deadline = time.monotonic() + 60
+            while not c.ready():
+                assert proc.poll() is None, proc.communicate()[1]
+                assert time.monotonic() < deadline, "parco serve did not become ready"
+                time.sleep(0.1)
+            assert c.model()["limits"]["max_sessions"] == 3 and c.model()["limits"]["max_resolution"] == 64
+            with c.create_session() as s:
+                for cloud in band_clouds[:4]:
+                    s.push(cloud)
+                data, info = s.mesh_with_info("glb", 32)
+                assert data[:4] == b"glTF" and info.n_faces > 0 and info.frame_idx == 3
+                assert s.query(band_clouds[0][:10]).shape == (10,)
+            text = httpx.get(f"http://127.0.0.1:{port}/metrics").text
+            assert 'parco_frames_total{result="accepted"} 4' in text
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=30)
+    assert "torch is blocked" not in err and "Traceback" not in err, err
+
+
+def test_parco_serve_refuses_a_missing_bundle_and_bad_settings(tmp_path):
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--model-dir", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "no model bundle" in out.stderr and "Traceback" not in out.stderr
+    out = subprocess.run([*cmd, "--max-resolution", "64"], capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0 and "invalid settings" in out.stderr and "default_resolution=128" in out.stderr
+
+
+def serve_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="parco")
+    add_parser(p.add_subparsers(dest="command"))
+    return p
+
+
+def test_serve_flags_cover_every_setting_and_beat_the_environment(monkeypatch, capsys):
+    p = serve_parser()
+    with pytest.raises(SystemExit):
+        p.parse_args(["serve", "--help"])
+    help_text = capsys.readouterr().out
+    for name in Settings.model_fields:
+        assert "--" + name.replace("_", "-") in help_text and f"PARCO_{name.upper()}" in help_text
+    monkeypatch.setenv("PARCO_PORT", "9001")
+    monkeypatch.setenv("PARCO_MAX_SESSIONS", "5")
+    s = settings_from_args(p.parse_args(["serve", "--max-sessions", "7", "--log-level", "debug"]))
+    assert (s.port, s.max_sessions, s.log_level) == (9001, 7, "debug")
+    with pytest.raises(SystemExit):
+        p.parse_args(["serve", "--log-level", "loud"])
+    with pytest.raises(ValidationError, match="default_resolution"):
+        Settings(default_resolution=600)
+    with pytest.raises(ValidationError, match="backend"):
+        Settings(backend="cuda")
+    with pytest.raises(ValidationError, match="idle_ttl_s"):
+        Settings(idle_ttl_s=100, max_idle_ttl_s=10)
+    monkeypatch.setenv("PARCO_WORKERS", "0")
+    with pytest.raises(ValidationError, match="workers"):
+        Settings()
+
+
+def test_openapi_documents_every_body_format_and_error(server):
+    doc = httpx.get(f"{server.url}/openapi.json").json()
+    paths = doc["paths"]
+    frames = paths["/v1/sessions/{session_id}/frames"]["post"]
+    assert set(frames["requestBody"]["content"]) == {
+        "application/json",
+        "application/x-npy",
+        "application/octet-stream",
+        "application/ply",
+        "model/ply",
+    }
+    for code in ("400", "404", "409", "410", "413", "415", "422", "429", "503"):
+        assert "application/problem+json" in frames["responses"][code]["content"], code
+    assert (
+        frames["summary"] == "Push one partial point cloud (N x 3, world meters) into the session's window."
+    )
+    mesh = paths["/v1/sessions/{session_id}/mesh"]["get"]
+    assert {"model/gltf-binary", "application/ply", "model/obj"} <= set(mesh["responses"]["200"]["content"])
+    assert "Parco-Genus" in mesh["responses"]["200"]["headers"]
+    assert set(paths["/v1/reconstruct"]["post"]["requestBody"]["content"]) == {
+        "application/json",
+        "application/x-npz",
+    }
+    assert "application/x-npy" in paths["/v1/sessions/{session_id}/sdf"]["post"]["requestBody"]["content"]
+    for path in (
+        "/v1/sessions",
+        "/v1/sessions/{session_id}",
+        "/v1/model",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/v1/sessions/{session_id}/sdf",
+    ):
+        assert path in paths
+    for path, ops in paths.items():
+        for op in ops.values():
+            assert op.get("summary") and op.get("tags"), path
+    assert httpx.get(f"{server.url}/docs").status_code == 200
+
+
+def test_metrics_exposition(server, band_clouds):
+    with ParcoClient(server.url) as c, c.create_session() as s:
+        s.push(band_clouds[0])
+        s.mesh(resolution=16)
+    text = httpx.get(f"{server.url}/metrics")
+    assert text.headers["content-type"].startswith("text/plain; version=0.0.4")
+    body = text.text
+    for stage in ("parse", "encode", "aggregate", "mesh", "serialize"):
+        assert re.search(rf'parco_stage_seconds_count\{{stage="{stage}"\}} [1-9]', body), stage
+    assert re.search(
+        r'parco_requests_total\{method="POST",route="/v1/sessions/\{session_id\}/frames",'
+        r'status="200"\} [1-9]',
+        body,
+    )
+    assert 'parco_stage_seconds_bucket{stage="encode",le="+Inf"}' in body
+    assert (
+        re.search(r"^parco_sessions_active \d+$", body, re.M) and "# TYPE parco_sessions_active gauge" in body
+    )
+    # every sample line parses as name{labels} value
+    for line in body.splitlines():
+        if line and not line.startswith("#"):
+            assert re.fullmatch(
+                r'[a-z_]+(\{[a-z_]+="[^"]*"(,[a-z_]+="[^"]*")*\})? [0-9.e+-]+|.*\+Inf"\} \d+', line
+            ), line
+
+
+def test_request_id_is_echoed(server):
+    r = httpx.get(f"{server.url}/healthz", headers={"X-Request-ID": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+    assert len(httpx.get(f"{server.url}/healthz").headers["x-request-id"]) == 32
+
+
+def test_a_large_rejected_upload_still_gets_its_answer(server):
+    """The body is drained before an early 413 / 404, so a client still sending it reads the answer."""
+    body = np.zeros((300_000, 3), np.float32).tobytes()  # 3.6 MB, over the 1 MiB test limit
+    t0 = time.monotonic()
+    with httpx.Client(base_url=server.url) as http:
+        for path in ("/v1/sessions/nope/frames", "/v1/sessions/nope/sdf"):
+            r = http.post(path, content=body, headers={"content-type": "application/octet-stream"})
+            assert r.status_code == 404
+        sid = http.post("/v1/sessions").json()["id"]
+        r = http.post(
+            f"/v1/sessions/{sid}/frames", content=body, headers={"content-type": "application/octet-stream"}
+        )
+        assert r.status_code == 413 and "at most 1048576 bytes" in r.json()["detail"]
+        r = http.post(f"/v1/sessions/{sid}/frames", content=body, headers={"content-type": "text/plain"})
+        assert r.status_code == 415
+    assert time.monotonic() - t0 < 10
