@@ -20,6 +20,7 @@ COPY model/ model/
 COPY export/ export/
 COPY service/ service/
 COPY clients/ clients/
+COPY bench/ bench/
 # Editable, so the code and the bundled model stay in /app (service/bundled/ is data, not a package).
 RUN pip install -e . \
     && python -c "import service.app, clients; import sys; assert 'torch' not in sys.modules" \
