@@ -1,8 +1,6 @@
 """The serving path, the geometry and the data engine must run where torch is not installed."""
 
-import subprocess
-import sys
-import textwrap
+from tests.support import run_without_torch
 
 TORCH_FREE = [
     "model",
@@ -31,21 +29,11 @@ TORCH_FREE = [
 
 
 def test_modules_import_with_torch_blocked():
-    code = textwrap.dedent(f"""
-        import importlib, sys
-
-        class Block:
-            def find_spec(self, name, path=None, target=None):
-                if name == "torch" or name.startswith("torch."):
-                    raise ImportError("torch is blocked in this test")
-                return None
-
-        sys.meta_path.insert(0, Block())
+    out = run_without_torch(f"""
+        import importlib
         for name in {TORCH_FREE!r}:
             importlib.import_module(name)
         assert "torch" not in sys.modules
         print("ok")
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"

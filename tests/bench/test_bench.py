@@ -9,20 +9,9 @@ from export.onnx_export import export_model
 from model.config import apply_overrides, cpu
 from model.geometry.frames import ModelFrame
 from model.network import build_model
+from tests.support import SMALL_MODEL
 
-SMALL = [
-    "encoder.edge_widths=16,16,32",
-    "encoder.emb_dim=64",
-    "encoder.head_hidden=64",
-    "encoder.code_dim=64",
-    "encoder.k=8",
-    "decoder.hidden=64",
-    "decoder.mod_hidden=64",
-    "decoder.init=sphere",
-    "decoder.sphere_fit_steps=100",
-    "aggregator.max_window=4",
-    "data.points_per_frame=128",
-]
+SMALL = [*SMALL_MODEL, "decoder.init=sphere", "decoder.sphere_fit_steps=100"]
 
 
 def test_bench_reports_every_part(tmp_path):

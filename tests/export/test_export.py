@@ -19,23 +19,13 @@ from model.data.dataset import BandDataset, GenerateConfig, generate
 from model.data.windows import WindowConfig, WindowDataset
 from model.geometry.frames import ModelFrame
 from model.network import build_model
+from tests.support import SMALL_MODEL
 
-SMALL = [
-    "encoder.edge_widths=16,16,32",
-    "encoder.emb_dim=64",
-    "encoder.head_hidden=64",
-    "encoder.code_dim=64",
-    "encoder.k=8",
-    "decoder.hidden=64",
-    "decoder.mod_hidden=64",
-    "aggregator.max_window=4",
-    "data.points_per_frame=128",
-]
 TOL = 1e-4  # model units
 
 
 def small_cfg(*extra: str):
-    return apply_overrides(cpu(), SMALL + list(extra))
+    return apply_overrides(cpu(), [*SMALL_MODEL, *extra])
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -21,19 +21,12 @@ import uvicorn
 from service.app import create_app
 from service.engine import Engine, EngineConfig
 from service.settings import Settings
+from tests.support import SMALL_MODEL
 
 # A small random-init model whose field has a surface (sphere init) and depends visibly on its frames
 # (modulators' last layers at 0.3 instead of 1e-3).
 SMALL = [
-    "encoder.edge_widths=16,16,32",
-    "encoder.emb_dim=64",
-    "encoder.head_hidden=64",
-    "encoder.code_dim=64",
-    "encoder.k=8",
-    "decoder.hidden=64",
-    "decoder.mod_hidden=64",
-    "aggregator.max_window=4",
-    "data.points_per_frame=128",
+    *SMALL_MODEL,
     "decoder.init=sphere",
     "decoder.sphere_fit_steps=100",
     "decoder.mod_init_scale=0.3",

@@ -9,7 +9,6 @@ import re
 import socket
 import subprocess
 import sys
-import textwrap
 import time
 
 import httpx
@@ -20,22 +19,11 @@ from pydantic import ValidationError
 from clients import ParcoClient
 from service.cli import add_parser, settings_from_args
 from service.settings import Settings
-
-BLOCK_TORCH = textwrap.dedent("""
-    import sys
-
-    class Block:
-        def find_spec(self, name, path=None, target=None):
-            if name == "torch" or name.startswith("torch."):
-                raise ImportError("torch is blocked in this test")
-            return None
-
-    sys.meta_path.insert(0, Block())
-""")
+from tests.support import BLOCK_TORCH, run_without_torch
 
 
 def test_service_and_client_import_without_torch():
-    code = BLOCK_TORCH + textwrap.dedent("""
+    out = run_without_torch("""
         import importlib
         for name in ["service.app", "service.cli", "service.routes", "service.bodies", "service.sessions",
                      "clients", "clients.cli", "clients.client"]:
@@ -45,8 +33,6 @@ def test_service_and_client_import_without_torch():
         assert "torch" not in sys.modules
         print("ok")
     """)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
 
 

@@ -4,9 +4,6 @@ run with torch blocked."""
 
 import json
 import shutil
-import subprocess
-import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -34,18 +31,8 @@ from service.engine import (
     TooManyPointsError,
     load_bundle,
 )
+from tests.support import SMALL_MODEL, run_without_torch
 
-SMALL = [
-    "encoder.edge_widths=16,16,32",
-    "encoder.emb_dim=64",
-    "encoder.head_hidden=64",
-    "encoder.code_dim=64",
-    "encoder.k=8",
-    "decoder.hidden=64",
-    "decoder.mod_hidden=64",
-    "aggregator.max_window=4",
-    "data.points_per_frame=128",
-]
 FRAME = ModelFrame()
 # The band at rest in model units: centreline radius 7.5 cm, tube 2.5 cm, lying on the table (z = 2.5 cm).
 BIG, SMALL_R, CZ = 0.075 / 0.15, 0.025 / 0.15, (0.025 - 0.12) / 0.15
@@ -94,7 +81,7 @@ def bundle(tmp_path_factory):
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: a second thread only adds contention (8x slower measured)
     try:
-        cfg = apply_overrides(cpu(), SMALL)
+        cfg = apply_overrides(cpu(), SMALL_MODEL)
         model = build_model(cfg, fit_init=False)
         assert fit_to_torus_(model) < 0.04
         out = tmp_path_factory.mktemp("bundle")
@@ -305,16 +292,7 @@ def test_tampered_or_broken_bundle_is_refused(bundle, tmp_path):
 
 
 def test_engine_runs_with_torch_blocked(bundle):
-    code = textwrap.dedent(f"""
-        import sys
-
-        class Block:
-            def find_spec(self, name, path=None, target=None):
-                if name == "torch" or name.startswith("torch."):
-                    raise ImportError("torch is blocked in this test")
-                return None
-
-        sys.meta_path.insert(0, Block())
+    out = run_without_torch(f"""
         import numpy as np
         from service.engine import Engine
         eng = Engine.load({str(bundle[1])!r})
@@ -327,12 +305,4 @@ def test_engine_runs_with_torch_blocked(bundle):
         assert "torch" not in sys.modules and "export.onnx_export" not in sys.modules
         print(rec.topology.genus, len(glb) > 1000)
     """)
-    out = subprocess.run(
-        [sys.executable, "-c", code],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=Path(__file__).resolve().parents[2],
-    )
-    assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["1", "True"]
