@@ -1,0 +1,55 @@
+"""The bundled default model (service/bundled/, what `make serve` loads): it loads with its hashes
+checked, reconstructs the band from partial views, and sparse meshing equals dense on it."""
+
+import numpy as np
+import pytest
+
+from model.data.band import DEFAULT_BAND
+from model.data.observe import mask_augment
+from model.geometry.frames import DEFAULT_FRAME as FRAME
+from model.geometry.frames import ModelFrame
+from model.geometry.metrics import chamfer_distance
+from model.geometry.tube import Tube
+from service.engine import DEFAULT_MODEL_DIR, Engine, EngineConfig
+
+
+@pytest.fixture(scope="module")
+def engine():
+    e = Engine.load(DEFAULT_MODEL_DIR, EngineConfig(workers=1, encoder_threads=1))
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def rest_window(engine):
+    """Four masked partial views (world meters) of the band resting on the table, and its true surface."""
+    tube = Tube.from_nodes(DEFAULT_BAND.rest_nodes(), np.full(DEFAULT_BAND.n_nodes, DEFAULT_BAND.tube_radius))
+    rng = np.random.default_rng(0)
+    pts, nrm = tube.sample_surface(8192, rng)
+    model_pts = FRAME.to_model(pts)
+    views = [FRAME.to_world(mask_augment(model_pts, nrm, rng).points) for _ in range(engine.manifest.window)]
+    return views, pts
+
+
+def test_bundled_model_is_the_trained_parco_default(engine):
+    m = engine.manifest
+    assert m.method == "parco" and m.window == 4
+    assert ModelFrame.from_dict(m.frame) == FRAME
+
+
+def test_bundled_model_reconstructs_the_resting_band(engine, rest_window):
+    views, surface = rest_window
+    rec = engine.reconstruct(views, resolution=96)
+    t = rec.topology
+    assert (t.genus, t.components, t.watertight) == (1, 1, True)
+    assert chamfer_distance(rec.mesh.vertices, surface) < 0.010  # meters
+
+
+def test_sparse_equals_dense_on_the_bundled_model(engine, rest_window):
+    views, _ = rest_window
+    field = engine.window_field(views)
+    sparse, dense = engine.mesh(field, 64, "sparse"), engine.mesh(field, 64, "dense")
+    assert sparse.stats.n_evaluations * 5 < dense.stats.n_evaluations
+    assert sparse.topology == dense.topology
+    voxel_m = FRAME.voxel_size(64) * FRAME.scale
+    assert chamfer_distance(sparse.mesh.vertices, dense.mesh.vertices) < 0.5 * voxel_m
