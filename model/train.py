@@ -85,17 +85,7 @@ class Batches:
         batch = collate([ds[int(i)] for i in idx])
         t_win = int(rng.integers(cfg.data.min_window, cfg.data.window + 1))
         batch["observations"] = batch["observations"][:, -t_win:]  # (B, T', N, 3)
-        gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        batch["offsurface"] = sample_offsurface(
-            batch["surface_points"],
-            cfg.data.offsurface_points,
-            cfg.data.domain_half_extent,
-            cfg.data.near_std,
-            gen,
-        )
-        if cfg.loss.lambda_sdf > 0:
-            batch["sdf_gt"] = exact_sdf(batch["centerline"], batch["centerline_radii"], batch["offsurface"])
-        return batch
+        return add_queries(batch, cfg, int(rng.integers(2**62)))
 
     def _work(self, start: int, steps: int) -> None:
         for step in range(start, steps):
@@ -104,6 +94,18 @@ class Batches:
     def __iter__(self):
         while True:
             yield self.q.get()
+
+
+def add_queries(batch: dict[str, torch.Tensor], cfg: ParcoConfig, seed: int) -> dict[str, torch.Tensor]:
+    """Off-surface queries for a batch (and their exact SDF when the loss uses it), seeded."""
+    gen = torch.Generator().manual_seed(seed)
+    d = cfg.data
+    batch["offsurface"] = sample_offsurface(
+        batch["surface_points"], d.offsurface_points, d.domain_half_extent, d.near_std, gen
+    )
+    if cfg.loss.lambda_sdf > 0:
+        batch["sdf_gt"] = exact_sdf(batch["centerline"], batch["centerline_radii"], batch["offsurface"])
+    return batch
 
 
 def exact_sdf(centerline: torch.Tensor, radii: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
@@ -156,19 +158,7 @@ class Validator:
         self.ds.epoch = 0
         totals: dict[str, float] = {}
         for chunk in np.array_split(self.loss_idx, max(1, len(self.loss_idx) // self.cfg.train.batch)):
-            batch = collate([self.ds[int(i)] for i in chunk])
-            gen = torch.Generator().manual_seed(int(chunk[0]))
-            batch["offsurface"] = sample_offsurface(
-                batch["surface_points"],
-                self.cfg.data.offsurface_points,
-                self.cfg.data.domain_half_extent,
-                self.cfg.data.near_std,
-                gen,
-            )
-            if self.cfg.loss.lambda_sdf > 0:
-                batch["sdf_gt"] = exact_sdf(
-                    batch["centerline"], batch["centerline_radii"], batch["offsurface"]
-                )
+            batch = add_queries(collate([self.ds[int(i)] for i in chunk]), self.cfg, int(chunk[0]))
             losses = compute_losses(model, batch, self.cfg, device)
             for k, v in losses.items():
                 totals[k] = totals.get(k, 0.0) + float(v.detach()) * len(chunk)
