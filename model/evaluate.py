@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from model.checkpoint import load_model
 from model.config import ParcoConfig
+from model.data.actions import ActionKind
 from model.data.dataset import BandDataset, Sequence
 from model.data.windows import WindowConfig, WindowDataset
 from model.geometry.frames import ModelFrame
@@ -152,6 +153,7 @@ def evaluate(
                     "observation": kind,
                     "sequence": seq.index,
                     "frame": f,
+                    "action": ActionKind(int(seq.state.action[f])).name.lower(),
                     **score_mesh(mesh, seq, f, cfg.resolution),
                     "mesh_seconds": round(stats.seconds_total, 3),
                 }
@@ -183,7 +185,23 @@ def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
         "empty_meshes": int(np.sum(~np.isfinite(cd))),
         "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
         "seconds": round(seconds, 1),
+        "by_action": _by_action(rows),
     }
+
+
+def _by_action(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """TSR and mean CD per action label of the evaluated frame (where the failures are)."""
+    out = {}
+    for name in sorted({r["action"] for r in rows if "action" in r}):
+        sub = [r for r in rows if r.get("action") == name]
+        cd = np.array([r["cd_mm"] for r in sub])
+        cd = cd[np.isfinite(cd)]
+        out[name] = {
+            "frames": len(sub),
+            "tsr": float(np.mean([r["genus_match"] for r in sub])),
+            "cd_mm_mean": float(cd.mean()) if len(cd) else float("inf"),
+        }
+    return out
 
 
 def write_error_meshes(

@@ -109,12 +109,23 @@ def test_evaluate_writes_per_frame_rows_and_summary(tiny_data, tmp_path):
         s = summary["methods"]["parco"][kind]
         assert s["frames"] == 2 and 0.0 <= s["tsr"] <= 1.0
         assert {"cd_mm_mean", "cd_mm_std", "fscore_5mm", "empty_meshes"} <= set(s)
+        by_action = s["by_action"]
+        assert sum(a["frames"] for a in by_action.values()) == s["frames"]
+        assert set(by_action) <= {"settle", "elongate", "bend", "twist"}
     with (tmp_path / "eval" / "frames.csv").open() as fh:
         table = list(csv.DictReader(fh))
     assert len(table) == 4
-    assert {"method", "observation", "frame", "genus", "gt_genus", "genus_match", "cd_mm", "fscore"} <= set(
-        table[0]
-    )
+    assert {
+        "method",
+        "observation",
+        "frame",
+        "action",
+        "genus",
+        "gt_genus",
+        "genus_match",
+        "cd_mm",
+        "fscore",
+    } <= set(table[0])
     assert all(r["gt_genus"] == "1" for r in table)  # tiny sequences start from the rest ring
     assert (tmp_path / "eval" / "comparison.png").exists()
     assert json.loads((tmp_path / "eval" / "summary.json").read_text()) == json.loads(json.dumps(summary))
