@@ -157,6 +157,10 @@ class DataConfig:
     """Std (model units) of the Gaussian offset of the near-surface half of the off-surface queries."""
     domain_half_extent: float = 1.6
     """Half side of the cubic model domain (model units); equals ModelFrame.half_extent."""
+    augment_rotate: bool = False
+    """Training only: turn each window by a random angle about the vertical axis (ours, not the paper's)."""
+    augment_mirror: bool = False
+    """Training only: mirror each window through a vertical plane with probability 1/2 (ours)."""
 
 
 @dataclass
@@ -274,10 +278,20 @@ def cpu() -> ParcoConfig:
         aggregator=AggregatorConfig(max_window=8),
         decoder=DecoderConfig(init="sphere"),
         loss=LossConfig(lambda_sdf=50.0),
-        data=DataConfig(window=4, min_window=4, points_per_frame=256, surface_points=512,
-                        offsurface_points=512),
-        train=TrainConfig(batch=8, lr=1e-4, warmup_steps=200, steps=4000, val_interval=500,
-                          ckpt_interval=500, log_interval=50, device="cpu", num_threads=2),
+        data=DataConfig(
+            window=4, min_window=4, points_per_frame=256, surface_points=512, offsurface_points=512
+        ),
+        train=TrainConfig(
+            batch=8,
+            lr=1e-4,
+            warmup_steps=200,
+            steps=4000,
+            val_interval=500,
+            ckpt_interval=500,
+            log_interval=50,
+            device="cpu",
+            num_threads=2,
+        ),
     )
     return cfg.validate()
 
@@ -359,8 +373,9 @@ def apply_overrides(cfg: ParcoConfig, overrides: typing.Iterable[str]) -> ParcoC
                 where = ".".join(parts[:depth]) or "top level"
                 hint = difflib.get_close_matches(part, valid, n=1)
                 sugg = f" (did you mean {hint[0]!r}?)" if hint else ""
-                raise ValueError(f"unknown config key {key!r}: no field {part!r} at {where}{sugg}; "
-                                 f"valid: {valid}")
+                raise ValueError(
+                    f"unknown config key {key!r}: no field {part!r} at {where}{sugg}; valid: {valid}"
+                )
             if depth < len(parts) - 1:
                 target = getattr(target, part)
                 if not dataclasses.is_dataclass(target):
@@ -415,7 +430,22 @@ def _check_literals(cfg: Any) -> None:
 
 
 __all__ = [
-    "METHODS", "PRESETS", "AggregatorConfig", "DataConfig", "DecoderConfig", "EncoderConfig",
-    "InrDomConfig", "LossConfig", "ParcoConfig", "TrainConfig", "apply_overrides", "cpu", "from_dict",
-    "from_json", "get_preset", "paper", "to_dict", "to_json",
+    "METHODS",
+    "PRESETS",
+    "AggregatorConfig",
+    "DataConfig",
+    "DecoderConfig",
+    "EncoderConfig",
+    "InrDomConfig",
+    "LossConfig",
+    "ParcoConfig",
+    "TrainConfig",
+    "apply_overrides",
+    "cpu",
+    "from_dict",
+    "from_json",
+    "get_preset",
+    "paper",
+    "to_dict",
+    "to_json",
 ]

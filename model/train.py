@@ -44,13 +44,15 @@ def _resume_key(cfg: ParcoConfig) -> dict[str, Any]:
     return d
 
 
-def window_config(cfg: ParcoConfig, observation: str = "masking") -> WindowConfig:
-    """The data layout a config trains on."""
+def window_config(cfg: ParcoConfig, observation: str = "masking", augment: bool = False) -> WindowConfig:
+    """The data layout a config trains on (``augment``: with its training-only symmetry augmentation)."""
     return WindowConfig(
         window=cfg.data.window,
         obs_points=cfg.data.points_per_frame,
         surface_points=cfg.data.surface_points,
         observation=observation,
+        rotate=augment and cfg.data.augment_rotate,
+        mirror=augment and cfg.data.augment_mirror,
     )
 
 
@@ -236,7 +238,7 @@ def train(
         torch.set_num_threads(cfg.train.num_threads)
     torch.manual_seed(cfg.train.seed)
     data = BandDataset(data_dir)
-    train_ds = WindowDataset(data, "train", window_config(cfg), seed=cfg.train.seed)
+    train_ds = WindowDataset(data, "train", window_config(cfg, augment=True), seed=cfg.train.seed)
     val_ds = WindowDataset(data, "val", window_config(cfg), seed=cfg.train.seed + 1)
     model = build_model(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)

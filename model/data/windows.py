@@ -36,6 +36,10 @@ class WindowConfig:
     """A frame seeing fewer points reuses the nearest earlier frame that saw enough."""
     masking: MaskingConfig = MaskingConfig()
     """Augmentation parameters (paper values)."""
+    rotate: bool = False
+    """Turn the whole window by a random angle about the vertical (model z) axis through the origin."""
+    mirror: bool = False
+    """Mirror the whole window through the vertical x = 0 plane with probability 1/2."""
 
 
 class WindowDataset:
@@ -100,7 +104,7 @@ class WindowDataset:
         surf, nrm = seq.surface(t)
         pick = rng.choice(len(surf), size=min(self.cfg.surface_points, len(surf)), replace=False)
         tube = seq.tube(t)
-        return {
+        item = {
             "observations": np.stack(obs).astype(np.float32),  # (T, N, 3)
             "surface_points": surf[pick],  # (S, 3)
             "surface_normals": nrm[pick],  # (S, 3)
@@ -109,3 +113,28 @@ class WindowDataset:
             "sequence": np.int64(si),
             "frame": np.int64(t),
         }
+        if self.cfg.rotate or self.cfg.mirror:
+            item = symmetry_transform(item, self._symmetry(rng))
+        return item
+
+    def _symmetry(self, rng: np.random.Generator) -> np.ndarray:
+        """A random 3x3 orthogonal map that keeps the table plane and the up axis (drawn last, so
+        windows without it are identical to those of a config that never had it)."""
+        m = np.eye(3)
+        if self.cfg.rotate:
+            a = rng.uniform(0.0, 2.0 * np.pi)
+            m = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        if self.cfg.mirror and rng.random() < 0.5:
+            m = m @ np.diag([-1.0, 1.0, 1.0])
+        return m
+
+
+def symmetry_transform(item: dict[str, np.ndarray], m: np.ndarray) -> dict[str, np.ndarray]:
+    """Apply an orthogonal map ``m`` to every point and direction of a window sample.
+
+    Distances are preserved, so the targets stay exact: the SDF of the moved band at a moved point
+    equals the original SDF, and the normals (the SDF gradient) move with the same map."""
+    out = dict(item)
+    for key in ("observations", "surface_points", "surface_normals", "centerline"):
+        out[key] = (item[key] @ m.T).astype(item[key].dtype)
+    return out

@@ -81,3 +81,41 @@ def test_windows_are_deterministic_and_shaped(tiny, observation):
 def test_camera_windows_need_camera_data(tiny):
     with pytest.raises(ValueError, match="camera"):
         WindowDataset(BandDataset(tiny), "train", WindowConfig(observation="camera"))
+
+
+def test_symmetry_augmentation_moves_the_whole_window_consistently(tiny):
+    from model.geometry.tube import Tube
+
+    base = WindowConfig(window=3, obs_points=128, surface_points=256)
+    plain = WindowDataset(BandDataset(tiny), "train", base, seed=3)
+    aug = WindowDataset(
+        BandDataset(tiny), "train", WindowConfig(**{**base.__dict__, "rotate": True, "mirror": True}), seed=3
+    )
+    a, b = plain[4], aug[4]
+    # The augmentation is drawn last: the un-augmented sample is unchanged by the option existing.
+    m, *_ = np.linalg.lstsq(a["surface_points"], b["surface_points"], rcond=None)
+    m = m.T
+    np.testing.assert_allclose(m @ m.T, np.eye(3), atol=1e-4)  # orthogonal,
+    np.testing.assert_allclose(m[2], [0, 0, 1], atol=1e-4)  # keeps the up axis,
+    assert not np.allclose(m, np.eye(3), atol=1e-2)  # and actually moves the band.
+    for key in ("observations", "surface_normals", "centerline"):
+        np.testing.assert_allclose(b[key], a[key] @ m.T, atol=1e-4, err_msg=key)
+    # Targets stay exact: the moved cloud lies on the moved band, normals are its SDF gradient.
+    tube = Tube(b["centerline"].astype(np.float64), b["centerline_radii"].astype(np.float64))
+    d, n = tube.sdf_and_normal(b["surface_points"].astype(np.float64))
+    assert np.abs(d).max() < 3e-3
+    assert np.mean(np.sum(n * b["surface_normals"], axis=1)) > 0.99
+    # Deterministic per (seed, epoch, index), fresh across epochs.
+    np.testing.assert_array_equal(aug[4]["surface_points"], b["surface_points"])
+    aug.epoch = 1
+    assert not np.allclose(aug[4]["centerline"], b["centerline"])
+
+
+def test_training_augments_and_validation_does_not():
+    from model.config import apply_overrides, get_preset
+    from model.train import window_config
+
+    cfg = apply_overrides(get_preset("cpu"), ["data.augment_rotate=true", "data.augment_mirror=true"])
+    assert window_config(cfg, augment=True).rotate and window_config(cfg, augment=True).mirror
+    assert not window_config(cfg).rotate and not window_config(cfg).mirror
+    assert not window_config(get_preset("cpu"), augment=True).rotate
