@@ -17,8 +17,14 @@ import torch.nn as nn
 from model.config import DecoderConfig
 
 
-def siren_sdf(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor],
-              out_w: torch.Tensor, out_b: torch.Tensor, omegas: list[float]) -> torch.Tensor:
+def siren_sdf(
+    x: torch.Tensor,
+    weights: list[torch.Tensor],
+    biases: list[torch.Tensor],
+    out_w: torch.Tensor,
+    out_b: torch.Tensor,
+    omegas: list[float],
+) -> torch.Tensor:
     """Sine MLP value. x (B, Q, 3); weights[l] (out, in) shared or (B, out, in) per sample; biases[l]
     broadcastable to (B, 1, out); out_w (1, H) or (B, 1, H); out_b (1,) or (B, 1, 1). Returns (B, Q)."""
     h = x
@@ -28,9 +34,14 @@ def siren_sdf(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.T
     return (h @ out_w.transpose(-1, -2) + out_b).squeeze(-1)
 
 
-def siren_sdf_and_grad(x: torch.Tensor, weights: list[torch.Tensor], biases: list[torch.Tensor],
-                       out_w: torch.Tensor, out_b: torch.Tensor,
-                       omegas: list[float]) -> tuple[torch.Tensor, torch.Tensor]:
+def siren_sdf_and_grad(
+    x: torch.Tensor,
+    weights: list[torch.Tensor],
+    biases: list[torch.Tensor],
+    out_w: torch.Tensor,
+    out_b: torch.Tensor,
+    omegas: list[float],
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Value (B, Q) and exact spatial gradient (B, Q, 3) of the same sine MLP as ``siren_sdf``.
 
     Reverse pass: df/dh_L = w_out, df/da_l = cos(a_l) * df/dh_l, df/dh_{l-1} = omega_l W_l^T df/da_l.
@@ -55,8 +66,7 @@ class Modulators(nn.Module):
     """All L-1 modulator MLPs G_l(z) -> beta_l as one module: the first layer is one Linear to every
     layer's hidden units, the later ones batched over l with einsum (one kernel instead of L)."""
 
-    def __init__(self, code_dim: int, n_out: int, width: int, hidden: int, n_hidden: int,
-                 init_scale: float):
+    def __init__(self, code_dim: int, n_out: int, width: int, hidden: int, n_hidden: int, init_scale: float):
         super().__init__()
         self.n_out, self.hidden = n_out, hidden
         self.inp = nn.Linear(code_dim, n_out * hidden)
@@ -121,8 +131,10 @@ class FiLMSiren(nn.Module):
 
     def _layers(self, shifts: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         weights = [self.first.weight] + [lin.weight for lin in self.hidden]
-        biases = [(lin.bias + shifts[:, i]).unsqueeze(1)  # (B, 1, H)
-                  for i, lin in enumerate([self.first, *self.hidden])]
+        biases = [
+            (lin.bias + shifts[:, i]).unsqueeze(1)  # (B, 1, H)
+            for i, lin in enumerate([self.first, *self.hidden])
+        ]
         return weights, biases
 
     def sdf_shifted(self, x: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
@@ -143,8 +155,15 @@ class FiLMSiren(nn.Module):
         return self.sdf(x, z)
 
 
-def fit_sphere_(decoder: FiLMSiren, radius: float, steps: int, half_extent: float = 1.6,
-                n_points: int = 2048, lr: float = 1e-4, seed: int = 0) -> float:
+def fit_sphere_(
+    decoder: FiLMSiren,
+    radius: float,
+    steps: int,
+    half_extent: float = 1.6,
+    n_points: int = 2048,
+    lr: float = 1e-4,
+    seed: int = 0,
+) -> float:
     """Geometric init (ours): fit the unconditioned decoder (beta = 0) to |x| - radius in place.
 
     The SIREN init is a random field of unit scale with zero crossings everywhere in the domain; the

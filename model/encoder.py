@@ -92,8 +92,9 @@ class FrameEncoder(nn.Module):
         self.point_mlp = nn.Linear(sum(cfg.edge_widths), cfg.emb_dim)
         self.point_norm = nn.LayerNorm(cfg.emb_dim) if cfg.norm == "layer" else nn.Identity()
         pooled = cfg.emb_dim * (2 if cfg.pooling == "max_mean" else 1)
-        self.head = nn.Sequential(nn.Linear(pooled, cfg.head_hidden), nn.LeakyReLU(0.2),
-                                  nn.Linear(cfg.head_hidden, cfg.code_dim))
+        self.head = nn.Sequential(
+            nn.Linear(pooled, cfg.head_hidden), nn.LeakyReLU(0.2), nn.Linear(cfg.head_hidden, cfg.code_dim)
+        )
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         h = self.fourier(points)  # (F, N, 2m)
@@ -121,8 +122,10 @@ class SelfAttention(nn.Module):
 
     def forward(self, z: torch.Tensor, causal: bool) -> torch.Tensor:
         B, T, d = z.shape
-        q, k, v = (t.view(B, T, self.n_heads, d // self.n_heads).transpose(1, 2)
-                   for t in self.qkv(z).split(d, dim=-1))  # (B, h, T, d_h) each
+        q, k, v = (
+            t.view(B, T, self.n_heads, d // self.n_heads).transpose(1, 2)
+            for t in self.qkv(z).split(d, dim=-1)
+        )  # (B, h, T, d_h) each
         att = (q @ k.transpose(-1, -2)) / math.sqrt(d // self.n_heads)  # (B, h, T, T)
         if causal:
             future = torch.ones(T, T, dtype=torch.bool, device=z.device).triu(1)
@@ -132,7 +135,7 @@ class SelfAttention(nn.Module):
 
 
 class AttentionBlock(nn.Module):
-    """"transformer": pre-LN residual attention + FFN; "plain": the paper's bare Z <- Attn(Z)."""
+    """ "transformer": pre-LN residual attention + FFN; "plain": the paper's bare Z <- Attn(Z)."""
 
     def __init__(self, d: int, cfg: AggregatorConfig):
         super().__init__()

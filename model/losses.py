@@ -48,10 +48,18 @@ def _norm(v: torch.Tensor) -> torch.Tensor:
     return (v.square().sum(-1) + 1e-12).sqrt()
 
 
-def sdf_losses(field: Field, z: torch.Tensor, surface_points: torch.Tensor, surface_normals: torch.Tensor,
-               offsurface_points: torch.Tensor, cfg: LossConfig, *, sdf_gt: torch.Tensor | None = None,
-               centerline: torch.Tensor | None = None,
-               centerline_radii: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def sdf_losses(
+    field: Field,
+    z: torch.Tensor,
+    surface_points: torch.Tensor,
+    surface_normals: torch.Tensor,
+    offsurface_points: torch.Tensor,
+    cfg: LossConfig,
+    *,
+    sdf_gt: torch.Tensor | None = None,
+    centerline: torch.Tensor | None = None,
+    centerline_radii: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
     """Every loss term (unweighted means, for logging) and their weighted sum ``total``.
 
     z (B, d); surface_points, surface_normals (B, S, 3) unit normals pointing out; offsurface_points
@@ -65,8 +73,8 @@ def sdf_losses(field: Field, z: torch.Tensor, surface_points: torch.Tensor, surf
     if centerline is not None:
         parts.append(centerline)
     f, g = field(torch.cat(parts, dim=1), z)  # (B, S+O[+M]), (B, S+O[+M], 3)
-    f_s, f_o = f[:, :S], f[:, S:S + O]
-    g_s, g_o = g[:, :S], g[:, S:S + O]
+    f_s, f_o = f[:, :S], f[:, S : S + O]
+    g_s, g_o = g[:, :S], g[:, S : S + O]
 
     cos = (g_s * surface_normals).sum(-1) / _norm(g_s)  # (B, S)
     out = {
@@ -77,8 +85,12 @@ def sdf_losses(field: Field, z: torch.Tensor, surface_points: torch.Tensor, surf
         "offsurface": torch.exp(-cfg.off_decay * f_o.abs()).mean(),
     }
     out["surface"] = cfg.lambda_surface * out["surface_sdf"] + cfg.lambda_normal * out["surface_normal"]
-    total = (out["surface"] + cfg.lambda_eik * out["eikonal"] + cfg.lambda_z * out["latent"]
-             + cfg.lambda_off * out["offsurface"])
+    total = (
+        out["surface"]
+        + cfg.lambda_eik * out["eikonal"]
+        + cfg.lambda_z * out["latent"]
+        + cfg.lambda_off * out["offsurface"]
+    )
     if sdf_gt is not None:
         known = torch.isfinite(sdf_gt)
         out["sdf"] = (f_o - sdf_gt)[known].abs().mean() if bool(known.any()) else f_o.new_zeros(())
@@ -86,7 +98,7 @@ def sdf_losses(field: Field, z: torch.Tensor, surface_points: torch.Tensor, surf
     if centerline is not None:
         if centerline_radii is None:
             raise ValueError("centerline given without centerline_radii")
-        out["skeleton"] = skeleton_loss(f[:, S + O:], centerline_radii, cfg.alpha)
+        out["skeleton"] = skeleton_loss(f[:, S + O :], centerline_radii, cfg.alpha)
         total = total + cfg.lambda_skeleton * out["skeleton"]
     out["total"] = total
     return out
@@ -98,8 +110,13 @@ def skeleton_loss(f_centerline: torch.Tensor, radii: torch.Tensor, alpha: float)
     return focal(f_centerline, -radii, alpha).mean()
 
 
-def sample_offsurface(surface_points: torch.Tensor, n: int, domain_half_extent: float, near_std: float,
-                      generator: torch.Generator | None = None) -> torch.Tensor:
+def sample_offsurface(
+    surface_points: torch.Tensor,
+    n: int,
+    domain_half_extent: float,
+    near_std: float,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
     """(B, P, 3) complete-surface points -> (B, n, 3) off-surface queries: n//2 uniform in the domain,
     the rest a random surface point plus N(0, near_std^2) noise; all clamped to the domain.
 

@@ -76,8 +76,13 @@ def build_model(cfg: ParcoConfig, fit_init: bool = True) -> nn.Module:
             return InrDom(cfg)
         model = ParcoSDF(cfg)
     if fit_init and cfg.decoder.init == "sphere":
-        fit_sphere_(model.decoder, cfg.decoder.sphere_radius, cfg.decoder.sphere_fit_steps,
-                    half_extent=cfg.data.domain_half_extent, seed=cfg.train.seed)
+        fit_sphere_(
+            model.decoder,
+            cfg.decoder.sphere_radius,
+            cfg.decoder.sphere_fit_steps,
+            half_extent=cfg.data.domain_half_extent,
+            seed=cfg.train.seed,
+        )
     return model
 
 
@@ -91,18 +96,26 @@ def count_parameters(model: nn.Module) -> int:
 def _torus_batch(B: int, T: int, N: int, S: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
     """Random points of a flat torus (R = 0.5, r = 0.167 model units, the rest band) in the shapes of a
     training batch; the benchmark only needs realistic sizes, not a dataset."""
+
     def torus(*shape: int) -> tuple[torch.Tensor, torch.Tensor]:
         u, v = (torch.rand(*shape, generator=gen) * 2 * torch.pi for _ in range(2))
         n = torch.stack([torch.cos(u) * torch.cos(v), torch.sin(u) * torch.cos(v), torch.sin(v)], -1)
         c = torch.stack([torch.cos(u), torch.sin(u), torch.zeros_like(u)], -1) * 0.5
         return c + n * 0.167, n
+
     obs, _ = torus(B, T, N)
     surf, nrm = torus(B, S)
-    return {"observations": obs, "surface_points": surf, "surface_normals": nrm,
-            "centerline": torch.stack([torch.cos(torch.linspace(0, 6.28, 48)),
-                                       torch.sin(torch.linspace(0, 6.28, 48)),
-                                       torch.zeros(48)], -1).expand(B, 48, 3) * 0.5,
-            "centerline_radii": torch.full((B, 48), 0.167)}
+    return {
+        "observations": obs,
+        "surface_points": surf,
+        "surface_normals": nrm,
+        "centerline": torch.stack(
+            [torch.cos(torch.linspace(0, 6.28, 48)), torch.sin(torch.linspace(0, 6.28, 48)), torch.zeros(48)],
+            -1,
+        ).expand(B, 48, 3)
+        * 0.5,
+        "centerline_radii": torch.full((B, 48), 0.167),
+    }
 
 
 def benchmark_step(cfg: ParcoConfig, steps: int = 10, warmup: int = 2) -> dict[str, float]:
@@ -122,13 +135,21 @@ def benchmark_step(cfg: ParcoConfig, steps: int = 10, warmup: int = 2) -> dict[s
     for i in range(warmup + steps):
         batch = _torus_batch(B, d.window, d.points_per_frame, d.surface_points, gen)
         t0 = time.perf_counter()
-        off = sample_offsurface(batch["surface_points"], d.offsurface_points, d.domain_half_extent,
-                                d.near_std, gen)
+        off = sample_offsurface(
+            batch["surface_points"], d.offsurface_points, d.domain_half_extent, d.near_std, gen
+        )
         z = model.encode(batch["observations"])
         skel = cfg.method == "inr_dom"
-        losses = sdf_losses(model.sdf_and_grad, z, batch["surface_points"], batch["surface_normals"], off,
-                            cfg.loss, centerline=batch["centerline"] if skel else None,
-                            centerline_radii=batch["centerline_radii"] if skel else None)
+        losses = sdf_losses(
+            model.sdf_and_grad,
+            z,
+            batch["surface_points"],
+            batch["surface_normals"],
+            off,
+            cfg.loss,
+            centerline=batch["centerline"] if skel else None,
+            centerline_radii=batch["centerline_radii"] if skel else None,
+        )
         opt.zero_grad(set_to_none=True)
         losses["total"].backward()
         if cfg.train.grad_clip > 0:
@@ -138,8 +159,12 @@ def benchmark_step(cfg: ParcoConfig, steps: int = 10, warmup: int = 2) -> dict[s
             times.append(time.perf_counter() - t0)
     s = sorted(times)[len(times) // 2]
     # The minimum estimates the uncontended time when other processes share the cores.
-    return {"s_per_step": s, "min_s_per_step": min(times), "samples_per_s": B / s,
-            "params": float(count_parameters(model))}
+    return {
+        "s_per_step": s,
+        "min_s_per_step": min(times),
+        "samples_per_s": B / s,
+        "params": float(count_parameters(model)),
+    }
 
 
 if __name__ == "__main__":
@@ -155,6 +180,8 @@ if __name__ == "__main__":
     args = ap.parse_args()
     config = apply_overrides(get_preset(args.preset, args.method), args.overrides)
     r = benchmark_step(config, args.steps)
-    print(f"{args.preset}/{args.method} {' '.join(args.overrides)}: {r['s_per_step']:.3f} s/step median "
-          f"({r['min_s_per_step']:.3f} min), {r['samples_per_s']:.2f} samples/s, "
-          f"{r['params'] / 1e6:.2f} M params, threads={torch.get_num_threads()}")
+    print(
+        f"{args.preset}/{args.method} {' '.join(args.overrides)}: {r['s_per_step']:.3f} s/step median "
+        f"({r['min_s_per_step']:.3f} min), {r['samples_per_s']:.2f} samples/s, "
+        f"{r['params'] / 1e6:.2f} M params, threads={torch.get_num_threads()}"
+    )

@@ -40,11 +40,15 @@ def siren_layer_init(layer: int, n_out: int, n_in: int, omega: float) -> tuple[t
     """SIREN's (weight, bias) for a layer computing sin(omega W h + b) (layer 0: the first layer),
     or, with omega = 1 and the hidden bound, the final linear layer."""
     if layer == 0:
-        return (torch.empty(n_out, n_in).uniform_(-1.0 / n_in, 1.0 / n_in),
-                torch.empty(n_out).uniform_(-math.pi, math.pi))
+        return (
+            torch.empty(n_out, n_in).uniform_(-1.0 / n_in, 1.0 / n_in),
+            torch.empty(n_out).uniform_(-math.pi, math.pi),
+        )
     bound = math.sqrt(6.0 / n_in) / omega
-    return (torch.empty(n_out, n_in).uniform_(-bound, bound),
-            torch.empty(n_out).uniform_(-1.0 / math.sqrt(n_in), 1.0 / math.sqrt(n_in)))
+    return (
+        torch.empty(n_out, n_in).uniform_(-bound, bound),
+        torch.empty(n_out).uniform_(-1.0 / math.sqrt(n_in), 1.0 / math.sqrt(n_in)),
+    )
 
 
 class HyperSiren(nn.Module):
@@ -87,7 +91,7 @@ class HyperSiren(nn.Module):
         params = []
         for head, (o, i) in zip(self.heads, self.shapes, strict=True):
             p = head(h)  # (B, o*i + o)
-            params.append((p[:, : o * i].reshape(-1, o, i), p[:, o * i:].reshape(-1, 1, o)))
+            params.append((p[:, : o * i].reshape(-1, o, i), p[:, o * i :].reshape(-1, 1, o)))
         return params
 
 

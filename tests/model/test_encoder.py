@@ -25,11 +25,20 @@ SMALL_ENC = EncoderConfig(k=8, edge_widths=(16, 16, 32), emb_dim=64, head_hidden
 
 
 def tiny_cfg(method: str = "parco") -> ParcoConfig:
-    cfg = apply_overrides(get_preset("cpu", method), [
-        "encoder.k=8", "encoder.edge_widths=16,16,32", "encoder.emb_dim=64", "encoder.head_hidden=64",
-        "encoder.code_dim=32", "data.points_per_frame=64", "decoder.hidden=32", "decoder.mod_hidden=32",
-        "decoder.init=siren",
-    ])
+    cfg = apply_overrides(
+        get_preset("cpu", method),
+        [
+            "encoder.k=8",
+            "encoder.edge_widths=16,16,32",
+            "encoder.emb_dim=64",
+            "encoder.head_hidden=64",
+            "encoder.code_dim=32",
+            "data.points_per_frame=64",
+            "decoder.hidden=32",
+            "decoder.mod_hidden=32",
+            "decoder.init=siren",
+        ],
+    )
     return cfg
 
 
@@ -98,8 +107,16 @@ def test_frame_encoder_exports_to_onnx_with_dynamic_point_count(tmp_path):
     wrap = PerFrame().eval()
     path = tmp_path / "enc.onnx"
     # The TorchScript exporter, as export/onnx_export.py uses (the dynamo one needs onnxscript).
-    torch.onnx.export(wrap, (torch.rand(50, 3),), str(path), input_names=["p"], output_names=["code"],
-                      dynamic_axes={"p": {0: "N"}}, opset_version=17, dynamo=False)
+    torch.onnx.export(
+        wrap,
+        (torch.rand(50, 3),),
+        str(path),
+        input_names=["p"],
+        output_names=["code"],
+        dynamic_axes={"p": {0: "N"}},
+        opset_version=17,
+        dynamo=False,
+    )
     sess = ort.InferenceSession(str(path))
     for count in (37, 211):
         p = torch.rand(count, 3) * 3 - 1.5
@@ -164,8 +181,9 @@ def test_build_model_builds_every_method_deterministically():
 
 
 def test_build_model_runs_the_sphere_init_unless_told_not_to():
-    cfg = apply_overrides(tiny_cfg(), ["decoder.init=sphere", "decoder.sphere_fit_steps=60",
-                                       "decoder.hidden=256"])
+    cfg = apply_overrides(
+        tiny_cfg(), ["decoder.init=sphere", "decoder.sphere_fit_steps=60", "decoder.hidden=256"]
+    )
     x = (torch.rand(1, 3000, 3) * 2 - 1) * 1.6
     inside = x.norm(dim=-1) < cfg.decoder.sphere_radius
     z = torch.zeros(1, cfg.encoder.code_dim)
@@ -197,24 +215,35 @@ def test_config_round_trip_through_json():
 
 
 def test_overrides_parse_types():
-    cfg = apply_overrides(cpu(), ["train.batch=3", "train.lr=3e-4", "aggregator.causal=true",
-                                  "aggregator.block=plain", "train.device=cpu"])
+    cfg = apply_overrides(
+        cpu(),
+        [
+            "train.batch=3",
+            "train.lr=3e-4",
+            "aggregator.causal=true",
+            "aggregator.block=plain",
+            "train.device=cpu",
+        ],
+    )
     assert cfg.train.batch == 3 and cfg.train.lr == 3e-4 and cfg.aggregator.causal is True
     assert cfg.aggregator.block == "plain"
     assert cpu().train.batch != 3  # the preset itself is untouched
 
 
-@pytest.mark.parametrize("bad,match", [
-    ("train.bach=4", "did you mean 'batch'"),
-    ("trian.batch=4", "no field 'trian'"),
-    ("train.batch=four", "bad value"),
-    ("train.batch", "key=value"),
-    ("aggregator.block=lstm", "expected one of"),
-    ("aggregator.causal=maybe", "boolean"),
-    ("method=pointnet", "expected one of"),
-    ("encoder=3", "is a section"),
-    ("data.min_window=9", "min_window"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        ("train.bach=4", "did you mean 'batch'"),
+        ("trian.batch=4", "no field 'trian'"),
+        ("train.batch=four", "bad value"),
+        ("train.batch", "key=value"),
+        ("aggregator.block=lstm", "expected one of"),
+        ("aggregator.causal=maybe", "boolean"),
+        ("method=pointnet", "expected one of"),
+        ("encoder=3", "is a section"),
+        ("data.min_window=9", "min_window"),
+    ],
+)
 def test_overrides_reject_unknown_and_mistyped_keys(bad, match):
     with pytest.raises(ValueError, match=match):
         apply_overrides(cpu(), [bad])

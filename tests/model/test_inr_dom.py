@@ -12,11 +12,20 @@ from model.network import build_model
 
 
 def tiny(encoder: str = "dgcnn"):
-    return apply_overrides(get_preset("cpu", "inr_dom"), [
-        f"inr_dom.encoder={encoder}", "encoder.k=8", "encoder.edge_widths=16,32", "encoder.emb_dim=32",
-        "encoder.head_hidden=32", "encoder.code_dim=24", "inr_dom.siren_hidden=32", "inr_dom.hyper_hidden=48",
-        "data.points_per_frame=64",
-    ])
+    return apply_overrides(
+        get_preset("cpu", "inr_dom"),
+        [
+            f"inr_dom.encoder={encoder}",
+            "encoder.k=8",
+            "encoder.edge_widths=16,32",
+            "encoder.emb_dim=32",
+            "encoder.head_hidden=32",
+            "encoder.code_dim=24",
+            "inr_dom.siren_hidden=32",
+            "inr_dom.hyper_hidden=48",
+            "data.points_per_frame=64",
+        ],
+    )
 
 
 def test_hypernetwork_predicts_every_siren_parameter_per_sample():
@@ -24,8 +33,12 @@ def test_hypernetwork_predicts_every_siren_parameter_per_sample():
     hyper = HyperSiren(cfg, code_dim=16)
     params = hyper(torch.randn(5, 16))
     shapes = [(w.shape, b.shape) for w, b in params]
-    assert shapes == [((5, 64, 3), (5, 1, 64)), ((5, 64, 64), (5, 1, 64)), ((5, 64, 64), (5, 1, 64)),
-                      ((5, 1, 64), (5, 1, 1))]
+    assert shapes == [
+        ((5, 64, 3), (5, 1, 64)),
+        ((5, 64, 64), (5, 1, 64)),
+        ((5, 64, 64), (5, 1, 64)),
+        ((5, 1, 64), (5, 1, 1)),
+    ]
     assert hyper.n_predicted == (3 * 64 + 64) + 2 * (64 * 64 + 64) + (64 + 1)
     assert hyper.omegas == [30.0, 30.0, 30.0]
     # At init the prediction is about the SIREN init held in the heads' biases, for any code.
@@ -96,8 +109,9 @@ def test_skeleton_loss_zero_on_the_exact_tube_sdf_and_weighted_into_total():
     assert out["surface_sdf"].item() == pytest.approx(0.0, abs=1e-6)
     assert out["total"].item() == pytest.approx(0.0, abs=1e-5)
     # Radii off by 0.1: the term is Focal(0.1) and enters the total with its weight.
-    out = sdf_losses(field, torch.zeros(1, 2), surf, nrm, off, cfg, centerline=cl,
-                     centerline_radii=radii + 0.1)
+    out = sdf_losses(
+        field, torch.zeros(1, 2), surf, nrm, off, cfg, centerline=cl, centerline_radii=radii + 0.1
+    )
     expected = (math.exp(0.1) - 1) ** 2 * 0.1
     assert out["skeleton"].item() == pytest.approx(expected, rel=1e-4)
     assert out["total"].item() == pytest.approx(10.0 * expected, rel=1e-3)

@@ -51,8 +51,14 @@ def test_terms_on_a_known_linear_sdf(field):
     f_off = [SLOPE * 0.5, 0.0, -SLOPE * 0.01]
     offsurface = sum(math.exp(-100 * abs(v)) for v in f_off) / 3
     sdf = (abs(f_off[0] - 1.0) + abs(f_off[2] - 0.0)) / 2  # the NaN entry is ignored
-    expected = {"surface_sdf": surface_sdf, "surface_normal": surface_normal, "eikonal": eikonal,
-                "latent": latent, "offsurface": offsurface, "sdf": sdf}
+    expected = {
+        "surface_sdf": surface_sdf,
+        "surface_normal": surface_normal,
+        "eikonal": eikonal,
+        "latent": latent,
+        "offsurface": offsurface,
+        "sdf": sdf,
+    }
     for k, v in expected.items():
         assert out[k].item() == pytest.approx(v, rel=1e-5, abs=1e-7), k
     surface = 3000 * surface_sdf + 50 * surface_normal
@@ -78,8 +84,16 @@ def test_skeleton_term_on_a_known_case():
     cl = torch.tensor([[[C - 0.1, 0.0, 0.0], [C - 0.1, 1.0, 1.0]]])
     pts = torch.zeros(1, 1, 3)
     cfg = LossConfig()
-    out = sdf_losses(linear_field, torch.zeros(1, 2), pts, pts + torch.tensor([1.0, 0, 0]), pts, cfg,
-                     centerline=cl, centerline_radii=torch.tensor([[0.2, 0.3]]))
+    out = sdf_losses(
+        linear_field,
+        torch.zeros(1, 2),
+        pts,
+        pts + torch.tensor([1.0, 0, 0]),
+        pts,
+        cfg,
+        centerline=cl,
+        centerline_radii=torch.tensor([[0.2, 0.3]]),
+    )
     assert out["skeleton"].item() == pytest.approx(fe(0.1) / 2, rel=1e-5)
     base = sdf_losses(linear_field, torch.zeros(1, 2), pts, pts + torch.tensor([1.0, 0, 0]), pts, cfg)
     assert out["total"].item() == pytest.approx(base["total"].item() + 3000 * fe(0.1) / 2, rel=1e-5)
@@ -144,11 +158,23 @@ def make_batch(B, T, N, S, gen):
 @pytest.mark.parametrize("method", ["parco", "inr_dom"])
 def test_few_training_steps_lower_the_loss(method):
     torch.manual_seed(0)
-    cfg = apply_overrides(get_preset("cpu", method), [
-        "train.batch=2", "data.window=2", "data.min_window=2", "data.points_per_frame=64", "encoder.k=8",
-        "encoder.edge_widths=16,16,32", "encoder.emb_dim=64", "encoder.head_hidden=64",
-        "encoder.code_dim=64", "data.surface_points=256", "data.offsurface_points=256", "decoder.init=siren",
-    ])
+    cfg = apply_overrides(
+        get_preset("cpu", method),
+        [
+            "train.batch=2",
+            "data.window=2",
+            "data.min_window=2",
+            "data.points_per_frame=64",
+            "encoder.k=8",
+            "encoder.edge_widths=16,16,32",
+            "encoder.emb_dim=64",
+            "encoder.head_hidden=64",
+            "encoder.code_dim=64",
+            "data.surface_points=256",
+            "data.offsurface_points=256",
+            "decoder.init=siren",
+        ],
+    )
     model = build_model(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     gen = torch.Generator().manual_seed(0)
