@@ -25,15 +25,24 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument(
         "--no-check", action="store_true", help="skip onnx.checker and the onnxruntime-vs-torch parity check"
     )
+    p.add_argument(
+        "--evaluation",
+        help="a `parco evaluate` summary.json that scored this checkpoint; recorded in the manifest",
+    )
     p.set_defaults(func=main)
     return p
 
 
 def main(args: argparse.Namespace) -> None:
-    from export.onnx_export import export_checkpoint
+    from export.onnx_export import ExportError, export_checkpoint
 
     t0 = time.perf_counter()
-    m = export_checkpoint(args.checkpoint, args.out, opset=args.opset, check=not args.no_check)
+    try:
+        m = export_checkpoint(
+            args.checkpoint, args.out, opset=args.opset, check=not args.no_check, evaluation=args.evaluation
+        )
+    except ExportError as e:
+        raise SystemExit(f"parco export: error: {e}") from e
     size = sum(e.bytes for e in m.files.values())
     print(
         f"wrote {args.out}: {len(m.files)} graphs, {size / 1e6:.1f} MB, method={m.method}, T={m.window}, "

@@ -21,6 +21,7 @@ on each graph, then onnxruntime against torch on a random window (max abs SDF di
 
 from __future__ import annotations
 
+import json
 import platform
 import time
 import warnings
@@ -346,13 +347,23 @@ def export_model(
 
 
 def export_checkpoint(
-    checkpoint: str | Path, out: str | Path, opset: int = DEFAULT_OPSET, check: bool = True
+    checkpoint: str | Path,
+    out: str | Path,
+    opset: int = DEFAULT_OPSET,
+    check: bool = True,
+    evaluation: str | Path | None = None,
 ) -> Manifest:
-    """``parco export``: rebuild the model from a self-describing checkpoint and export it."""
+    """``parco export``: rebuild the model from a self-describing checkpoint and export it.
+
+    ``evaluation``: a ``parco evaluate`` summary.json that scored this very checkpoint; its entry
+    for the method is recorded in the manifest's metrics under ``"evaluation"``."""
     from model.checkpoint import load_model
 
     checkpoint = Path(checkpoint)
     model, cfg, blob = load_model(checkpoint)
+    metrics = dict(blob.get("metrics") or {})
+    if evaluation is not None:
+        metrics["evaluation"] = evaluation_entry(evaluation, cfg.method, int(blob.get("step", 0)))
     frame = ModelFrame.from_dict(blob["frame"])
     source = {
         "file": checkpoint.name,
@@ -360,9 +371,20 @@ def export_checkpoint(
         "step": int(blob.get("step", 0)),
         "saved_at": blob.get("saved_at", ""),
     }
-    return export_model(
-        model, cfg, frame, out, metrics=blob.get("metrics"), checkpoint=source, opset=opset, check=check
-    )
+    return export_model(model, cfg, frame, out, metrics=metrics, checkpoint=source, opset=opset, check=check)
+
+
+def evaluation_entry(summary_path: str | Path, method: str, step: int) -> dict[str, Any]:
+    """The summary of ``method`` from a ``parco evaluate`` summary.json, checked to be this checkpoint's."""
+    summary = json.loads(Path(summary_path).read_text())
+    entry = summary.get("methods", {}).get(method)
+    if entry is None:
+        raise ExportError(f"{summary_path} has no evaluation of method {method!r}")
+    if int(entry.get("step", -1)) != step:
+        raise ExportError(
+            f"{summary_path} scored {method} at step {entry.get('step')}, but the checkpoint is step {step}"
+        )
+    return {"resolution": summary.get("resolution"), "stride": summary.get("stride"), **entry}
 
 
 __all__ = [

@@ -163,7 +163,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
-    args.func(args)
+    try:
+        args.func(args)
+    except (ValueError, FileNotFoundError) as e:  # bad input: a one-line message, not a traceback
+        raise SystemExit(f"parco {args.command}: error: {e}") from e
 
 
 if __name__ == "__main__":

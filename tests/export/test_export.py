@@ -12,7 +12,7 @@ import torch
 
 from export.cli import add_parser
 from export.manifest import GRAPHS, Manifest, sha256_file
-from export.onnx_export import export_checkpoint, export_model
+from export.onnx_export import ExportError, export_checkpoint, export_model
 from model.checkpoint import save_checkpoint
 from model.config import apply_overrides, cpu
 from model.data.dataset import BandDataset, GenerateConfig, generate
@@ -160,3 +160,34 @@ def test_export_checkpoint_command_and_inr_dom(tmp_path):
     # Re-exporting the same checkpoint gives the same graphs, byte for byte.
     m2 = export_checkpoint(ckpt, tmp_path / "c", check=False)
     assert {r: e.sha256 for r, e in m2.files.items()} == {r: e.sha256 for r, e in m.files.items()}
+
+
+def test_export_records_the_evaluation_of_this_checkpoint(tmp_path):
+    """``--evaluation summary.json`` puts the checkpoint's held-out scores in the manifest, and refuses a
+    summary that scored another method or another step."""
+    cfg = small_cfg()
+    model = build_model(cfg, fit_init=False).eval()
+    ckpt = save_checkpoint(
+        tmp_path / "m.pt", model, cfg, ModelFrame(), step=7, metrics={"val_cd": 1.0}, strip=True
+    )
+    entry = {"checkpoint": "m.pt", "step": 7, "masking": {"frames": 3, "tsr": 2 / 3}}
+    good = tmp_path / "summary.json"
+    good.write_text(json.dumps({"resolution": 64, "stride": 9, "methods": {"parco": entry}}))
+    m = export_checkpoint(ckpt, tmp_path / "b", check=False, evaluation=good)
+    assert m.metrics["val_cd"] == 1.0
+    assert m.metrics["evaluation"] == {"resolution": 64, "stride": 9, **entry}
+    assert Manifest.read(tmp_path / "b").metrics["evaluation"]["masking"]["tsr"] == 2 / 3
+    stale = tmp_path / "stale.json"
+    stale.write_text(json.dumps({"methods": {"parco": {**entry, "step": 6}}}))
+    with pytest.raises(ExportError, match="step 6, but the checkpoint is step 7"):
+        export_checkpoint(ckpt, tmp_path / "c", check=False, evaluation=stale)
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"methods": {"inr_dom": entry}}))
+    ap = argparse.ArgumentParser()
+    add_parser(ap.add_subparsers(dest="command", required=True))
+    args = ap.parse_args(
+        ["export", "--checkpoint", str(ckpt), "--out", str(tmp_path / "d"), "--evaluation", str(other)]
+    )
+    with pytest.raises(SystemExit, match="no evaluation of method 'parco'"):
+        args.func(args)
+    assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()
