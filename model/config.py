@@ -103,10 +103,12 @@ class InrDomConfig:
     """Width of the predicted SIREN's hidden layers."""
     siren_layers: int = 3
     """Number of hidden sine layers of the predicted SIREN."""
-    first_omega: float = 30.0
-    """omega_0 of the predicted SIREN's first layer (original SIREN: 30)."""
-    hidden_omega: float = 30.0
-    """omega of its hidden layers (original SIREN applies omega to every layer)."""
+    first_omega: float = 8.0
+    """omega_0 of the predicted SIREN's first layer: ParCo-SDF's 8, so both fields have the same band
+    limit over the domain. SIREN's usual 30 spans 48 rad over +-1.6 and left stray zero sets (held-out
+    CD 94 mm after 1500 cpu-preset steps, with the sphere init not yet applied to INR-DOM)."""
+    hidden_omega: float = 1.0
+    """omega of its hidden layers (1, as in ParCo-SDF's decoder; original SIREN uses 30 everywhere)."""
     hyper_hidden: int = 256
     """Hidden width of the hypernetwork trunk."""
     hyper_layers: int = 2

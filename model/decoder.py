@@ -146,6 +146,14 @@ class FiLMSiren(nn.Module):
         """x (B, Q, 3) model units, z (B, d) -> signed distance (B, Q)."""
         return self.sdf_shifted(x, self.shifts(z))
 
+    def base_sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """The unconditioned field (beta = 0): x (1, Q, 3) -> (1, Q)."""
+        return self.sdf_shifted(x, torch.zeros(1, self.cfg.n_hidden, self.cfg.hidden))
+
+    def base_parameters(self) -> list[nn.Parameter]:
+        """The SIREN's own weights (not the modulators): what the geometric init fits."""
+        return [p for n, p in self.named_parameters() if not n.startswith("modulators.")]
+
     def sdf_and_grad(self, x: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (B, Q, 3), z (B, d) -> f (B, Q), grad_x f (B, Q, 3), both differentiable w.r.t. parameters."""
         w, b = self._layers(self.shifts(z))
@@ -156,7 +164,7 @@ class FiLMSiren(nn.Module):
 
 
 def fit_sphere_(
-    decoder: FiLMSiren,
+    net: nn.Module,
     radius: float,
     steps: int,
     half_extent: float = 1.6,
@@ -164,18 +172,19 @@ def fit_sphere_(
     lr: float = 1e-4,
     seed: int = 0,
 ) -> float:
-    """Geometric init (ours): fit the unconditioned decoder (beta = 0) to |x| - radius in place.
+    """Geometric init (ours): fit a SIREN's unconditioned field to |x| - radius, in place.
 
     The SIREN init is a random field of unit scale with zero crossings everywhere in the domain; the
     paper's losses (no off-surface term) remove them only slowly. Starting from a sphere SDF -- positive
     far out, unit gradient -- gives the Eikonal term a sane field to keep. Plain L1 on values (no
     gradients needed), half the points uniform in the domain and half within 0.1 of the sphere.
-    Returns the final mean absolute error. Only the SIREN weights move; the modulators are untouched.
+
+    ``net`` exposes ``base_sdf(x)`` and ``base_parameters()``: the FiLM-SIREN (modulators untouched)
+    and INR-DOM's hypernetwork (the SIREN its heads predict for a zero trunk output) both do, so the
+    methods start from the same field. Returns the final mean absolute error.
     """
     gen = torch.Generator().manual_seed(seed)
-    params = [p for n, p in decoder.named_parameters() if not n.startswith("modulators.")]
-    opt = torch.optim.Adam(params, lr=lr)
-    zero = torch.zeros(1, decoder.cfg.n_hidden, decoder.cfg.hidden)
+    opt = torch.optim.Adam(net.base_parameters(), lr=lr)
     err = float("nan")
     with torch.enable_grad():
         for _ in range(steps):
@@ -184,7 +193,7 @@ def fit_sphere_(
             d = d / d.norm(dim=-1, keepdim=True)
             near = d * (radius + 0.1 * torch.randn(d.shape[0], 1, generator=gen))
             x = torch.cat([uni, near])[None]  # (1, n, 3)
-            loss = (decoder.sdf_shifted(x, zero) - (x.norm(dim=-1) - radius)).abs().mean()
+            loss = (net.base_sdf(x) - (x.norm(dim=-1) - radius)).abs().mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -73,11 +73,14 @@ def build_model(cfg: ParcoConfig, fit_init: bool = True) -> nn.Module:
         if cfg.method == "inr_dom":
             from model.baselines.inr_dom import InrDom
 
-            return InrDom(cfg)
-        model = ParcoSDF(cfg)
+            model: nn.Module = InrDom(cfg)
+            field: nn.Module = model.hyper
+        else:
+            model = ParcoSDF(cfg)
+            field = model.decoder
     if fit_init and cfg.decoder.init == "sphere":
         fit_sphere_(
-            model.decoder,
+            field,
             cfg.decoder.sphere_radius,
             cfg.decoder.sphere_fit_steps,
             half_extent=cfg.data.domain_half_extent,

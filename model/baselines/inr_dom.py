@@ -88,11 +88,26 @@ class HyperSiren(nn.Module):
     def forward(self, z: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """[(W (B, out, in), b (B, 1, out))] for every layer, the output layer last."""
         h = self.trunk(z)  # (B, hyper_hidden)
-        params = []
-        for head, (o, i) in zip(self.heads, self.shapes, strict=True):
-            p = head(h)  # (B, o*i + o)
-            params.append((p[:, : o * i].reshape(-1, o, i), p[:, o * i :].reshape(-1, 1, o)))
-        return params
+        return self._unflatten([head(h) for head in self.heads])
+
+    def _unflatten(self, flat: list[torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        out = []
+        for p, (o, i) in zip(flat, self.shapes, strict=True):  # p (B, o*i + o)
+            out.append((p[:, : o * i].reshape(-1, o, i), p[:, o * i :].reshape(-1, 1, o)))
+        return out
+
+    def siren(self, params: list[tuple[torch.Tensor, torch.Tensor]]):
+        """Per-layer parameters -> the ``siren_sdf`` arguments (weights, biases, out_w, out_b, omegas)."""
+        *hidden, (out_w, out_b) = params
+        return [w for w, _ in hidden], [b for _, b in hidden], out_w, out_b, self.omegas
+
+    def base_sdf(self, x: torch.Tensor) -> torch.Tensor:
+        """The SIREN the heads predict for a zero trunk output (their biases): x (1, Q, 3) -> (1, Q)."""
+        return siren_sdf(x, *self.siren(self._unflatten([head.bias[None] for head in self.heads])))
+
+    def base_parameters(self) -> list[nn.Parameter]:
+        """The heads' biases, which hold that base SIREN (the geometric init fits only these)."""
+        return [head.bias for head in self.heads]
 
 
 class InrDom(nn.Module):
@@ -123,11 +138,7 @@ class InrDom(nn.Module):
         return self.encode_frames(obs[:, -1:])[:, 0]
 
     def _siren(self, z: torch.Tensor):
-        params = self.hyper(z)
-        weights = [w for w, _ in params[:-1]]
-        biases = [b for _, b in params[:-1]]
-        out_w, out_b = params[-1]  # (B, 1, H), (B, 1, 1)
-        return weights, biases, out_w, out_b, self.hyper.omegas
+        return self.hyper.siren(self.hyper(z))
 
     def sdf(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """(B, Q, 3), (B, d) -> (B, Q)."""

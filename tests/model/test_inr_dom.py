@@ -29,7 +29,7 @@ def tiny(encoder: str = "dgcnn"):
 
 
 def test_hypernetwork_predicts_every_siren_parameter_per_sample():
-    cfg = InrDomConfig(siren_hidden=64, siren_layers=3)
+    cfg = InrDomConfig(siren_hidden=64, siren_layers=3, first_omega=30.0, hidden_omega=30.0)
     hyper = HyperSiren(cfg, code_dim=16)
     params = hyper(torch.randn(5, 16))
     shapes = [(w.shape, b.shape) for w, b in params]
@@ -50,6 +50,26 @@ def test_hypernetwork_predicts_every_siren_parameter_per_sample():
     assert w_first.abs().max() <= 1 / 3 + 0.05  # SIREN first layer: U(-1/in, 1/in)
     bound = math.sqrt(6 / 64) / 30
     assert params[1][0].abs().max() <= bound * 1.5
+
+
+def test_starts_from_the_same_band_limit_and_sphere_field_as_parco():
+    cfg = apply_overrides(tiny(), ["inr_dom.siren_hidden=64"])  # 32 wide fits the sphere too slowly
+    model = build_model(cfg)
+    parco = build_model(apply_overrides(cfg, ["method=parco"]))
+    assert model.hyper.omegas == parco.decoder.omegas[: cfg.inr_dom.siren_layers]
+    gen = torch.Generator().manual_seed(3)
+    x = (torch.rand(1, 4000, 3, generator=gen) * 2 - 1) * 1.6
+    gt = x.norm(dim=-1) - cfg.decoder.sphere_radius
+    with torch.no_grad():
+        base = model.hyper.base_sdf(x)
+        field = model.sdf(x.expand(3, -1, -1), torch.randn(3, cfg.encoder.code_dim))
+    # The base SIREN (heads' biases) is the sphere, and every code starts near it.
+    assert ((base > 0) == (gt > 0)).float().mean() > 0.95
+    assert (base - gt).abs().mean() < 0.3
+    assert ((field > 0) == (gt > 0)).float().mean() > 0.9
+    bare = build_model(apply_overrides(cfg, ["decoder.init=siren"]))
+    with torch.no_grad():
+        assert ((bare.hyper.base_sdf(x) > 0) == (gt > 0)).float().mean() < 0.9
 
 
 def test_interface_shapes_and_newest_frame_only():
