@@ -361,14 +361,15 @@ def export_checkpoint(
 
     checkpoint = Path(checkpoint)
     model, cfg, blob = load_model(checkpoint)
+    step = int(blob.get("step", 0))
     metrics = dict(blob.get("metrics") or {})
     if evaluation is not None:
-        metrics["evaluation"] = evaluation_entry(evaluation, cfg.method, int(blob.get("step", 0)))
+        metrics["evaluation"] = evaluation_entry(evaluation, cfg.method, step)
     frame = ModelFrame.from_dict(blob["frame"])
     source = {
         "file": checkpoint.name,
         "sha256": sha256_file(checkpoint),
-        "step": int(blob.get("step", 0)),
+        "step": step,
         "saved_at": blob.get("saved_at", ""),
     }
     return export_model(model, cfg, frame, out, metrics=metrics, checkpoint=source, opset=opset, check=check)

@@ -173,6 +173,22 @@ def evaluate(
 
 
 def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+    by_action = {
+        name: _scores([r for r in rows if r["action"] == name])
+        for name in sorted({r["action"] for r in rows})
+    }
+    return {
+        **_scores(rows),
+        "empty_meshes": int(np.sum(~np.isfinite([r["cd_mm"] for r in rows]))),
+        "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
+        "seconds": round(seconds, 1),
+        # TSR and CD per action label of the evaluated frame (where the failures are).
+        "by_action": {a: {k: v[k] for k in ("frames", "tsr", "cd_mm_mean")} for a, v in by_action.items()},
+    }
+
+
+def _scores(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """TSR, Chamfer (over the non-empty meshes) and F-score of a set of per-frame rows."""
     cd = np.array([r["cd_mm"] for r in rows])
     finite = cd[np.isfinite(cd)]
     return {
@@ -182,26 +198,7 @@ def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
         "cd_mm_std": float(finite.std()) if len(finite) else float("nan"),
         "cd_mm_median": float(np.median(finite)) if len(finite) else float("inf"),
         "fscore_5mm": float(np.mean([r["fscore"] for r in rows])),
-        "empty_meshes": int(np.sum(~np.isfinite(cd))),
-        "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
-        "seconds": round(seconds, 1),
-        "by_action": _by_action(rows),
     }
-
-
-def _by_action(rows: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """TSR and mean CD per action label of the evaluated frame (where the failures are)."""
-    out = {}
-    for name in sorted({r["action"] for r in rows if "action" in r}):
-        sub = [r for r in rows if r.get("action") == name]
-        cd = np.array([r["cd_mm"] for r in sub])
-        cd = cd[np.isfinite(cd)]
-        out[name] = {
-            "frames": len(sub),
-            "tsr": float(np.mean([r["genus_match"] for r in sub])),
-            "cd_mm_mean": float(cd.mean()) if len(cd) else float("inf"),
-        }
-    return out
 
 
 def write_error_meshes(
