@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import numpy as np
@@ -89,7 +90,7 @@ def test_symmetry_augmentation_moves_the_whole_window_consistently(tiny):
     base = WindowConfig(window=3, obs_points=128, surface_points=256)
     plain = WindowDataset(BandDataset(tiny), "train", base, seed=3)
     aug = WindowDataset(
-        BandDataset(tiny), "train", WindowConfig(**{**base.__dict__, "rotate": True, "mirror": True}), seed=3
+        BandDataset(tiny), "train", dataclasses.replace(base, rotate=True, mirror=True), seed=3
     )
     a, b = plain[4], aug[4]
     # The augmentation is drawn last: the un-augmented sample is unchanged by the option existing.
