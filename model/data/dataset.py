@@ -11,12 +11,18 @@ Layout of a dataset folder (all arrays little-endian numpy files)::
                               contacts (F,) i8 (self-contact regions; genus = 1 + contacts)
     seq_000/surface.npy     (F, S, 6) f16: the complete cloud P* per frame, S area-uniform samples,
                             columns x, y, z in MODEL units then the outward unit normal
-    seq_000/camera_points.npy  (P, 3) f32 world meters: the fixed depth camera's partial clouds of
+    seq_000/camera_points.npy  (P, 3) f32 world meters: the depth camera's partial clouds of
     seq_000/camera_offsets.npy (F + 1,) i64  all frames, concatenated; frame f is rows
                             offsets[f]:offsets[f + 1] (written for held-out sequences by default)
+    seq_000/scene.json      (v2) the episode's ``Scene``: band and tube scale, rigid pose, warm-up
+                            frames, its own camera (or null: the dataset's fixed camera), the
+                            point-count cap and the stray-point fraction
+    seq_000/done.json       (v2) written last: the sequence is complete (generation resumes after it)
 
-The last sequence is held out for validation; the others are for training. Everything is a pure
-function of the generation settings and the seed.
+Format v2 (this writer) adds ``scene.json`` and per-dataset ``scene`` ranges (``model.data.scenes``)
+to v1, whose readers it still serves: a v1 folder reads as the ``fixed`` scene. The last
+``val_sequences`` sequences are held out for validation; the others are for training. Everything is a
+pure function of the generation settings and the seed.
 """
 
 from __future__ import annotations
@@ -32,17 +38,27 @@ import numpy as np
 from numpy.lib.format import open_memmap
 from tqdm import tqdm
 
+from model.data.actions import ActionConfig
 from model.data.band import DEFAULT_BAND, BandSpec
 from model.data.camera import DepthCamera
 from model.data.gripper import GripperSpec
-from model.data.simulator import SequenceState, SimConfig, simulate_sequence
+from model.data.scenes import SCENES, Scene, SceneRanges, add_strays, draw_camera, draw_scene
+from model.data.simulator import (
+    SequenceState,
+    SimConfig,
+    count_contacts,
+    min_index_gap,
+    non_neighbour_pairs,
+    simulate_sequence,
+)
 from model.geometry.frames import DEFAULT_FRAME, ModelFrame
 from model.geometry.mesh import Mesh
 from model.geometry.meshing import mesh_sdf
 from model.geometry.tube import Tube
 
 FORMAT = "parco-band"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
 STATE_FIELDS = ("nodes", "radii", "gripper_pos", "gripper_rot", "gripper_active", "action", "contacts")
 
 
@@ -51,7 +67,7 @@ class GenerateConfig:
     """What ``parco data generate`` makes."""
 
     sequences: int = 5
-    """Number of sequences; the last one is held out."""
+    """Number of sequences (episodes); the last ``val_sequences`` are held out. At least 2."""
     frames: int = 2000
     """Frames per sequence (30 Hz)."""
     seed: int = 0
@@ -64,6 +80,12 @@ class GenerateConfig:
     """Worker processes."""
     chunk: int = 50
     """Frames per work item."""
+    scene: str = "fixed"
+    """Scene ranges of each episode (``model.data.scenes``): 'fixed', 'broad' or 'shifted'."""
+    val_sequences: int = 1
+    """How many of the last sequences are held out."""
+    store_points: int = 0
+    """Keep at most this many camera points per frame on disk (a uniform subset; 0 keeps all)."""
 
 
 def sequence_seed(seed: int, index: int) -> int:
@@ -86,14 +108,17 @@ class _Job:
     camera: bool
     frame: dict = field(default_factory=dict)
     camera_cfg: dict | None = None
+    store_points: int = 0
 
 
 def _surface_and_camera(job: _Job) -> tuple[int, int, list[np.ndarray] | None]:
     """Worker: complete clouds (written into the memmap) and camera clouds for frames [start, stop)."""
     frame = ModelFrame.from_dict(job.frame)
-    state = np.load(Path(job.directory) / "state.npz")
-    surface = np.load(Path(job.directory) / "surface.npy", mmap_mode="r+")
-    camera = DepthCamera.from_dict(job.camera_cfg) if job.camera else None
+    directory = Path(job.directory)
+    state = np.load(directory / "state.npz")
+    scene = Scene.from_dict(json.loads((directory / "scene.json").read_text()))
+    surface = np.load(directory / "surface.npy", mmap_mode="r+")
+    camera = scene.depth_camera(DepthCamera.from_dict(job.camera_cfg)) if job.camera else None
     clouds = [] if camera is not None else None
     for f in range(job.start, job.stop):
         tube = Tube.from_nodes(state["nodes"][f], state["radii"][f])
@@ -101,18 +126,40 @@ def _surface_and_camera(job: _Job) -> tuple[int, int, list[np.ndarray] | None]:
         surface[f, :, :3] = frame.to_model(pts)
         surface[f, :, 3:] = nrm
         if camera is not None:
-            cloud = camera.observe(
-                tube, state["gripper_pos"][f], state["gripper_rot"][f], frame_rng(job.seed, job.index, f, 1)
-            )
+            rng = frame_rng(job.seed, job.index, f, 1)
+            cloud = camera.observe(tube, state["gripper_pos"][f], state["gripper_rot"][f], rng)
+            if scene.camera is not None:  # a drawn camera: a real cloud's strays and point cap
+                cloud = add_strays(cloud, scene, camera, state["nodes"][f], state["radii"][f], rng)
+            if job.store_points and len(cloud) > job.store_points:
+                cloud = cloud[np.sort(rng.choice(len(cloud), size=job.store_points, replace=False))]
             clouds.append(np.asarray(cloud, dtype=np.float32))
     surface.flush()
     return job.index, job.start, clouds
 
 
-def _simulate(args: tuple[int, int, str, dict]) -> int:
-    index, frames, directory, sim = args
-    state = simulate_sequence(frames, seed=sim.pop("_seed"), sim=SimConfig(**sim))
+def _simulate(args: tuple[int, int, str, dict, dict]) -> int:
+    """Worker: draw the episode's scene, simulate it (after its warm-up), move it into the scene."""
+    index, frames, directory, sim, ranges_d = args
+    seed = sim.pop("_seed")
+    ranges = SceneRanges.from_dict(ranges_d)
+    sim_cfg = SimConfig(**sim)
+    rng = np.random.default_rng([seed, 7])
+    scene = draw_scene(ranges, rng)
+    actions = ActionConfig(shares=tuple(ranges.action_shares))
+    state = simulate_sequence(frames + scene.warmup_frames, seed=seed, sim=sim_cfg, actions=actions)
+    state = SequenceState(**{k: getattr(state, k)[scene.warmup_frames :] for k in STATE_FIELDS})
+    if scene != Scene():
+        nodes, radii, gpos, grot = scene.apply(state.nodes, state.radii, state.gripper_pos, state.gripper_rot)
+        pi, pj = non_neighbour_pairs(DEFAULT_BAND.n_nodes, min_index_gap(DEFAULT_BAND, sim_cfg))
+        contacts = np.array(
+            [count_contacts(n.astype(np.float64), r.astype(np.float64), pi, pj) for n, r in zip(nodes, radii)],
+            np.int8,
+        )
+        state = SequenceState(nodes, radii, gpos, grot, state.gripper_active, state.action, contacts)
+    if ranges.camera == "random":
+        scene.camera = draw_camera(ranges, state.nodes, state.radii, rng)
     np.savez(Path(directory) / "state.npz", **{k: getattr(state, k) for k in STATE_FIELDS})
+    (Path(directory) / "scene.json").write_text(json.dumps(scene.to_dict()))
     return index
 
 
@@ -124,71 +171,87 @@ def generate(
     camera: DepthCamera | None = None,
     progress: bool = True,
 ) -> dict:
-    """Simulate, sample and observe a whole dataset into ``out``; returns its metadata."""
+    """Simulate, sample and observe a whole dataset into ``out``; returns its metadata.
+
+    Resumable: a sequence whose ``done.json`` exists is kept, so an interrupted run continues where
+    it stopped when called again with the same settings (other settings are refused).
+    """
     if cfg.sequences < 2:
         raise ValueError("need at least 2 sequences (the last one is held out)")
+    if not 1 <= cfg.val_sequences < cfg.sequences:
+        raise ValueError(f"val_sequences must be in [1, sequences - 1], got {cfg.val_sequences}")
     if cfg.camera not in ("held_out", "all", "none"):
         raise ValueError(f"camera must be 'held_out', 'all' or 'none', got {cfg.camera!r}")
+    if cfg.scene not in SCENES:
+        raise ValueError(f"scene must be one of {sorted(SCENES)}, got {cfg.scene!r}")
+    ranges = SCENES[cfg.scene]
     camera = camera or DepthCamera()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    settings = {
+        "generate": {k: v for k, v in asdict(cfg).items() if k not in ("workers", "chunk")},
+        "sim": asdict(sim),
+        "frame": frame.to_dict(),
+        "camera": camera.to_dict(),
+    }
+    stamp = out / "generating.json"
+    if stamp.exists() and json.loads(stamp.read_text()) != settings:
+        raise ValueError(f"{out} holds a dataset generated with other settings; use another --out")
+    stamp.write_text(json.dumps(settings, indent=2))
     t0 = time.perf_counter()
     dirs = [out / f"seq_{i:03d}" for i in range(cfg.sequences)]
-    for d in dirs:
-        d.mkdir(exist_ok=True)
+    todo = [i for i, d in enumerate(dirs) if not (d / "done.json").exists()]
+    for i in todo:
+        dirs[i].mkdir(exist_ok=True)
+    first_val = cfg.sequences - cfg.val_sequences
+    with_camera = [cfg.camera == "all" or (cfg.camera == "held_out" and i >= first_val) for i in range(cfg.sequences)]
     sim_args = [
-        (i, cfg.frames, str(d), {**asdict(sim), "_seed": sequence_seed(cfg.seed, i)})
-        for i, d in enumerate(dirs)
-    ]
-    held_out = cfg.sequences - 1
-    with_camera = [
-        cfg.camera == "all" or (cfg.camera == "held_out" and i == held_out) for i in range(cfg.sequences)
+        (i, cfg.frames, str(dirs[i]), {**asdict(sim), "_seed": sequence_seed(cfg.seed, i)}, ranges.to_dict())
+        for i in todo
     ]
     ctx = mp.get_context("spawn")
+    # Whole sequences at a time (simulate, then its chunks), so a sequence is finished and marked
+    # done as early as possible and an interrupted run loses little.
+    per_group = max(1, 4 * max(1, cfg.workers))
     with ctx.Pool(max(1, cfg.workers)) as pool:
-        for _ in tqdm(
-            pool.imap_unordered(_simulate, sim_args),
-            total=len(sim_args),
-            desc="simulate",
-            unit="seq",
-            disable=not progress,
-        ):
-            pass
-        t_sim = time.perf_counter() - t0
-        jobs = []
-        for i, d in enumerate(dirs):
-            open_memmap(
-                d / "surface.npy", mode="w+", dtype=np.float16, shape=(cfg.frames, cfg.surface_points, 6)
-            ).flush()
-            for s in range(0, cfg.frames, cfg.chunk):
-                jobs.append(
-                    _Job(
-                        str(d),
-                        cfg.seed,
-                        i,
-                        s,
-                        min(s + cfg.chunk, cfg.frames),
-                        cfg.surface_points,
-                        with_camera[i],
-                        frame.to_dict(),
-                        camera.to_dict(),
+        bar = tqdm(total=cfg.frames * len(todo), desc="episodes", unit="frame", disable=not progress)
+        for g in range(0, len(sim_args), per_group):
+            group = sim_args[g : g + per_group]
+            for _ in pool.imap_unordered(_simulate, group):
+                pass
+            jobs = []
+            for i, *_ in group:
+                d = dirs[i]
+                open_memmap(
+                    d / "surface.npy", mode="w+", dtype=np.float16, shape=(cfg.frames, cfg.surface_points, 6)
+                ).flush()
+                for s in range(0, cfg.frames, cfg.chunk):
+                    jobs.append(
+                        _Job(
+                            str(d),
+                            cfg.seed,
+                            i,
+                            s,
+                            min(s + cfg.chunk, cfg.frames),
+                            cfg.surface_points,
+                            with_camera[i],
+                            frame.to_dict(),
+                            camera.to_dict(),
+                            cfg.store_points,
+                        )
                     )
-                )
-        clouds: dict[int, dict[int, list[np.ndarray]]] = {i: {} for i in range(cfg.sequences)}
-        bar = tqdm(
-            total=cfg.frames * cfg.sequences, desc="surfaces+camera", unit="frame", disable=not progress
-        )
-        for index, start, cl in pool.imap_unordered(_surface_and_camera, jobs):
-            if cl is not None:
-                clouds[index][start] = cl
-            bar.update(len(cl) if cl is not None else min(cfg.chunk, cfg.frames - start))
+            clouds: dict[int, dict[int, list[np.ndarray]]] = {i: {} for i, *_ in group}
+            left = {i: 0 for i, *_ in group}
+            for job in jobs:
+                left[job.index] += 1
+            for index, start, cl in pool.imap_unordered(_surface_and_camera, jobs):
+                if cl is not None:
+                    clouds[index][start] = cl
+                bar.update(min(cfg.chunk, cfg.frames - start))
+                left[index] -= 1
+                if left[index] == 0:
+                    _finish_sequence(dirs[index], clouds.pop(index) if with_camera[index] else None)
         bar.close()
-    for i, d in enumerate(dirs):
-        if with_camera[i]:
-            per_frame = [c for s in sorted(clouds[i]) for c in clouds[i][s]]
-            offsets = np.concatenate([[0], np.cumsum([len(c) for c in per_frame])]).astype(np.int64)
-            np.save(d / "camera_points.npy", np.concatenate(per_frame).astype(np.float32))
-            np.save(d / "camera_offsets.npy", offsets)
     seconds = time.perf_counter() - t0
     meta = {
         "format": FORMAT,
@@ -198,14 +261,15 @@ def generate(
         "sim": asdict(sim),
         "camera": camera.to_dict(),
         "gripper": asdict(GripperSpec()),
+        "scene": ranges.to_dict(),
         "generate": asdict(cfg),
         "generation_seconds": round(seconds, 1),
-        "simulation_seconds": round(t_sim, 1),
+        "resumed_sequences": cfg.sequences - len(todo),
         "sequences": [
             {
                 "name": d.name,
                 "index": i,
-                "split": "val" if i == held_out else "train",
+                "split": "val" if i >= first_val else "train",
                 "seed": sequence_seed(cfg.seed, i),
                 "frames": cfg.frames,
                 "camera": with_camera[i],
@@ -215,6 +279,16 @@ def generate(
     }
     (out / "dataset.json").write_text(json.dumps(meta, indent=2))
     return meta
+
+
+def _finish_sequence(d: Path, clouds: dict[int, list[np.ndarray]] | None) -> None:
+    """Write a sequence's camera clouds (chunks in frame order), then mark it done."""
+    if clouds is not None:
+        per_frame = [c for s in sorted(clouds) for c in clouds[s]]
+        offsets = np.concatenate([[0], np.cumsum([len(c) for c in per_frame])]).astype(np.int64)
+        np.save(d / "camera_points.npy", np.concatenate(per_frame).astype(np.float32))
+        np.save(d / "camera_offsets.npy", offsets)
+    (d / "done.json").write_text(json.dumps({"complete": True}))
 
 
 class Sequence:
@@ -244,6 +318,12 @@ class Sequence:
         s = np.asarray(self._surface[f], dtype=np.float32)
         n = s[:, 3:]
         return s[:, :3], n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    @cached_property
+    def scene(self) -> Scene:
+        """The episode's scene (v1 folders: the fixed scene)."""
+        path = self.directory / "scene.json"
+        return Scene.from_dict(json.loads(path.read_text())) if path.exists() else Scene()
 
     @property
     def has_camera(self) -> bool:
@@ -297,9 +377,9 @@ class BandDataset:
                 f"no dataset at {self.root} (missing dataset.json); run `parco data generate --out DIR` first"
             )
         self.meta = json.loads(path.read_text())
-        if self.meta.get("format") != FORMAT or self.meta.get("version") != VERSION:
+        if self.meta.get("format") != FORMAT or self.meta.get("version") not in READABLE_VERSIONS:
             raise ValueError(
-                f"{path}: expected {FORMAT} v{VERSION}, got "
+                f"{path}: expected {FORMAT} v{'/v'.join(map(str, READABLE_VERSIONS))}, got "
                 f"{self.meta.get('format')} v{self.meta.get('version')}"
             )
         self.frame = ModelFrame.from_dict(self.meta["frame"])
