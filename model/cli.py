@@ -18,6 +18,10 @@ def _data_generate(args: argparse.Namespace) -> None:
         surface_points=args.surface_points,
         camera=args.camera,
         workers=args.workers,
+        scene=args.scene,
+        val_sequences=args.val_sequences,
+        store_points=args.store_points,
+        chunk=args.chunk,
     )
     meta = generate(args.out, cfg, progress=not args.quiet)
     print(
@@ -65,9 +69,28 @@ def _train(args: argparse.Namespace) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> None:
+    if args.bundle or args.url:
+        from model.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
+
+        backend = EngineBackend(args.bundle) if args.bundle else HttpBackend(args.url)
+        kinds = tuple(args.observations or ("camera", "masking"))
+        cfg = ServedEvalConfig(
+            resolution=args.resolution,
+            stride=args.stride or 4,
+            observations=kinds,
+            split=args.split,
+            max_windows=args.max_windows,
+        )
+        summary = evaluate_served(backend, args.data, args.out, cfg, progress=not args.quiet)
+        print(json.dumps(summary, indent=2))
+        return
     from model.evaluate import EvalConfig, evaluate
 
-    cfg = EvalConfig(resolution=args.resolution, stride=args.stride, observations=tuple(args.observations))
+    cfg = EvalConfig(
+        resolution=args.resolution,
+        stride=args.stride or 20,
+        observations=tuple(args.observations or ("masking", "camera")),
+    )
     summary = evaluate(
         args.checkpoint,
         args.data,
@@ -88,7 +111,26 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = data.add_subparsers(dest="data_command", required=True)
     g = dsub.add_parser("generate", help="simulate sequences and write a dataset folder")
     g.add_argument("--out", default="data/default", help="output folder (default: data/default)")
-    g.add_argument("--sequences", type=int, default=5, help="number of sequences; the last is held out")
+    g.add_argument(
+        "--sequences",
+        type=int,
+        default=5,
+        help="number of sequences (at least 2); the last --val-sequences are held out",
+    )
+    g.add_argument(
+        "--val-sequences", type=int, default=1, help="sequences held out for validation (default 1)"
+    )
+    g.add_argument(
+        "--scene",
+        choices=["fixed", "broad", "shifted"],
+        default="fixed",
+        help="per-episode scene ranges: fixed (default band, fixed camera), broad (training "
+        "distribution: sizes, poses, cameras, strays), shifted (outside it)",
+    )
+    g.add_argument(
+        "--store-points", type=int, default=0, help="keep at most this many camera points per frame (0: all)"
+    )
+    g.add_argument("--chunk", type=int, default=50, help="frames per work item")
     g.add_argument("--frames", type=int, default=2000, help="frames per sequence")
     g.add_argument("--seed", type=int, default=0, help="master seed")
     g.add_argument("--surface-points", type=int, default=8192, help="complete-cloud samples per frame")
@@ -119,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_data_stats)
 
     t = sub.add_parser("train", help="train ParCo-SDF, its no-temporal ablation or the INR-DOM baseline")
-    t.add_argument("--preset", choices=["cpu", "paper"], default="cpu", help="named config preset")
+    t.add_argument("--preset", choices=["cpu", "broad", "paper"], default="cpu", help="named config preset")
     t.add_argument("--method", choices=["parco", "parco_no_temporal", "inr_dom"], default="parco")
     t.add_argument("--data", default="data/default", help="dataset folder")
     t.add_argument("--out", default=None, help="run folder (default: runs/METHOD)")
@@ -137,13 +179,31 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
-    e = sub.add_parser("evaluate", help="TSR, Chamfer and F-score of checkpoints on the held-out sequence")
-    e.add_argument("--checkpoint", nargs="+", required=True, help="one or more checkpoints (.pt)")
+    e = sub.add_parser(
+        "evaluate",
+        help="TSR, Chamfer and F-score on held-out data: of torch checkpoints, or through the served path",
+    )
+    what = e.add_mutually_exclusive_group(required=True)
+    what.add_argument("--checkpoint", nargs="+", help="one or more torch checkpoints (.pt)")
+    what.add_argument("--bundle", help="an exported bundle folder, run in the service's engine in-process")
+    what.add_argument("--url", help="a running service (e.g. http://127.0.0.1:8000), through the client")
     e.add_argument("--data", default="data/default", help="dataset folder")
     e.add_argument("--out", default="runs/eval", help="output folder")
     e.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution")
-    e.add_argument("--stride", type=int, default=20, help="evaluate every n-th held-out window")
-    e.add_argument("--observations", nargs="+", choices=["masking", "camera"], default=["masking", "camera"])
+    e.add_argument(
+        "--stride", type=int, default=None, help="every n-th window (default 20 checkpoints, 4 served)"
+    )
+    e.add_argument("--split", default="val", help="served path: the dataset split scored (default val)")
+    e.add_argument(
+        "--max-windows", type=int, default=0, help="served path: at most this many windows per kind"
+    )
+    e.add_argument(
+        "--observations",
+        nargs="+",
+        choices=["masking", "camera"],
+        default=None,
+        help="observation kinds (default: masking camera)",
+    )
     e.add_argument("--device", default="cpu", help="torch device")
     e.add_argument("--no-charts", action="store_true", help="skip the chart and the coloured meshes")
     e.add_argument("--quiet", action="store_true", help="no progress bar")

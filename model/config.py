@@ -157,12 +157,27 @@ class DataConfig:
     """Off-surface queries per sample for L_eik: half uniform in the domain, half near the surface."""
     near_std: float = 0.05
     """Std (model units) of the Gaussian offset of the near-surface half of the off-surface queries."""
+    chord_share: float = 0.0
+    """Ours: share of the off-surface queries placed on chords between random centerline points (the
+    ring's hole, gaps between strands; ``losses.sample_chords``). Needs the exact SDF to be useful."""
     domain_half_extent: float = 1.6
     """Half side of the cubic model domain (model units); equals ModelFrame.half_extent."""
     augment_rotate: bool = False
     """Training only: turn each window by a random angle about the vertical axis (ours, not the paper's)."""
     augment_mirror: bool = False
     """Training only: mirror each window through a vertical plane with probability 1/2 (ours)."""
+    observation: Literal["masking", "camera", "mixed"] = "masking"
+    """Training observations: the paper's masking, the dataset's depth cameras, or a per-window mix."""
+    camera_share: float = 0.5
+    """Share of camera windows in "mixed" training."""
+    canonical: bool = False
+    """Ours: every window in the canonical frame the engine uses, centred on the coordinate-wise
+    median of its newest observation (``observation_anchor``) and cropped to the domain around it.
+    Off: the dataset's fixed frame (format v1 models)."""
+    anchor_jitter: float = 0.0
+    """Training only: uniform offset of the canonical centre in a ball of this radius (model units)."""
+    augment_rotate_any: bool = False
+    """Training only: turn each window by a uniformly random 3D rotation (rotation invariance learned)."""
 
 
 @dataclass
@@ -298,7 +313,26 @@ def cpu() -> ParcoConfig:
     return cfg.validate()
 
 
-PRESETS: dict[str, typing.Callable[[], ParcoConfig]] = {"paper": paper, "cpu": cpu}
+def broad() -> ParcoConfig:
+    """The ``cpu`` preset for the broad (format v2) data the served default is trained on: windows in
+    the canonical frame (centred on the newest observation's median, any 3D rotation, the centre
+    jittered by 1 cm), half camera and half masking observations, a quarter of the off-surface queries
+    on centerline chords (where the genus is decided), and a longer schedule."""
+    cfg = cpu()
+    cfg.data = dataclasses.replace(
+        cfg.data,
+        observation="mixed",
+        camera_share=0.5,
+        canonical=True,
+        anchor_jitter=0.067,
+        augment_rotate_any=True,
+        chord_share=0.25,
+    )
+    cfg.train = dataclasses.replace(cfg.train, steps=12000, warmup_steps=300, ckpt_interval=250)
+    return cfg.validate()
+
+
+PRESETS: dict[str, typing.Callable[[], ParcoConfig]] = {"paper": paper, "cpu": cpu, "broad": broad}
 
 
 def get_preset(name: str, method: str = "parco") -> ParcoConfig:

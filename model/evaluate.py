@@ -20,6 +20,7 @@ Writes ``frames.csv`` (one row per method, observation kind and frame), ``summar
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -33,14 +34,15 @@ from tqdm import tqdm
 from model.checkpoint import load_model
 from model.config import ParcoConfig
 from model.data.actions import ActionKind
-from model.data.dataset import BandDataset, Sequence
-from model.data.windows import WindowConfig, WindowDataset
+from model.data.dataset import BandDataset
+from model.data.windows import WindowDataset
 from model.geometry.frames import ModelFrame
 from model.geometry.mesh import Mesh
 from model.geometry.meshing import MeshingStats, mesh_sdf
-from model.geometry.metrics import chamfer_distance, fscore, nearest_distances
+from model.geometry.metrics import nearest_distances
+from model.scoring import item_truth, scene_tilt_deg, score_mesh, summarise
+from model.train import window_config
 
-FSCORE_MM = 5.0
 OBSERVATIONS = ("masking", "camera")
 METHOD_LABELS = {"parco": "ParCo-SDF", "parco_no_temporal": "ParCo-SDF$^{-T}$", "inr_dom": "INR-DOM (ours)"}
 
@@ -66,37 +68,6 @@ def reconstruct_window(
     with torch.no_grad():
         z = model.encode(torch.from_numpy(observations)[None].to(device))
     return mesh_sdf(torch_sdf_fn(model, z, device), frame, resolution)
-
-
-_GT_GENUS: dict[tuple[str, int, int], int] = {}
-
-
-def gt_genus(seq: Sequence, f: int, resolution: int) -> int:
-    key = (str(seq.directory), f, resolution)
-    if key not in _GT_GENUS:
-        _GT_GENUS[key] = seq.gt_mesh(f, resolution).topology.genus
-    return _GT_GENUS[key]
-
-
-def score_mesh(mesh: Mesh, seq: Sequence, f: int, resolution: int) -> dict[str, Any]:
-    """Per-frame metrics of a model-unit mesh against frame ``f``'s ground truth."""
-    genus_true = gt_genus(seq, f, resolution)
-    topo = mesh.topology if not mesh.is_empty else None
-    row: dict[str, Any] = {
-        "genus": topo.genus if topo else -1,
-        "gt_genus": genus_true,
-        "genus_match": bool(topo is not None and topo.genus == genus_true),
-        "components": topo.components if topo else 0,
-        "watertight": bool(topo.watertight) if topo else False,
-        "n_vertices": len(mesh.vertices),
-    }
-    if mesh.is_empty:
-        return {**row, "cd_mm": float("inf"), "fscore": 0.0}
-    mm = 1000.0 * seq.frame.scale
-    verts, cloud = mesh.vertices * mm, seq.surface(f)[0] * mm
-    row["cd_mm"] = float(chamfer_distance(verts, cloud))
-    row["fscore"] = float(fscore(verts, cloud, FSCORE_MM))
-    return row
 
 
 @dataclass(frozen=True)
@@ -133,13 +104,7 @@ def evaluate(
         method = mcfg.method
         summary["methods"][method] = {"checkpoint": str(ckpt), "step": blob["step"]}
         for kind in cfg.observations:
-            wcfg = WindowConfig(
-                window=mcfg.data.window,
-                obs_points=mcfg.data.points_per_frame,
-                surface_points=16,
-                observation=kind,
-                stride=cfg.stride,
-            )
+            wcfg = dataclasses.replace(window_config(mcfg, kind), surface_points=16, stride=cfg.stride)
             ds = WindowDataset(data, "val", wcfg, seed=cfg.seed)
             per = []
             t0 = time.perf_counter()
@@ -154,7 +119,8 @@ def evaluate(
                     "sequence": seq.index,
                     "frame": f,
                     "action": ActionKind(int(seq.state.action[f])).name.lower(),
-                    **score_mesh(mesh, seq, f, cfg.resolution),
+                    "tilt_deg": round(scene_tilt_deg(seq), 1),
+                    **score_mesh(mesh, item_truth(seq, item), data.frame, cfg.resolution),
                     "mesh_seconds": round(stats.seconds_total, 3),
                 }
                 per.append(row)
@@ -172,35 +138,6 @@ def evaluate(
     return summary
 
 
-def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
-    by_action = {
-        name: _scores([r for r in rows if r["action"] == name])
-        for name in sorted({r["action"] for r in rows})
-    }
-    return {
-        **_scores(rows),
-        "empty_meshes": int(np.sum(~np.isfinite([r["cd_mm"] for r in rows]))),
-        "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
-        "seconds": round(seconds, 1),
-        # TSR and CD per action label of the evaluated frame (where the failures are).
-        "by_action": {a: {k: v[k] for k in ("frames", "tsr", "cd_mm_mean")} for a, v in by_action.items()},
-    }
-
-
-def _scores(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """TSR, Chamfer (over the non-empty meshes) and F-score of a set of per-frame rows."""
-    cd = np.array([r["cd_mm"] for r in rows])
-    finite = cd[np.isfinite(cd)]
-    return {
-        "frames": len(rows),
-        "tsr": float(np.mean([r["genus_match"] for r in rows])),
-        "cd_mm_mean": float(finite.mean()) if len(finite) else float("inf"),
-        "cd_mm_std": float(finite.std()) if len(finite) else float("nan"),
-        "cd_mm_median": float(np.median(finite)) if len(finite) else float("inf"),
-        "fscore_5mm": float(np.mean([r["fscore"] for r in rows])),
-    }
-
-
 def write_error_meshes(
     model: torch.nn.Module,
     mcfg: ParcoConfig,
@@ -213,17 +150,8 @@ def write_error_meshes(
     """A few held-out reconstructions (world meters) coloured by per-vertex error, like the paper's
     qualitative figure: blue = on the true surface, red = 10 mm or more away."""
     out.mkdir(parents=True, exist_ok=True)
-    ds = WindowDataset(
-        data,
-        "val",
-        WindowConfig(
-            window=mcfg.data.window,
-            obs_points=mcfg.data.points_per_frame,
-            surface_points=16,
-            observation="masking",
-        ),
-        seed=cfg.seed,
-    )
+    wcfg = dataclasses.replace(window_config(mcfg, "masking"), surface_points=16)
+    ds = WindowDataset(data, "val", wcfg, seed=cfg.seed)
     for i in np.linspace(0, len(ds) - 1, n).astype(int):
         item = ds[int(i)]
         seq = data.sequences[int(item["sequence"])]
@@ -231,8 +159,15 @@ def write_error_meshes(
         mesh, _ = reconstruct_window(model, item["observations"], data.frame, cfg.resolution, device)
         if mesh.is_empty:
             continue
-        err_mm = nearest_distances(mesh.vertices, seq.surface(f)[0]) * 1000.0 * data.frame.scale
-        world = mesh.transformed(data.frame.scale, np.asarray(data.frame.center)).colored_by(
+        truth = item_truth(seq, item)
+        err_mm = nearest_distances(mesh.vertices, truth.cloud) * truth.mm_per_unit
+        # Back to the dataset's model units (x = R^T (x' + centre)), then to world meters.
+        r = item.get("rotation", np.eye(3)).astype(np.float64)
+        c = item.get("centre", np.zeros(3)).astype(np.float64)
+        verts = (mesh.vertices.astype(np.float64) + c) @ r
+        normals = mesh.vertex_normals.astype(np.float64) @ r if mesh.vertex_normals is not None else None
+        back = Mesh(verts, mesh.faces, normals)
+        world = back.transformed(data.frame.scale, np.asarray(data.frame.center)).colored_by(
             err_mm, 0.0, 10.0
         )
         (out / f"{mcfg.method}_seq{seq.index}_f{f:04d}.glb").write_bytes(world.to_glb())

@@ -132,3 +132,26 @@ def sample_offsurface(
     near = torch.gather(sp, 1, pick.unsqueeze(-1).expand(-1, -1, 3)) + noise
     x = torch.cat([uni, near], dim=1).clamp(-domain_half_extent, domain_half_extent)
     return x.to(surface_points.device)
+
+
+def sample_chords(
+    centerline: torch.Tensor, n: int, near_std: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """(B, M, 3) dense centerlines -> (B, n, 3) queries where topology is decided: points on chords
+    between random pairs of centerline points (plus N(0, near_std^2) noise).
+
+    A chord across the ring crosses its hole; one between two nearly touching strands crosses the gap
+    between them. Both are a tiny share of a uniform sample of the domain, yet a hole that closes or
+    a gap that fills changes the genus; with the exact SDF supervising these queries the field learns
+    where the band is not. Sampled on the generator's device, returned on ``centerline``'s device.
+    """
+    B, M, _ = centerline.shape
+    dev = generator.device if generator is not None else torch.device("cpu")
+    c = centerline.to(dev)
+    i = torch.randint(M, (B, n), generator=generator, device=dev)
+    j = torch.randint(M, (B, n), generator=generator, device=dev)
+    t = torch.rand(B, n, 1, generator=generator, device=dev)
+    a = torch.gather(c, 1, i.unsqueeze(-1).expand(-1, -1, 3))
+    b = torch.gather(c, 1, j.unsqueeze(-1).expand(-1, -1, 3))
+    x = a + t * (b - a) + torch.randn(B, n, 3, generator=generator, device=dev) * near_std
+    return x.to(centerline.device)

@@ -31,7 +31,7 @@ from model.data.dataset import BandDataset
 from model.data.windows import WindowConfig, WindowDataset
 from model.geometry.frames import ModelFrame
 from model.geometry.tube import Tube
-from model.losses import sample_offsurface, sdf_losses
+from model.losses import sample_chords, sample_offsurface, sdf_losses
 from model.network import build_model, count_parameters
 
 # Settings a resumed run may change: how long it runs, how often it reports, where it runs.
@@ -46,13 +46,19 @@ def _resume_key(cfg: ParcoConfig) -> dict[str, Any]:
 
 def window_config(cfg: ParcoConfig, observation: str = "masking", augment: bool = False) -> WindowConfig:
     """The data layout a config trains on (``augment``: with its training-only symmetry augmentation)."""
+    d = cfg.data
     return WindowConfig(
-        window=cfg.data.window,
-        obs_points=cfg.data.points_per_frame,
-        surface_points=cfg.data.surface_points,
+        window=d.window,
+        obs_points=d.points_per_frame,
+        surface_points=d.surface_points,
         observation=observation,
-        rotate=augment and cfg.data.augment_rotate,
-        mirror=augment and cfg.data.augment_mirror,
+        rotate=augment and d.augment_rotate,
+        mirror=augment and d.augment_mirror,
+        camera_share=d.camera_share,
+        canonical=d.canonical,
+        anchor_jitter=d.anchor_jitter if augment else 0.0,
+        rotate_any=augment and d.augment_rotate_any,
+        domain_half_extent=d.domain_half_extent,
     )
 
 
@@ -102,9 +108,14 @@ def add_queries(batch: dict[str, torch.Tensor], cfg: ParcoConfig, seed: int) -> 
     """Off-surface queries for a batch (and their exact SDF when the loss uses it), seeded."""
     gen = torch.Generator().manual_seed(seed)
     d = cfg.data
+    n_chord = round(d.chord_share * d.offsurface_points)
     batch["offsurface"] = sample_offsurface(
-        batch["surface_points"], d.offsurface_points, d.domain_half_extent, d.near_std, gen
+        batch["surface_points"], d.offsurface_points - n_chord, d.domain_half_extent, d.near_std, gen
     )
+    if n_chord:
+        chords = sample_chords(batch["centerline"], n_chord, d.near_std, gen)
+        chords = chords.clamp(-d.domain_half_extent, d.domain_half_extent)
+        batch["offsurface"] = torch.cat([batch["offsurface"], chords], dim=1)
     if cfg.loss.lambda_sdf > 0:
         batch["sdf_gt"] = exact_sdf(batch["centerline"], batch["centerline_radii"], batch["offsurface"])
     return batch
@@ -154,7 +165,8 @@ class Validator:
         self.mesh_idx = self.loss_idx[:: max(1, self.n_loss // self.n_mesh)][: self.n_mesh]
 
     def __call__(self, model: torch.nn.Module, device: torch.device) -> dict[str, float]:
-        from model.evaluate import reconstruct_window, score_mesh
+        from model.evaluate import reconstruct_window
+        from model.scoring import item_truth, score_mesh
 
         model.eval()
         self.ds.epoch = 0
@@ -170,7 +182,7 @@ class Validator:
             item = self.ds[int(i)]
             seq = self.ds.data.sequences[int(item["sequence"])]
             mesh, _ = reconstruct_window(model, item["observations"], self.frame, self.resolution, device)
-            scores.append(score_mesh(mesh, seq, int(item["frame"]), self.resolution))
+            scores.append(score_mesh(mesh, item_truth(seq, item), self.frame, self.resolution))
         out["val_cd_mm"] = float(np.mean([s["cd_mm"] for s in scores]))
         out["val_genus_match"] = float(np.mean([s["genus_match"] for s in scores]))
         model.train()
@@ -238,8 +250,12 @@ def train(
         torch.set_num_threads(cfg.train.num_threads)
     torch.manual_seed(cfg.train.seed)
     data = BandDataset(data_dir)
-    train_ds = WindowDataset(data, "train", window_config(cfg, augment=True), seed=cfg.train.seed)
-    val_ds = WindowDataset(data, "val", window_config(cfg), seed=cfg.train.seed + 1)
+    train_ds = WindowDataset(
+        data, "train", window_config(cfg, cfg.data.observation, augment=True), seed=cfg.train.seed
+    )
+    # Validation sees what serving sees: camera clouds where the data has them, in the training frame.
+    val_kind = "camera" if cfg.data.observation != "masking" else "masking"
+    val_ds = WindowDataset(data, "val", window_config(cfg, val_kind), seed=cfg.train.seed + 1)
     model = build_model(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     start, best = 0, math.inf

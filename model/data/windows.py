@@ -15,6 +15,7 @@ import numpy as np
 
 from model.data.dataset import BandDataset, Sequence
 from model.data.observe import MaskingConfig, mask_augment
+from model.geometry.frames import observation_anchor
 from model.geometry.sampling import fixed_count
 
 
@@ -29,7 +30,20 @@ class WindowConfig:
     surface_points: int = 2048
     """Complete-cloud points per target (subset of the stored cloud)."""
     observation: str = "masking"
-    """'masking' (the paper's augmentation) or 'camera' (the fixed depth camera)."""
+    """'masking' (the paper's augmentation), 'camera' (the dataset's depth cameras) or 'mixed' (per
+    window, the camera with probability ``camera_share``, else masking)."""
+    camera_share: float = 0.5
+    """Share of camera windows when ``observation == 'mixed'``."""
+    canonical: bool = False
+    """Centre the window on ``observation_anchor`` of its newest observation (the engine's canonical
+    frame) and drop points outside the model domain around it, as the engine does."""
+    anchor_jitter: float = 0.0
+    """Training only: move that centre by a uniform offset in a ball of this radius (model units), so
+    the network tolerates a streaming session keeping its anchor while the band moves a little."""
+    rotate_any: bool = False
+    """Turn the whole window by a uniformly random 3D rotation (before anchoring)."""
+    domain_half_extent: float = 1.6
+    """Half side of the model domain (model units), for the canonical crop."""
     stride: int = 1
     """Step between consecutive window ends."""
     min_obs_points: int = 16
@@ -53,8 +67,8 @@ class WindowDataset:
         seed: int = 0,
         frames: slice | None = None,
     ):
-        if cfg.observation not in ("masking", "camera"):
-            raise ValueError(f"observation must be 'masking' or 'camera', got {cfg.observation!r}")
+        if cfg.observation not in ("masking", "camera", "mixed"):
+            raise ValueError(f"observation must be 'masking', 'camera' or 'mixed', got {cfg.observation!r}")
         self.data = data
         self.cfg = cfg
         self.seed = seed
@@ -62,7 +76,7 @@ class WindowDataset:
         self.sequences: list[Sequence] = data.split(split)
         if not self.sequences:
             raise ValueError(f"split {split!r} has no sequences")
-        if cfg.observation == "camera" and not all(s.has_camera for s in self.sequences):
+        if cfg.observation in ("camera", "mixed") and not all(s.has_camera for s in self.sequences):
             raise ValueError(f"split {split!r} lacks camera observations")
         ends = []
         for s in self.sequences:
@@ -76,14 +90,16 @@ class WindowDataset:
     def __len__(self) -> int:
         return len(self.index)
 
-    def observation(self, seq: Sequence, f: int, rng: np.random.Generator) -> np.ndarray:
+    def observation(self, seq: Sequence, f: int, rng: np.random.Generator, kind: str | None = None) -> np.ndarray:
         """The raw partial cloud of frame ``f`` in model units (M, 3)."""
-        if self.cfg.observation == "camera":
+        if (kind or self.cfg.observation) == "camera":
             return self.data.frame.to_model(seq.camera_points(f))
         pts, nrm = seq.surface(f)
         return mask_augment(pts, nrm, rng, self.cfg.masking).points
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        if self.cfg.canonical or self.cfg.rotate_any or self.cfg.observation == "mixed":
+            return self._canonical_item(i)
         si, t = (int(v) for v in self.index[i])
         seq = self._by_index[si]
         rng = np.random.default_rng([self.seed, self.epoch, i])
@@ -117,6 +133,63 @@ class WindowDataset:
             item = symmetry_transform(item, self._symmetry(rng))
         return item
 
+    def _canonical_item(self, i: int) -> dict[str, np.ndarray]:
+        """A window as the engine sees one: raw clouds (optionally turned by a random rotation),
+        centred on the newest cloud's anchor, cropped to the domain, brought to the point count.
+
+        Everything (observations, target cloud, normals, centerline) is moved by the same rigid
+        motion, so the targets stay exact. ``centre`` records the anchor in the dataset's model units
+        and ``rotation`` the turn, so a sample maps back: x_dataset = R^T (x + centre)."""
+        cfg = self.cfg
+        si, t = (int(v) for v in self.index[i])
+        seq = self._by_index[si]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        kind = cfg.observation
+        if kind == "mixed":
+            kind = "camera" if rng.random() < cfg.camera_share else "masking"
+        r = random_rotation(rng) if cfg.rotate_any else np.eye(3)
+        raw = [self.observation(seq, f, rng, kind) @ r.T for f in range(t - cfg.window + 1, t + 1)]
+        g = t - cfg.window
+        while len(raw[-1]) < cfg.min_obs_points and g >= 0:  # the newest frame must anchor the window
+            raw[-1] = self.observation(seq, g, rng, kind) @ r.T
+            g -= 1
+        centre = observation_anchor(raw[-1]) if cfg.canonical and len(raw[-1]) else np.zeros(3)
+        if cfg.anchor_jitter > 0:
+            v = rng.normal(size=3)
+            centre = centre + v / np.linalg.norm(v) * cfg.anchor_jitter * rng.uniform() ** (1 / 3)
+        h = cfg.domain_half_extent
+        obs, last_good = [], None
+        for pts in raw:
+            pts = pts - centre
+            if cfg.canonical:
+                pts = pts[np.all(np.abs(pts) <= h, axis=1)]
+            if len(pts) >= cfg.min_obs_points:
+                last_good = pts
+            elif last_good is not None:
+                pts = last_good
+            elif not len(pts):
+                pts = np.zeros((1, 3))  # nothing seen at all: the encoder gets one point at the anchor
+            obs.append(fixed_count(pts, cfg.obs_points, rng))
+        # Frames before the first usable one repeat it (the engine's windows only hold usable frames).
+        first = next((k for k, o in enumerate(obs) if len(np.unique(o, axis=0)) >= cfg.min_obs_points), None)
+        if first:
+            obs[:first] = [obs[first]] * first
+        surf, nrm = seq.surface(t)
+        pick = rng.choice(len(surf), size=min(cfg.surface_points, len(surf)), replace=False)
+        tube = seq.tube(t)
+        return {
+            "observations": np.stack(obs).astype(np.float32),  # (T, N, 3)
+            "surface_points": (surf[pick] @ r.T - centre).astype(np.float32),  # (S, 3)
+            "surface_normals": (nrm[pick] @ r.T).astype(np.float32),  # (S, 3)
+            "centerline": (tube.points @ r.T - centre).astype(np.float32),  # (M, 3)
+            "centerline_radii": tube.radii.astype(np.float32),  # (M,)
+            "sequence": np.int64(si),
+            "frame": np.int64(t),
+            "centre": centre.astype(np.float32),  # (3,) dataset model units (after the rotation)
+            "rotation": r.astype(np.float32),  # (3, 3)
+            "camera": np.bool_(kind == "camera"),
+        }
+
     def _symmetry(self, rng: np.random.Generator) -> np.ndarray:
         """A random 3x3 orthogonal map that keeps the table plane and the up axis (drawn last, so
         windows without it are identical to those of a config that never had it)."""
@@ -127,6 +200,19 @@ class WindowDataset:
         if self.cfg.mirror and rng.random() < 0.5:
             m = m @ np.diag([-1.0, 1.0, 1.0])
         return m
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation matrix uniform on SO(3) (a normalised Gaussian quaternion)."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def symmetry_transform(item: dict[str, np.ndarray], m: np.ndarray) -> dict[str, np.ndarray]:

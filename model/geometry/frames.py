@@ -68,4 +68,23 @@ class ModelFrame:
 
 DEFAULT_FRAME = ModelFrame()
 
-__all__ = ["DEFAULT_FRAME", "ModelFrame", "asdict"]
+ANCHORS = ("fixed", "observed_median")
+"""How a window's model frame is placed: at the frame's fixed ``center`` (format v1 models), or at
+``observation_anchor`` of the window's newest observation (the canonical frame of v2 models)."""
+
+
+def observation_anchor(points: np.ndarray) -> np.ndarray:
+    """The canonical frame's origin for a cloud (M, 3): its coordinate-wise median, float64.
+
+    The one implementation used by training windows and by the engine. The median commutes with
+    translation and scaling (so it is the same function in meters and in model units) and ignores
+    up to half of the points being strays; it is biased towards the visible side of the band, the
+    same way in training and serving, and the network learns that offset.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if not len(p):
+        raise ValueError("cannot anchor an empty cloud")
+    return np.median(p, axis=0)
+
+
+__all__ = ["ANCHORS", "DEFAULT_FRAME", "ModelFrame", "asdict", "observation_anchor"]

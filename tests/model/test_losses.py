@@ -198,3 +198,41 @@ def test_few_training_steps_lower_the_loss(method):
         opt.step()
     after = evaluate()
     assert after < 0.5 * before, (before, after)
+
+
+def test_chord_queries_cross_the_ring_hole():
+    import math
+
+    from model.losses import sample_chords
+
+    # A ring of radius 1 in the xy plane: chords between its points fill the disc (the hole).
+    phi = torch.linspace(0, 2 * math.pi, 193)[:-1]
+    ring = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], dim=1)[None].repeat(2, 1, 1)
+    g = torch.Generator().manual_seed(0)
+    q = sample_chords(ring, 4000, 0.0, g)
+    assert q.shape == (2, 4000, 3)
+    assert torch.all(q[..., 2].abs() < 1e-6)  # on the ring's plane without noise
+    r = q[..., :2].norm(dim=-1)
+    assert torch.all(r <= 1.0 + 1e-5)
+    assert (r < 0.5).float().mean() > 0.1  # deep inside the hole, not only near the tube
+    noisy = sample_chords(ring, 4000, 0.05, torch.Generator().manual_seed(0))
+    assert 0.03 < (noisy - q).std() < 0.07
+
+
+def test_training_queries_include_chords_with_exact_sdf():
+    from model.config import apply_overrides, get_preset
+    from model.train import add_queries
+
+    cfg = apply_overrides(get_preset("broad"), ["data.offsurface_points=64"])
+    phi = torch.linspace(0, 2 * 3.14159, 97)[:-1]
+    ring = torch.stack([phi.cos(), phi.sin(), torch.zeros_like(phi)], dim=1)[None] * 0.5
+    batch = {
+        "surface_points": ring.clone(),
+        "centerline": ring.clone(),
+        "centerline_radii": torch.full((1, 96), 0.1),
+    }
+    out = add_queries(batch, cfg, seed=3)
+    assert out["offsurface"].shape == (1, 64, 3) and out["sdf_gt"].shape == (1, 64)
+    chords = out["offsurface"][0, -16:]  # the last quarter
+    assert (chords[:, :2].norm(dim=-1) < 0.35).any()  # reaches into the hole (tube: 0.4 .. 0.6)
+    assert (out["sdf_gt"][0, -16:] > 0).float().mean() > 0.3  # largely outside the band

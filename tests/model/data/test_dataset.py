@@ -21,7 +21,8 @@ def tiny(tmp_path_factory):
 
 def test_generate_writes_the_documented_format(tiny):
     meta = json.loads((tiny / "dataset.json").read_text())
-    assert meta["format"] == "parco-band" and meta["version"] == 1
+    assert meta["format"] == "parco-band" and meta["version"] == 2
+    assert meta["scene"]["name"] == "fixed"
     assert [s["split"] for s in meta["sequences"]] == ["train", "val"]
     assert [s["camera"] for s in meta["sequences"]] == [False, True]
     ds = BandDataset(tiny)
@@ -120,3 +121,97 @@ def test_training_augments_and_validation_does_not():
     assert window_config(cfg, augment=True).rotate and window_config(cfg, augment=True).mirror
     assert not window_config(cfg).rotate and not window_config(cfg).mirror
     assert not window_config(get_preset("cpu"), augment=True).rotate
+
+
+@pytest.fixture(scope="module")
+def broad(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "broad"
+    cfg = GenerateConfig(
+        sequences=4, frames=6, seed=11, surface_points=1024, workers=1, chunk=6, scene="broad",
+        camera="all", val_sequences=2, store_points=1500,
+    )
+    generate(out, cfg, progress=False)
+    return out, cfg
+
+
+def test_broad_episodes_vary_size_pose_and_camera(broad):
+    from model.data.camera import DepthCamera
+    from model.data.scenes import BROAD
+
+    out, _ = broad
+    ds = BandDataset(out)
+    assert [s.split for s in ds.sequences] == ["train", "train", "val", "val"]
+    scenes = [s.scene for s in ds.sequences]
+    eyes = {tuple(np.round(s.camera["eye"], 3)) for s in scenes}
+    assert len(eyes) == 4  # a camera per episode
+    for seq, sc in zip(ds.sequences, scenes, strict=True):
+        assert BROAD.band_scale[0] <= sc.band_scale <= BROAD.band_scale[1]
+        assert BROAD.tube_scale[0] <= sc.tube_scale <= BROAD.tube_scale[1]
+        r = np.asarray(sc.rotation)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-9)
+        tilt = np.degrees(np.arccos(np.clip(r[2, 2], -1, 1)))
+        assert tilt <= BROAD.tilt_deg[1] + 1e-6
+        # Radii are the scaled rest tube under the thinning law (compressed parts a little thicker).
+        ratio = seq.state.radii / (0.025 * sc.band_scale * sc.tube_scale)
+        assert 0.7 < ratio.min() and ratio.max() < 1.1
+        # The stored complete cloud lies on the moved, scaled tube.
+        pts, _ = seq.surface(3)
+        assert np.abs(seq.tube(3).sdf(pts)).max() < 3e-3
+        cam = DepthCamera.from_dict(sc.camera)
+        cloud = seq.camera_points(3)
+        assert 0 < len(cloud) <= 1500
+        # Most of the cloud is on the band (strays are at most 5 %, depth noise at most 3 mm x growth).
+        d = np.abs(seq.tube(3, model_units=False).sdf(cloud.astype(np.float64)))
+        assert np.mean(d < 0.01) > 0.9
+        assert cam.table_z is None
+
+
+def test_generation_resumes_and_refuses_other_settings(broad, tmp_path):
+    import dataclasses
+    import shutil
+
+    out, cfg = broad
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # Lose one episode: a rerun recomputes only that one, identically.
+    shutil.rmtree(copy / "seq_001")
+    meta = generate(copy, cfg, progress=False)
+    assert meta["resumed_sequences"] == 3
+    a, b = BandDataset(out).sequences[1], BandDataset(copy).sequences[1]
+    np.testing.assert_array_equal(a.state.nodes, b.state.nodes)
+    np.testing.assert_array_equal(a.camera_points(2), b.camera_points(2))
+    with pytest.raises(ValueError, match="other settings"):
+        generate(copy, dataclasses.replace(cfg, seed=12), progress=False)
+
+
+def test_canonical_windows_are_centred_rotated_and_exact(broad):
+    from model.geometry.frames import observation_anchor
+    from model.geometry.tube import Tube
+
+    out, _ = broad
+    ds = BandDataset(out)
+    cfg = WindowConfig(window=3, obs_points=128, surface_points=256, observation="mixed",
+                       canonical=True, rotate_any=True)
+    wd = WindowDataset(ds, "train", cfg, seed=2)
+    kinds = set()
+    for i in range(len(wd)):
+        item = wd[i]
+        kinds.add(bool(item["camera"]))
+        r, c = item["rotation"].astype(np.float64), item["centre"].astype(np.float64)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-5)
+        assert np.all(np.abs(item["observations"]) <= 1.6 + 1e-5)  # cropped to the domain
+        # Exact targets in the window's frame: the cloud is on the moved tube, normals its gradient.
+        tube = Tube(item["centerline"].astype(np.float64), item["centerline_radii"].astype(np.float64))
+        d, n = tube.sdf_and_normal(item["surface_points"].astype(np.float64))
+        assert np.abs(d).max() < 3e-3
+        assert np.mean(np.sum(n * item["surface_normals"], axis=1)) > 0.99
+        # The centre is the anchor of the newest raw (turned) cloud: mapping back recovers the truth.
+        seq = ds.sequences[int(item["sequence"])]
+        back = (item["centerline"].astype(np.float64) + c) @ r
+        np.testing.assert_allclose(back, seq.tube(int(item["frame"])).points, atol=1e-4)
+    assert kinds == {True, False} or len(wd) < 4
+    # Without jitter the newest observation's median sits at the origin (up to the crop and resample).
+    plain = WindowDataset(ds, "val", WindowConfig(window=2, obs_points=4096, canonical=True,
+                                                  observation="camera"), seed=0)
+    item = plain[0]
+    assert np.linalg.norm(observation_anchor(item["observations"][-1])) < 0.05

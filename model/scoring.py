@@ -1,0 +1,139 @@
+"""Scoring a reconstruction against the simulator's truth: one implementation for every path.
+
+Training-time validation, ``parco evaluate`` on torch checkpoints and the served-path evaluation
+(the engine in-process, or a running service over HTTP) all score a model-unit mesh with
+``score_mesh`` against a ``GroundTruth`` expressed in the frame that mesh was made in:
+
+- genus of the predicted mesh against the genus of the exact SDF's mesh over the same domain at the
+  same resolution; TSR = the share of frames that match;
+- Chamfer distance CD = 0.5 * (mean over mesh vertices of the distance to the nearest point of the
+  complete cloud P* + mean over P* of the distance to the nearest mesh vertex), in mm; an empty mesh
+  scores CD = inf, excluded from the CD mean and counted separately;
+- F-score at 5 mm between the same two point sets.
+
+Torch-free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from model.data.dataset import Sequence, ground_truth_mesh
+from model.geometry.frames import ModelFrame
+from model.geometry.mesh import Mesh
+from model.geometry.metrics import chamfer_distance, fscore
+from model.geometry.tube import Tube
+
+FSCORE_MM = 5.0
+
+
+@dataclass
+class GroundTruth:
+    """One frame's truth in the model units of the frame its prediction was meshed in."""
+
+    tube: Tube
+    """The exact band geometry (model units)."""
+    cloud: np.ndarray
+    """(S, 3) the complete cloud P* (model units)."""
+    mm_per_unit: float
+    """Millimetres per model unit."""
+    key: tuple | None = None
+    """Cache key of its genus (None: not cached, e.g. a window-specific frame)."""
+
+
+def frame_truth(seq: Sequence, f: int, rotation: np.ndarray | None = None, centre: np.ndarray | None = None):
+    """Frame ``f``'s truth in the dataset's model units, moved by x -> R x - centre (a window's
+    canonical frame) when given."""
+    tube, cloud = seq.tube(f), seq.surface(f)[0].astype(np.float64)
+    mm = 1000.0 * seq.frame.scale
+    if rotation is None and centre is None:
+        return GroundTruth(tube, cloud, mm, key=(str(seq.directory), f))
+    r = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
+    c = np.zeros(3) if centre is None else np.asarray(centre, np.float64)
+    return GroundTruth(Tube(tube.points @ r.T - c, tube.radii), cloud @ r.T - c, mm)
+
+
+def world_truth(seq: Sequence, f: int, frame: ModelFrame, center: np.ndarray) -> GroundTruth:
+    """Frame ``f``'s truth in the model units of ``frame`` centred on the world point ``center`` (m):
+    the frame the engine meshed a window in."""
+    world = seq.tube(f, model_units=False)
+    cloud = seq.frame.to_world(seq.surface(f)[0]).astype(np.float64)
+    c = np.asarray(center, np.float64)
+    return GroundTruth(world.transformed(frame.scale, c), (cloud - c) / frame.scale, 1000.0 * frame.scale)
+
+
+_GT_GENUS: dict[tuple, int] = {}
+
+
+def gt_genus(truth: GroundTruth, frame: ModelFrame, resolution: int) -> int:
+    """Genus of the exact SDF's mesh over the domain, at ``resolution`` (cached per frame when keyed)."""
+    key = None if truth.key is None else (*truth.key, resolution, frame.half_extent)
+    if key is not None and key in _GT_GENUS:
+        return _GT_GENUS[key]
+    genus = ground_truth_mesh(truth.tube, frame, resolution).topology.genus
+    if key is not None:
+        _GT_GENUS[key] = genus
+    return genus
+
+
+def score_mesh(mesh: Mesh, truth: GroundTruth, frame: ModelFrame, resolution: int) -> dict[str, Any]:
+    """Per-frame metrics of a model-unit mesh against the truth in the same model units."""
+    genus_true = gt_genus(truth, frame, resolution)
+    topo = mesh.topology if not mesh.is_empty else None
+    row: dict[str, Any] = {
+        "genus": topo.genus if topo else -1,
+        "gt_genus": genus_true,
+        "genus_match": bool(topo is not None and topo.genus == genus_true),
+        "components": topo.components if topo else 0,
+        "watertight": bool(topo.watertight) if topo else False,
+        "n_vertices": len(mesh.vertices),
+    }
+    if mesh.is_empty:
+        return {**row, "cd_mm": float("inf"), "fscore": 0.0}
+    verts, cloud = mesh.vertices * truth.mm_per_unit, truth.cloud * truth.mm_per_unit
+    row["cd_mm"] = float(chamfer_distance(verts, cloud))
+    row["fscore"] = float(fscore(verts, cloud, FSCORE_MM))
+    return row
+
+
+def item_truth(seq: Sequence, item: dict[str, np.ndarray]) -> GroundTruth:
+    """The truth of a window sample's target frame, in the sample's frame (canonical or the dataset's)."""
+    return frame_truth(seq, int(item["frame"]), item.get("rotation"), item.get("centre"))
+
+
+def scene_tilt_deg(seq: Sequence) -> float:
+    """Angle (degrees) between the episode's support normal and the world's up axis."""
+    r = np.asarray(seq.scene.rotation, np.float64)
+    return float(np.degrees(np.arccos(np.clip(r[2, 2], -1.0, 1.0))))
+
+
+def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+    by_action = {
+        name: _scores([r for r in rows if r["action"] == name])
+        for name in sorted({r["action"] for r in rows})
+    }
+    return {
+        **_scores(rows),
+        "empty_meshes": int(np.sum(~np.isfinite([r["cd_mm"] for r in rows]))),
+        "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
+        "seconds": round(seconds, 1),
+        # TSR and CD per action label of the evaluated frame (where the failures are).
+        "by_action": {a: {k: v[k] for k in ("frames", "tsr", "cd_mm_mean")} for a, v in by_action.items()},
+    }
+
+
+def _scores(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """TSR, Chamfer (over the non-empty meshes) and F-score of a set of per-frame rows."""
+    cd = np.array([r["cd_mm"] for r in rows])
+    finite = cd[np.isfinite(cd)]
+    return {
+        "frames": len(rows),
+        "tsr": float(np.mean([r["genus_match"] for r in rows])),
+        "cd_mm_mean": float(finite.mean()) if len(finite) else float("inf"),
+        "cd_mm_std": float(finite.std()) if len(finite) else float("nan"),
+        "cd_mm_median": float(np.median(finite)) if len(finite) else float("inf"),
+        "fscore_5mm": float(np.mean([r["fscore"] for r in rows])),
+    }

@@ -1,0 +1,270 @@
+"""Evaluation through the served path: what a user of the service gets, scored against the truth.
+
+``parco evaluate --bundle DIR --data SUITE`` runs the exported bundle in the same ``Engine`` the
+service runs (its crop, anchor, subsampling, ONNX graphs and numpy SIREN); ``--url URL`` sends the
+same windows to a running service over HTTP with the Python client. Either way a window is T raw
+clouds in world meters, oldest first, exactly what a user would send (the suite's depth-camera clouds
+with their strays, or the paper's masking made into world clouds), and the mesh that comes back (world
+meters) is scored with ``model.scoring`` in the frame it was meshed in (the domain around the
+response's centre). Also recorded per frame: the observation residual the service reports.
+
+Frames a client could not send (fewer points than the service accepts) are left out of a window; a
+window whose newest frame has too few points is scored as a failure (no mesh), and counted. Torch-free.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from tqdm import tqdm
+
+from model.data.actions import ActionKind
+from model.data.dataset import BandDataset, Sequence
+from model.data.observe import mask_augment
+from model.geometry.frames import ModelFrame
+from model.geometry.mesh import Mesh
+from model.scoring import scene_tilt_deg, score_mesh, summarise, world_truth
+
+TILT_BINS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
+
+
+@dataclass(frozen=True)
+class ServedEvalConfig:
+    """What a served-path evaluation measures."""
+
+    resolution: int = 128
+    """Mesh resolution asked for (the service's default)."""
+    stride: int = 4
+    """Every stride-th window end of each evaluated sequence."""
+    observations: tuple[str, ...] = ("camera", "masking")
+    """'camera': the suite's depth-camera clouds; 'masking': the paper's masked views, in meters."""
+    split: str = "val"
+    """Which sequences of the dataset are scored."""
+    seed: int = 1234
+    """Seed of the masking draws (the same for every model)."""
+    max_windows: int = 0
+    """Score at most this many windows per observation kind (0: all)."""
+
+
+@dataclass
+class Served:
+    """One reconstruction as the service returned it."""
+
+    mesh: Mesh
+    """World meters."""
+    center: np.ndarray
+    """World point (m) at the centre of the meshed domain."""
+    residual_median_mm: float
+    residual_p90_mm: float
+    fits: bool
+    frames_used: int
+
+
+class Refused(Exception):
+    """The service refused a window (a 4xx: e.g. too few points inside the domain)."""
+
+
+class Backend(Protocol):
+    label: str
+    frame: ModelFrame
+    min_points: int
+    window: int
+
+    def reconstruct(self, clouds: list[np.ndarray], resolution: int) -> Served: ...
+
+
+class EngineBackend:
+    """The bundle in the service's engine, in this process."""
+
+    def __init__(self, bundle_dir: str | Path):
+        from service.engine import Engine, EngineConfig
+
+        self.engine = Engine.load(bundle_dir, EngineConfig())
+        self.label = f"engine:{bundle_dir}"
+        self.frame = self.engine.frame
+        self.min_points = self.engine.min_points
+        self.window = self.engine.window
+
+    def reconstruct(self, clouds: list[np.ndarray], resolution: int) -> Served:
+        from service.engine import EngineError, TooFewPointsError
+
+        while True:
+            try:
+                rec = self.engine.reconstruct(clouds, resolution=resolution)
+                break
+            except TooFewPointsError as e:
+                if len(clouds) == 1:
+                    raise Refused(str(e)) from e
+                clouds = clouds[1:]  # an old frame left the domain: a streaming client drops it
+            except EngineError as e:
+                raise Refused(str(e)) from e
+        r = rec.residual
+        return Served(rec.mesh, np.asarray(rec.center), r.median_mm, r.p90_mm, r.fits, len(clouds))
+
+
+class HttpBackend:
+    """A running service, through the Python client (PLY meshes, facts from the headers)."""
+
+    def __init__(self, url: str, api_key: str | None = None):
+        from clients import ParcoClient
+
+        self.client = ParcoClient(url, api_key=api_key)
+        info = self.client.model()
+        self.label = f"http:{url}"
+        self.frame = ModelFrame.from_dict(info["frame"])
+        self.min_points = int(info.get("limits", {}).get("min_points", 16))
+        self.window = int(info["window"])
+
+    def reconstruct(self, clouds: list[np.ndarray], resolution: int) -> Served:
+        import trimesh
+
+        from clients import InvalidRequestError
+
+        while True:
+            try:
+                data, info = self.client.reconstruct_with_info(clouds, format="ply", resolution=resolution)
+                break
+            except InvalidRequestError as e:
+                if len(clouds) == 1:
+                    raise Refused(str(e)) from e
+                clouds = clouds[1:]
+        if info.empty:
+            mesh = Mesh.empty()
+        else:
+            tm = trimesh.load(trimesh.util.wrap_as_stream(data), file_type="ply", process=False)
+            mesh = Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+        return Served(
+            mesh,
+            np.asarray(info.center, np.float64),
+            float(info.residual_median_mm),
+            float(info.residual_p90_mm),
+            bool(info.fits),
+            len(clouds),
+        )
+
+
+def world_clouds(
+    data: BandDataset, seq: Sequence, frames: range, kind: str, rng: np.random.Generator
+) -> list[np.ndarray]:
+    """The raw clouds of ``frames`` in world meters, as a user would send them."""
+    out = []
+    for f in frames:
+        if kind == "camera":
+            out.append(seq.camera_points(f))
+        else:
+            pts, nrm = seq.surface(f)
+            out.append(data.frame.to_world(mask_augment(pts, nrm, rng).points))
+    return out
+
+
+def tilt_bin(tilt: float) -> str:
+    i = int(np.clip(np.searchsorted(TILT_BINS, tilt, side="right") - 1, 0, len(TILT_BINS) - 2))
+    return f"{TILT_BINS[i]:.0f}-{TILT_BINS[i + 1]:.0f}"
+
+
+def evaluate_served(
+    backend: Backend,
+    data_dir: str | Path,
+    out_dir: str | Path,
+    cfg: ServedEvalConfig = ServedEvalConfig(),
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score every ``cfg.stride``-th window of a dataset split through ``backend``; writes
+    ``frames.csv`` and ``summary.json`` in ``out_dir`` and returns the summary."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = BandDataset(data_dir)
+    seqs = data.split(cfg.split)
+    T = backend.window
+    summary: dict[str, Any] = {
+        "backend": backend.label,
+        "data": str(data_dir),
+        "scene": data.meta.get("scene", {}).get("name", "fixed"),
+        "resolution": cfg.resolution,
+        "stride": cfg.stride,
+        "window": T,
+        "observations": {},
+    }
+    rows: list[dict[str, Any]] = []
+    for kind in cfg.observations:
+        ends = [(s, t) for s in seqs for t in range(T - 1, len(s), cfg.stride)]
+        if cfg.max_windows:
+            ends = ends[: cfg.max_windows]
+        per: list[dict[str, Any]] = []
+        t0 = time.perf_counter()
+        for s, t in tqdm(ends, desc=f"served/{kind}", disable=not progress):
+            rng = np.random.default_rng([cfg.seed, s.index, t])
+            clouds = world_clouds(data, s, range(t - T + 1, t + 1), kind, rng)
+            row: dict[str, Any] = {
+                "observation": kind,
+                "sequence": s.index,
+                "frame": t,
+                "action": ActionKind(int(s.state.action[t])).name.lower(),
+                "tilt_deg": round(scene_tilt_deg(s), 1),
+                "band_scale": round(s.scene.band_scale, 3),
+                "points_newest": len(clouds[-1]),
+            }
+            sendable = [c for c in clouds if len(c) >= backend.min_points]
+            served = None
+            if len(clouds[-1]) >= backend.min_points:
+                try:
+                    served = backend.reconstruct(sendable, cfg.resolution)
+                except Refused as e:  # a refused window is a failure, counted
+                    row["error"] = str(e)[:200]
+            if served is None:
+                gt = world_truth(s, t, backend.frame, data.frame.to_world(s.surface(t)[0]).mean(axis=0))
+                row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
+                row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
+                row.update(residual_p90_mm=float("nan"), fits=False)
+            else:
+                gt = world_truth(s, t, backend.frame, served.center)
+                model_mesh = served.mesh.transformed(
+                    1.0 / backend.frame.scale, -served.center / backend.frame.scale
+                )
+                row.update(score_mesh(model_mesh, gt, backend.frame, cfg.resolution))
+                row.update(
+                    rejected=False,
+                    frames_used=served.frames_used,
+                    residual_median_mm=round(served.residual_median_mm, 3),
+                    residual_p90_mm=round(served.residual_p90_mm, 3),
+                    fits=served.fits,
+                )
+            per.append(row)
+        rows += per
+        summary["observations"][kind] = summarise_served(per, time.perf_counter() - t0)
+    with (out / "frames.csv").open("w", newline="") as fh:
+        keys = list(dict.fromkeys(k for r in rows for k in r))
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
+    """``summarise`` plus the residuals, rejections and a breakdown by tilt."""
+    res = np.array([r["residual_median_mm"] for r in rows], np.float64)
+    res = res[np.isfinite(res)]
+    by_tilt = {}
+    for name in sorted({tilt_bin(r["tilt_deg"]) for r in rows}, key=lambda b: float(b.split("-")[0])):
+        sub = [r for r in rows if tilt_bin(r["tilt_deg"]) == name]
+        s = summarise(sub, 0.0)
+        by_tilt[name] = {k: s[k] for k in ("frames", "tsr", "cd_mm_mean")}
+    return {
+        **summarise(rows, seconds),
+        "rejected": int(sum(r["rejected"] for r in rows)),
+        "residual_median_mm": float(np.median(res)) if len(res) else float("nan"),
+        "residual_p90_mm_median": float(
+            np.median([r["residual_p90_mm"] for r in rows if np.isfinite(r["residual_p90_mm"])])
+        )
+        if len(res)
+        else float("nan"),
+        "fits_share": float(np.mean([r["fits"] for r in rows])),
+        "by_tilt": by_tilt,
+    }
