@@ -104,6 +104,10 @@ class Manifest:
     """Where the weights came from: file name, sha256, training step."""
     export_check: dict[str, Any] = field(default_factory=dict)
     """onnxruntime vs torch on a random window at export time (max abs differences)."""
+    anchor: str = "fixed"
+    """Where a window's model frame sits (``model.geometry.frames.ANCHORS``): "fixed" at
+    ``frame.center`` (format v1 models) or "observed_median", the canonical frame centred on the
+    coordinate-wise median of the window's newest cloud, as the model was trained."""
     created_at: str = ""
     """UTC time of the export."""
     format: str = FORMAT

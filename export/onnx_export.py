@@ -336,6 +336,7 @@ def export_model(
         versions=versions,
         metrics=_jsonable(metrics or {}),
         checkpoint=_jsonable(checkpoint or {}),
+        anchor="observed_median" if cfg.data.canonical else "fixed",
         created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
     if check:

@@ -19,6 +19,7 @@ from service.engine.engine import (
     FrameStream,
     PreparedFrame,
     Reconstruction,
+    Residual,
     SDFField,
 )
 from service.engine.errors import (
@@ -29,6 +30,7 @@ from service.engine.errors import (
     InvalidInputError,
     InvalidMeshRequestError,
     InvalidPointsError,
+    InvalidSensorPoseError,
     InvalidWindowError,
     TooFewPointsError,
     TooManyPointsError,
@@ -53,9 +55,11 @@ __all__ = [
     "InvalidInputError",
     "InvalidMeshRequestError",
     "InvalidPointsError",
+    "InvalidSensorPoseError",
     "InvalidWindowError",
     "PreparedFrame",
     "Reconstruction",
+    "Residual",
     "SDFField",
     "TooFewPointsError",
     "TooManyPointsError",

@@ -1,13 +1,16 @@
 """The torch-free inference engine: world-frame point clouds in, a window's SDF and its mesh out.
 
-One frame's path: ``prepare`` validates the cloud (finite (N, 3) meters), maps it to model units with
-the manifest's ``ModelFrame`` (optionally around a per-request / per-session centre), crops it to the
-model domain and brings it to the trained point count with ``fixed_count`` and a fixed seed (the
-training windows use the same function with a random generator), then ``encoder.onnx`` turns it into a
-code. A window of cached codes goes through ``aggregator.onnx`` to z and ``modulator.onnx`` to the
-window's sine-MLP parameters: an ``SDFField``. Meshing is ``model.geometry.meshing.mesh_sdf`` (sparse
-narrow band by default, dense as the reference) on the field, with normals from the exact SDF gradient;
-the mesh comes back in the caller's world frame (meters).
+One frame's path: ``prepare`` validates the cloud (finite (N, 3) meters; a ``sensor_pose`` first maps
+it from the sensor's frame to the world), maps it to model units with the manifest's ``ModelFrame``
+around the window's anchor (the canonical frame: ``observation_anchor`` of the window's newest cloud,
+for models trained that way; the manifest's fixed centre for older ones; a caller's ``center`` always
+wins), crops it to the model domain and brings it to the trained point count with ``fixed_count``
+and a fixed seed (the training windows use the same function with a random generator), then
+``encoder.onnx`` turns it into a code. A window of cached codes goes through ``aggregator.onnx`` to z
+and ``modulator.onnx`` to the window's sine-MLP parameters: an ``SDFField``. Meshing is
+``model.geometry.meshing.mesh_sdf`` (sparse narrow band by default, dense as the reference) on the
+field, with normals from the exact SDF gradient; the mesh comes back in the caller's world frame
+(meters), with the observation residual of the window's newest frame (``Residual``).
 
 The field's SDF runs in numpy on a thread pool (``service.engine.siren``, the fast path) or through
 ``decoder.onnx`` in onnxruntime (the reference; ``EngineConfig.backend``). Both compute the exported
@@ -27,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from export.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
-from model.geometry.frames import ModelFrame
+from model.geometry.frames import ModelFrame, observation_anchor
 from model.geometry.mesh import FORMATS, Mesh
 from model.geometry.meshing import MeshingStats, mesh_sdf
 from model.geometry.sampling import fixed_count
@@ -38,6 +41,7 @@ from service.engine.errors import (
     InvalidCenterError,
     InvalidMeshRequestError,
     InvalidPointsError,
+    InvalidSensorPoseError,
     InvalidWindowError,
     TooFewPointsError,
     TooManyPointsError,
@@ -75,6 +79,11 @@ class EngineConfig:
     """Seed of the deterministic reduction to the trained point count (same cloud -> same subset)."""
     chunk: int = 65536
     """Points per call from the mesher to the field (bounds memory; the field splits it into blocks)."""
+    reanchor_m: float = 0.01
+    """A stream keeps its anchor (and its cached codes) until the newest cloud's anchor moves farther
+    than this (m); the models are trained with the centre jittered by as much."""
+    residual_alarm_mm: float = 5.0
+    """A reconstruction whose median observation residual exceeds this is flagged ``fits: false``."""
 
 
 @dataclass(frozen=True)
@@ -87,6 +96,24 @@ class PreparedFrame:
     """Points received."""
     n_inside: int
     """Of those, inside the model domain (the rest were dropped)."""
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """World point (m) the model origin sat at for this frame."""
+
+
+@dataclass(frozen=True)
+class Residual:
+    """How well a reconstruction explains what was seen: |SDF| at the newest frame's points (mm)."""
+
+    median_mm: float
+    """Median of |SDF| over the newest frame's points inside the domain (at the trained count)."""
+    p90_mm: float
+    """90th percentile of the same."""
+    fits: bool
+    """``median_mm`` is within the engine's ``residual_alarm_mm``: the surface passes through the
+    observations. False for a cloud that is not a band (or a band the model cannot explain)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
 
 
 @dataclass
@@ -99,6 +126,10 @@ class Reconstruction:
     """Resolution, method, SDF evaluations and meshing times."""
     timings: dict[str, float] = field(default_factory=dict)
     """Seconds per stage (encode, aggregate, modulate, mesh, total) where this call ran them."""
+    center: tuple[float, float, float] | None = None
+    """World point (m) at the centre of the meshed domain (the window's anchor)."""
+    residual: Residual | None = None
+    """Observation residual of the window's newest frame, where the caller had it."""
 
     @property
     def is_empty(self) -> bool:
@@ -123,6 +154,8 @@ class Reconstruction:
             "topology": self.topology.to_dict(),
             "stats": self.stats.to_dict(),
             "timings": dict(self.timings),
+            "center": None if self.center is None else list(self.center),
+            "residual": None if self.residual is None else self.residual.to_dict(),
         }
 
 
@@ -195,6 +228,8 @@ class Engine:
         self.window = int(self.manifest.window)
         self.points_per_frame = int(self.manifest.points_per_frame)
         self.code_dim = int(self.manifest.code_dim)
+        self.anchor_mode = str(getattr(self.manifest, "anchor", "fixed"))
+        """"observed_median": windows are centred on their newest cloud (``observation_anchor``)."""
         self.min_points = max(int(cfg.min_points), int(bundle.config.encoder.k))
         self.max_points = int(cfg.max_points)
         self.pool = siren.BlockPool(cfg.workers or None)
@@ -227,6 +262,50 @@ class Engine:
             raise InvalidCenterError("center contains non-finite values")
         return c
 
+    @staticmethod
+    def sensor_pose(pose: Any) -> np.ndarray | None:
+        """A validated 4x4 world-from-sensor rigid transform (or None)."""
+        if pose is None:
+            return None
+        try:
+            t = np.asarray(pose, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidSensorPoseError("sensor_pose must be a 4x4 matrix of numbers") from None
+        if t.size == 16:
+            t = t.reshape(4, 4)
+        if t.shape != (4, 4):
+            raise InvalidSensorPoseError(
+                f"sensor_pose must be a 4x4 matrix (16 numbers), got shape {t.shape}"
+            )
+        if not np.isfinite(t).all():
+            raise InvalidSensorPoseError("sensor_pose contains non-finite values")
+        if not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+            raise InvalidSensorPoseError(f"sensor_pose's last row must be [0, 0, 0, 1], got {t[3].tolist()}")
+        r = t[:3, :3]
+        if not np.allclose(r.T @ r, np.eye(3), atol=1e-3) or np.linalg.det(r) < 0:
+            raise InvalidSensorPoseError(
+                "sensor_pose's upper-left 3x3 block must be a rotation (orthonormal, det +1, to 1e-3)"
+            )
+        if np.abs(t[:3, 3]).max() > 1e4:
+            raise InvalidSensorPoseError("sensor_pose's translation is beyond 10 km; are the units meters?")
+        return t
+
+    def to_world(self, points: Any, sensor_pose: Any = None) -> np.ndarray:
+        """Validate a cloud (M, 3) and map it from the sensor's frame to the world (m), float64."""
+        p = self._points(points)
+        t = self.sensor_pose(sensor_pose)
+        return p if t is None else p @ t[:3, :3].T + t[:3, 3]
+
+    def anchor(
+        self, points_world: np.ndarray, center: Sequence[float] | np.ndarray | None = None
+    ) -> np.ndarray:
+        """The world point (m) a window whose newest cloud is ``points_world`` is centred on."""
+        if center is not None:
+            return self.center(center)
+        if self.anchor_mode == "observed_median":
+            return observation_anchor(points_world)
+        return self.center(None)
+
     def _points(self, points: Any, check_count: bool = True) -> np.ndarray:
         try:
             p = np.asarray(points, dtype=np.float64)
@@ -245,10 +324,14 @@ class Engine:
             raise TooFewPointsError(f"{len(p)} points in one frame; at least {self.min_points} are needed")
         return p
 
-    def prepare(self, points: Any, center: Sequence[float] | np.ndarray | None = None) -> PreparedFrame:
-        """Validate a world-frame cloud (M, 3) meters and bring it to the model's input (N_trained, 3)."""
-        p = self._points(points)
-        c = self.center(center)
+    def prepare(
+        self, points: Any, center: Sequence[float] | np.ndarray | None = None, validated: bool = False
+    ) -> PreparedFrame:
+        """Validate a world-frame cloud (M, 3) meters and bring it to the model's input (N_trained, 3)
+        around ``center`` (None: this cloud's own anchor). ``validated``: ``points`` already went
+        through ``to_world``."""
+        p = np.asarray(points, np.float64) if validated else self._points(points)
+        c = self.anchor(p, center)
         x = self.frame.to_model(p, c)  # (M, 3) float32
         inside = self.frame.contains(x)
         n_inside = int(inside.sum())
@@ -261,7 +344,20 @@ class Engine:
             )
         rng = np.random.default_rng(self.cfg.seed)  # fresh per frame: the same cloud gives the same subset
         x = fixed_count(x[inside] if n_inside < len(x) else x, self.points_per_frame, rng)
-        return PreparedFrame(points=np.ascontiguousarray(x, np.float32), n_input=len(p), n_inside=n_inside)
+        return PreparedFrame(
+            points=np.ascontiguousarray(x, np.float32),
+            n_input=len(p),
+            n_inside=n_inside,
+            center=tuple(float(v) for v in c),
+        )
+
+    def residual(self, sdf_field: SDFField, frame: PreparedFrame) -> Residual:
+        """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre)."""
+        d = np.abs(sdf_field.sdf(frame.points)).astype(np.float64) * self.frame.scale * 1000.0
+        med = float(np.median(d))
+        return Residual(
+            median_mm=med, p90_mm=float(np.percentile(d, 90)), fits=med <= self.cfg.residual_alarm_mm
+        )
 
     # ---- codes -------------------------------------------------------------------------------------
 
@@ -273,12 +369,24 @@ class Engine:
         """One world-frame cloud (M, 3) meters -> its frame code (d,)."""
         return self.encode_prepared(self.prepare(points, center))
 
+    def prepare_window(
+        self,
+        clouds: Sequence[Any],
+        center: Sequence[float] | np.ndarray | None = None,
+        sensor_pose: Any = None,
+    ) -> list[PreparedFrame]:
+        """A window of clouds, oldest first, prepared around one centre: ``center`` if given, else
+        the newest cloud's anchor. Every cloud is validated before any work."""
+        self._check_window_length(len(clouds))
+        world = [self.to_world(c, sensor_pose) for c in clouds]
+        c = self.anchor(world[-1], center)
+        return [self.prepare(p, c, validated=True) for p in world]
+
     def encode_window(
         self, clouds: Sequence[Any], center: Sequence[float] | np.ndarray | None = None
     ) -> np.ndarray:
         """A window of world-frame clouds, oldest first -> codes (T', d)."""
-        self._check_window_length(len(clouds))
-        return np.stack([self.encode_frame(c, center) for c in clouds])
+        return np.stack([self.encode_prepared(f) for f in self.prepare_window(clouds, center)])
 
     def _check_window_length(self, n: int) -> None:
         if n < 1:
@@ -334,7 +442,12 @@ class Engine:
             chunk=self.cfg.chunk,
         )
         world = mesh.transformed(self.frame.scale, c)  # normals are unchanged by a similarity transform
-        return Reconstruction(mesh=world, stats=stats, timings={"mesh": time.perf_counter() - t0})
+        return Reconstruction(
+            mesh=world,
+            stats=stats,
+            timings={"mesh": time.perf_counter() - t0},
+            center=tuple(float(v) for v in c),
+        )
 
     def reconstruct(
         self,
@@ -342,16 +455,20 @@ class Engine:
         center: Sequence[float] | np.ndarray | None = None,
         resolution: int = 128,
         method: str = "sparse",
+        sensor_pose: Any = None,
     ) -> Reconstruction:
-        """A window of world-frame clouds (oldest first) -> the newest frame's surface, world meters."""
+        """A window of clouds (oldest first; world meters, or the sensor's frame with ``sensor_pose``)
+        -> the newest frame's surface, world meters, with its observation residual."""
         t0 = time.perf_counter()
-        codes = self.encode_window(clouds, center)
+        frames = self.prepare_window(clouds, center, sensor_pose)
+        codes = np.stack([self.encode_prepared(fr) for fr in frames])
         t1 = time.perf_counter()
         z = self.aggregate(codes)
         t2 = time.perf_counter()
         f = self.field(z)
         t3 = time.perf_counter()
-        rec = self.mesh(f, resolution, method, center)
+        rec = self.mesh(f, resolution, method, frames[-1].center)
+        rec.residual = self.residual(f, frames[-1])
         rec.timings = {
             "encode": t1 - t0,
             "aggregate": t2 - t1,
@@ -362,29 +479,50 @@ class Engine:
         return rec
 
     def stream(
-        self, center: Sequence[float] | np.ndarray | None = None, window: int | None = None
+        self,
+        center: Sequence[float] | np.ndarray | None = None,
+        window: int | None = None,
+        sensor_pose: Any = None,
     ) -> FrameStream:
         """A sliding window of cached frame codes (one per session), ``window`` <= T frames long."""
-        return FrameStream(self, center, window)
+        return FrameStream(self, center, window, sensor_pose)
 
 
 class FrameStream:
-    """The last T frames of one stream as cached codes: adding a frame encodes only that frame."""
+    """The last T frames of one stream as cached codes: adding a frame encodes only that frame.
+
+    The stream's centre is the caller's fixed ``center``, or (for canonical models) the anchor of
+    its newest frame, kept while the newest anchor stays within ``EngineConfig.reanchor_m`` of it;
+    when the band moves farther the stream re-centres and re-encodes the frames it holds (their
+    prepared points are kept for that), so every window is seen in the frame the model was trained
+    in. A ``sensor_pose`` (4x4 world-from-sensor) maps each cloud into the world first.
+    """
 
     def __init__(
-        self, engine: Engine, center: Sequence[float] | np.ndarray | None = None, window: int | None = None
+        self,
+        engine: Engine,
+        center: Sequence[float] | np.ndarray | None = None,
+        window: int | None = None,
+        sensor_pose: Any = None,
     ):
         self.engine = engine
-        self.center = engine.center(center)
-        """World point (m) mapped to the model origin for this stream."""
+        self.fixed_center = None if center is None else engine.center(center)
+        """The caller's centre override (m), or None: the stream follows its observations."""
+        self.sensor_pose = engine.sensor_pose(sensor_pose)
+        """Default world-from-sensor transform of this stream's clouds (None: clouds are in the world)."""
+        self.center = self.fixed_center if self.fixed_center is not None else engine.center(None)
+        """World point (m) currently mapped to the model origin (the manifest's centre until a frame)."""
         self.window = engine.window if window is None else int(window)
         """Frames kept (the model's T unless a shorter window was asked for)."""
         engine._check_window_length(self.window)
+        self._frames: collections.deque[PreparedFrame] = collections.deque(maxlen=self.window)
         self._codes: collections.deque[np.ndarray] = collections.deque(maxlen=self.window)
         self._field: SDFField | None = None
         self._lock = threading.Lock()
         self.frames_seen = 0
         """Frames added since creation or the last reset."""
+        self.reanchors = 0
+        """How often the stream re-centred on a moved band."""
 
     def __len__(self) -> int:
         return len(self._codes)
@@ -397,11 +535,49 @@ class FrameStream:
                 return np.zeros((0, self.engine.code_dim), np.float32)
             return np.stack(self._codes)
 
-    def add_frame(self, points: Any) -> PreparedFrame:
-        """Validate and encode one world-frame cloud and push its code (the oldest drops out at T)."""
-        prepared = self.engine.prepare(points, self.center)
-        code = self.engine.encode_prepared(prepared)
+    def _follows(self) -> bool:
+        return self.fixed_center is None and self.engine.anchor_mode == "observed_median"
+
+    def add_frame(self, points: Any, sensor_pose: Any = None) -> PreparedFrame:
+        """Validate and encode one cloud and push its code (the oldest drops out at T).
+
+        Everything that can fail (validation, encoding) runs before the stream changes."""
+        e = self.engine
+        pose = self.sensor_pose if sensor_pose is None else e.sensor_pose(sensor_pose)
+        world = e.to_world(points, pose)
         with self._lock:
+            center = self.center
+            held = list(self._frames)
+            codes = list(self._codes)
+        moved = None
+        if self._follows():
+            a = observation_anchor(world)
+            if not held or np.linalg.norm(a - np.asarray(center)) > e.cfg.reanchor_m:
+                moved = a
+        new_center = center if moved is None else moved
+        prepared = e.prepare(world, new_center, validated=True)
+        code = e.encode_prepared(prepared)
+        if moved is not None and held:
+            # Re-centre the frames still held on the new anchor. Points that leave the domain are
+            # dropped, as the crop does; a frame left with too few keeps them all (a band that jumped
+            # that far between frames), so the stream holds the same frames as before.
+            shift = ((np.asarray(center) - np.asarray(new_center)) / e.frame.scale).astype(np.float32)
+            regrid = []
+            for fr in held[-(self.window - 1) :] if self.window > 1 else []:
+                x = fr.points + shift
+                inside = x[e.frame.contains(x)]
+                if len(np.unique(inside, axis=0)) >= e.min_points:
+                    x = fixed_count(inside, e.points_per_frame, np.random.default_rng(e.cfg.seed))
+                regrid.append(PreparedFrame(x.astype(np.float32), fr.n_input, fr.n_inside, tuple(new_center)))
+            held = regrid
+            codes = [e.encode_prepared(fr) for fr in held]
+        with self._lock:
+            if moved is not None:
+                self._frames = collections.deque(held, maxlen=self.window)
+                self._codes = collections.deque(codes, maxlen=self.window)
+                self.center = np.asarray(new_center, np.float64)
+                self.reanchors += 1 if self.frames_seen else 0
+            self._frames.append(prepared)
             self._codes.append(code)
             self._field = None
             self.frames_seen += 1
@@ -416,12 +592,23 @@ class FrameStream:
                 self._field = self.engine.field(self.engine.aggregate(np.stack(self._codes)))
             return self._field
 
+    def residual(self) -> Residual:
+        """Observation residual of the current window at its newest frame."""
+        f = self.field()
+        with self._lock:
+            newest = self._frames[-1]
+        return self.engine.residual(f, newest)
+
     def mesh(self, resolution: int = 128, method: str = "sparse") -> Reconstruction:
-        """The current window's surface in world meters."""
-        return self.engine.mesh(self.field(), resolution, method, self.center)
+        """The current window's surface in world meters, with its observation residual."""
+        f = self.field()
+        rec = self.engine.mesh(f, resolution, method, self.center)
+        rec.residual = self.residual()
+        return rec
 
     def reset(self) -> None:
         with self._lock:
+            self._frames.clear()
             self._codes.clear()
             self._field = None
             self.frames_seen = 0

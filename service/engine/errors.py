@@ -29,6 +29,10 @@ class InvalidCenterError(InvalidInputError):
     """A per-request / per-session centre is not a finite 3-vector of meters."""
 
 
+class InvalidSensorPoseError(InvalidInputError):
+    """A sensor pose is not a finite 4x4 rigid transform (world from sensor, meters)."""
+
+
 class InvalidWindowError(InvalidInputError):
     """A window is empty, longer than the model's T, or its codes have the wrong width."""
 
@@ -53,6 +57,7 @@ __all__ = [
     "InvalidInputError",
     "InvalidMeshRequestError",
     "InvalidPointsError",
+    "InvalidSensorPoseError",
     "InvalidWindowError",
     "TooFewPointsError",
     "TooManyPointsError",
