@@ -5,7 +5,9 @@ A recording is either
 * an ``.npz`` file of clouds in world meters, one array per frame, shape (N_i, 3), named so that
   sorting the names gives the time order (``frame_0000``, ``frame_0001``, ...). Optional arrays:
   ``center`` (3,) meters, the session's centre; ``frame_idx`` (F,) int, the frames' indices (default
-  0, 1, ...). Write one with ``np.savez("rec.npz", **{f"frame_{i:04d}": c for i, c in enumerate(clouds)})``;
+  0, 1, ...); ``sensor_pose`` (4, 4) or (F, 4, 4), the world-from-sensor transform of every cloud or of
+  each (the clouds are then in the sensor's frame). Write one with
+  ``np.savez("rec.npz", **{f"frame_{i:04d}": c for i, c in enumerate(clouds)})``;
 * or a dataset folder written by ``parco data generate`` (it holds dataset.json): the depth camera's
   partial clouds of one sequence (``--sequence``, default the held-out one), frames ``--start``..``--stop``.
 """
@@ -23,6 +25,9 @@ import numpy as np
 
 from clients.client import ParcoClient
 from clients.exceptions import ParcoError
+
+META = ("center", "frame_idx", "sensor_pose")
+"""Arrays of a recording .npz that are not clouds."""
 
 
 def read_recording(
@@ -42,7 +47,7 @@ def read_recording(
         idx = list(range(len(seq)))[start:stop]
         return idx, (seq.camera_points(f) for f in idx), None, len(idx)
     with np.load(path, allow_pickle=False) as z:
-        names = sorted(n for n in z.files if n not in ("center", "frame_idx"))
+        names = sorted(n for n in z.files if n not in META)
         clouds = [np.asarray(z[n]) for n in names][start:stop]
         center = z["center"].astype(float).tolist() if "center" in z.files else None
         idx = (
@@ -55,24 +60,58 @@ def read_recording(
     return idx, iter(clouds), center, len(clouds)
 
 
+def read_poses(path: str | Path, start: int = 0, stop: int | None = None) -> np.ndarray | None:
+    """A recording's ``sensor_pose``: None, one (4, 4) for every cloud, or (F', 4, 4) for frames
+    ``start``..``stop``."""
+    path = Path(path)
+    if path.is_dir():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        if "sensor_pose" not in z.files:
+            return None
+        pose = np.asarray(z["sensor_pose"], np.float64)
+        n = sum(1 for name in z.files if name not in META)
+    if pose.shape == (4, 4):
+        return pose
+    if pose.shape != (n, 4, 4):
+        raise ValueError(f"{path}: sensor_pose must have shape (4, 4) or ({n}, 4, 4), got {pose.shape}")
+    return pose[start:stop]
+
+
+def parse_pose(text: str) -> np.ndarray:
+    """``--sensor-pose``: 16 comma-separated numbers, a row-major 4x4."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"--sensor-pose must be 16 comma-separated numbers, got {text!r}") from None
+    if len(values) != 16:
+        raise ValueError(f"--sensor-pose must be 16 comma-separated numbers, got {len(values)}")
+    return np.reshape(values, (4, 4))
+
+
 def stream(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     idx, clouds, center, n = read_recording(args.file, args.sequence, args.start, args.stop)
     if n == 0:
         raise ValueError(f"{args.file}: no frames to replay")
+    poses = read_poses(args.file, args.start, args.stop)
+    if args.sensor_pose is not None:
+        poses = parse_pose(args.sensor_pose)
+    default_pose = poses if poses is not None and poses.ndim == 2 else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records = []
     with ParcoClient(args.url, timeout=args.timeout, api_key=args.api_key) as client:
         client.wait_ready(timeout=args.timeout)
         with (
-            client.create_session(window=args.window, center=center) as session,
+            client.create_session(window=args.window, center=center, sensor_pose=default_pose) as session,
             tqdm(total=n, unit="frame", desc="stream", disable=args.quiet) as bar,
         ):
             for k, (f, cloud) in enumerate(zip(idx, clouds, strict=True)):
                 t0 = time.perf_counter()
-                ack = session.push(cloud, frame_idx=f)
+                pose = poses[k] if poses is not None and poses.ndim == 3 else None
+                ack = session.push(cloud, frame_idx=f, sensor_pose=pose)
                 rec = {
                     "frame_idx": f,
                     "points": len(cloud),
@@ -93,11 +132,16 @@ def stream(args: argparse.Namespace) -> dict:
                         watertight=info.watertight,
                         empty=info.empty,
                         faces=info.n_faces,
+                        residual_median_mm=info.residual_median_mm,
+                        residual_p90_mm=info.residual_p90_mm,
+                        fits=info.fits,
+                        center=info.center,
                     )
                     bar.set_postfix(
                         push_ms=f"{rec['push_s'] * 1e3:.0f}",
                         mesh_ms=f"{rec['mesh_s'] * 1e3:.0f}",
                         genus=info.genus,
+                        residual_mm=info.residual_median_mm,
                     )
                 records.append(rec)
                 bar.update(1)
@@ -106,6 +150,7 @@ def stream(args: argparse.Namespace) -> dict:
     summary = {
         "frames": len(records),
         "meshes": len(mesh),
+        "unfit_meshes": sum(1 for r in records if r.get("fits") is False),
         "out": str(out),
         "push_ms": {"median": float(np.median(push) * 1e3), "p90": float(np.percentile(push, 90) * 1e3)},
         "mesh_ms": {"median": float(np.median(mesh) * 1e3), "p90": float(np.percentile(mesh, 90) * 1e3)},
@@ -137,6 +182,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--every", type=int, default=1, help="save a mesh every n-th frame (and the last; default 1)"
     )
     s.add_argument("--window", type=int, default=None, help="session window (default: the model's T)")
+    s.add_argument(
+        "--sensor-pose",
+        default=None,
+        help="world-from-sensor transform of every cloud: 16 comma-separated numbers, row-major 4x4 "
+        "(default: the recording's sensor_pose array, else world coordinates)",
+    )
     s.add_argument("--sequence", type=int, default=-1, help="dataset folder: sequence index (default -1)")
     s.add_argument("--start", type=int, default=0, help="first frame to replay")
     s.add_argument("--stop", type=int, default=None, help="stop before this frame")
@@ -165,4 +216,4 @@ if __name__ == "__main__":
     main(sys.argv[1:])
 
 
-__all__ = ["build_parser", "main", "read_recording", "stream"]
+__all__ = ["build_parser", "main", "parse_pose", "read_poses", "read_recording", "stream"]

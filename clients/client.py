@@ -8,6 +8,11 @@
         glb = session.mesh(format="glb", resolution=128)
         d = session.query(points)              # (Q,) signed distances, meters
 
+Clouds in a sensor's frame travel with its pose, a 4x4 world-from-sensor rigid transform in meters:
+``create_session(sensor_pose=T)`` (the session's default) or ``session.push(cloud, sensor_pose=T)``.
+``mesh_with_info`` says how well the surface explains what was seen (``residual_median_mm``, ``fits``)
+and where the model domain was (``center``).
+
 Every response passes one choke point, ``_raise_for_status``, which turns problem details into the typed
 exceptions of ``clients.exceptions``. Only idempotent calls are retried (GET, DELETE, a push with an
 explicit ``frame_idx``, and the pure POSTs ``query`` and ``reconstruct``): on connection errors and on
@@ -63,11 +68,18 @@ class SessionInfo:
     last_frame_idx: int | None
     frame_indices: list[int]
     center: list[float]
+    """The domain centre now (m); it follows the band in "observed" mode."""
     idle_ttl_s: float
     created_at: str
     last_used_at: str
     expires_at: str
     model_id: str
+    center_mode: str = "fixed"
+    """"fixed" (a given centre, or a fixed-anchor model) or "observed" (follows the observations)."""
+    reanchors: int = 0
+    """How often the domain re-centred on a moved band."""
+    sensor_pose: list[list[float]] | None = None
+    """The session's default world-from-sensor transform (4x4), if any."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +116,14 @@ class MeshInfo:
     """Newest frame the mesh reflects (None for ``reconstruct``)."""
     timings: dict[str, float]
     """Server seconds per stage."""
+    residual_median_mm: float | None = None
+    """Median |SDF| (mm) at the newest frame's points: how well the surface explains what was seen."""
+    residual_p90_mm: float | None = None
+    """90th percentile of the same (mm)."""
+    fits: bool | None = None
+    """False when the server flags the surface as not explaining the observations (e.g. not a band)."""
+    center: list[float] | None = None
+    """World point (m) at the centre of the model domain used."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -113,6 +133,8 @@ class MeshInfo:
             if name and dur:
                 timings[name] = float(dur) / 1e3
         idx = h.get("parco-frame-index")
+        med, p90, fit = (h.get(f"parco-observation-{k}") for k in ("residual-mm", "residual-p90-mm", "fit"))
+        center = h.get("parco-domain-center")
         return cls(
             empty=h.get("parco-empty") == "true",
             genus=int(h.get("parco-genus", 0)),
@@ -124,6 +146,10 @@ class MeshInfo:
             method=h.get("parco-method", ""),
             frame_idx=None if idx is None else int(idx),
             timings=timings,
+            residual_median_mm=None if med is None else float(med),
+            residual_p90_mm=None if p90 is None else float(p90),
+            fits=None if fit is None else fit == "true",
+            center=None if center is None else [float(v) for v in center.split(",")],
         )
 
 
@@ -132,6 +158,19 @@ def _points(points: Any, name: str = "points") -> np.ndarray:
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"{name} must have shape (N, 3), got {p.shape}")
     return np.ascontiguousarray(p)
+
+
+def _pose(pose: Any) -> np.ndarray:
+    """A 4x4 world-from-sensor transform as float64 (the server checks that it is rigid)."""
+    t = np.asarray(pose, dtype=np.float64)
+    if t.size != 16:
+        raise ValueError(f"sensor_pose must be a 4x4 matrix (16 numbers), got shape {t.shape}")
+    return t.reshape(4, 4)
+
+
+def pose_param(pose: Any) -> str:
+    """The ``sensor_pose`` query parameter: 16 comma-separated numbers, row-major (exact round trip)."""
+    return ",".join(repr(float(v)) for v in _pose(pose).ravel())
 
 
 def npy_bytes(a: np.ndarray) -> bytes:
@@ -283,14 +322,18 @@ class ParcoClient:
         window: int | None = None,
         center: Sequence[float] | None = None,
         idle_ttl_s: float | None = None,
+        sensor_pose: Any = None,
     ) -> Session:
-        """``POST /v1/sessions`` (not retried: a retry could create a second session)."""
+        """``POST /v1/sessions`` (not retried: a retry could create a second session).
+
+        ``sensor_pose``: the default 4x4 world-from-sensor transform of the session's clouds."""
         body = {
             k: v
             for k, v in {
                 "window": window,
                 "center": None if center is None else [float(c) for c in center],
                 "idle_ttl_s": idle_ttl_s,
+                "sensor_pose": None if sensor_pose is None else _pose(sensor_pose).tolist(),
             }.items()
             if v is not None
         }
@@ -309,14 +352,19 @@ class ParcoClient:
         resolution: int | None = None,
         method: str = "sparse",
         center: Sequence[float] | None = None,
+        sensor_pose: Any = None,
     ) -> tuple[bytes, MeshInfo]:
-        """``POST /v1/reconstruct`` with an .npz of the clouds (oldest first): mesh bytes and facts."""
+        """``POST /v1/reconstruct`` with an .npz of the clouds (oldest first): mesh bytes and facts.
+
+        ``sensor_pose``: the clouds are in that sensor's frame (4x4 world-from-sensor)."""
         arrays = {f"frame_{i:04d}": _points(f, f"frames[{i}]") for i, f in enumerate(frames)}
         if center is not None:
             arrays["center"] = np.asarray(center, dtype=np.float64)
         buf = io.BytesIO()
         np.savez(buf, **arrays)
         params = {"format": format, "method": method, **({"resolution": resolution} if resolution else {})}
+        if sensor_pose is not None:
+            params["sensor_pose"] = pose_param(sensor_pose)
         r = self._request(
             "POST",
             "/v1/reconstruct",
@@ -336,10 +384,16 @@ class ParcoClient:
         method: str = "sparse",
         center: Sequence[float] | None = None,
         as_trimesh: bool = False,
+        sensor_pose: Any = None,
     ) -> Any:
         """The newest frame's surface from a whole window of clouds: bytes, or a trimesh if ``as_trimesh``."""
         data, _ = self.reconstruct_with_info(
-            frames, format=format, resolution=resolution, method=method, center=center
+            frames,
+            format=format,
+            resolution=resolution,
+            method=method,
+            center=center,
+            sensor_pose=sensor_pose,
         )
         return load_trimesh(data, format) if as_trimesh else data
 
@@ -359,9 +413,12 @@ class Session:
         """``GET /v1/sessions/{id}``."""
         return _from_dict(SessionInfo, self.client._request("GET", self.path, idempotent=True).json())
 
-    def push(self, points: Any, frame_idx: int | None = None) -> FrameAck:
-        """Send one (N, 3) cloud in world meters. Retried only with an explicit ``frame_idx`` (idempotent)."""
-        params = {} if frame_idx is None else {"frame_idx": int(frame_idx)}
+    def push(self, points: Any, frame_idx: int | None = None, sensor_pose: Any = None) -> FrameAck:
+        """Send one (N, 3) cloud in world meters, or in a sensor's frame with its 4x4 world-from-sensor
+        ``sensor_pose`` (default: the session's). Retried only with an explicit ``frame_idx``."""
+        params: dict[str, Any] = {} if frame_idx is None else {"frame_idx": int(frame_idx)}
+        if sensor_pose is not None:
+            params["sensor_pose"] = pose_param(sensor_pose)
         r = self.client._request(
             "POST",
             f"{self.path}/frames",
@@ -375,7 +432,7 @@ class Session:
     def mesh_with_info(
         self, format: str = "glb", resolution: int | None = None, method: str = "sparse"
     ) -> tuple[bytes, MeshInfo]:
-        """The current window's surface as file bytes, and its facts (genus, components, frame index ...)."""
+        """The current window's surface as file bytes, and its facts (genus, frame index, residual ...)."""
         params = {"format": format, "method": method, **({"resolution": resolution} if resolution else {})}
         r = self.client._request("GET", f"{self.path}/mesh", idempotent=True, params=params)
         return r.content, MeshInfo.from_headers(r.headers)

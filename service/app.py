@@ -37,6 +37,14 @@ Point bodies: `application/json` `{"points": [[x, y, z], ...], "frame_idx": 17}`
 (float32/float64, (N, 3)), `application/octet-stream` (raw little-endian float32 triples), or
 `application/ply` / `model/ply`. Binary bodies carry `frame_idx` in the query string.
 
+Clouds may come in a sensor's frame: give its pose (a 4x4 world-from-sensor rigid transform, meters) as
+`sensor_pose` when creating the session (its default), per frame (a JSON body field, or for any body the
+query parameter `sensor_pose` of 16 comma-separated numbers, row-major), or to `/v1/reconstruct`.
+Without a `center`, a canonical model's domain follows the observations (centred on the newest cloud's
+coordinate-wise median); `Parco-Domain-Center` says where it was. Surfaces and distances come with
+`Parco-Observation-Residual-Mm` / `-P90-Mm` (|SDF| at the newest frame's points) and
+`Parco-Observation-Fit` (false when the surface does not explain what was seen).
+
 Errors are RFC 9457 problem details (`application/problem+json`) whose `detail` names the problem; every
 response carries `X-Request-ID`. 429 / 503 come with `Retry-After`.
 """
@@ -57,6 +65,8 @@ def engine_config(settings: Settings) -> EngineConfig:
         encoder_threads=settings.encoder_threads,
         min_points=settings.min_points,
         max_points=settings.max_points,
+        residual_alarm_mm=settings.residual_alarm_mm,
+        reanchor_m=settings.reanchor_m,
     )
 
 

@@ -8,16 +8,21 @@ non-finite values or no points, 413 for too many points, 415 for an unknown cont
 
 Body formats of one cloud (N x 3, world meters)::
 
-    application/json          {"points": [[x, y, z], ...], "frame_idx": 17}   (frame_idx optional)
+    application/json          {"points": [[x, y, z], ...], "frame_idx": 17, "sensor_pose": [[...], ...]}
+                              (frame_idx and, where a route takes it, a 4x4 sensor_pose optional)
     application/x-npy         a .npy file: float32 or float64, shape (N, 3)
     application/octet-stream  raw little-endian float32 x, y, z triples (12 bytes per point)
     application/ply, model/ply  a PLY file (ASCII or binary); its vertices are the points
 
 Body formats of a window of clouds (oldest first)::
 
-    application/json          [cloud, cloud, ...] or {"clouds": [cloud, ...], "center": [x, y, z]}
+    application/json          [cloud, cloud, ...] or
+                              {"clouds": [cloud, ...], "center": [x, y, z], "sensor_pose": [[...], ...]}
     application/x-npz         an .npz of (N_i, 3) float arrays in archive order (``np.savez(f, *clouds)``);
-                              an optional array named "center" (3,) is the centre, not a cloud
+                              optional arrays named "center" (3,) and "sensor_pose" (4, 4) are the
+                              centre and the world-from-sensor transform, not clouds
+
+A ``sensor_pose`` is passed on as it came (the routes validate it with ``Engine.sensor_pose``).
 """
 
 from __future__ import annotations
@@ -232,6 +237,8 @@ class PointsBody:
     """From a JSON body's "frame_idx" (binary bodies carry it in the query string)."""
     media_type: str
     """The Content-Type it came as."""
+    sensor_pose: Any = None
+    """A JSON body's "sensor_pose", unvalidated (binary bodies carry it in the query string)."""
 
 
 async def read_points(
@@ -276,7 +283,8 @@ def parse_points(
     idx = doc.get("frame_idx")
     if idx is not None and (isinstance(idx, bool) or not isinstance(idx, int) or idx < 0):
         raise unprocessable("invalid-frame-idx", f"frame_idx must be a non-negative integer, got {idx!r}")
-    return PointsBody(check_points(_as_points(doc["points"], what), max_points, what), idx, mt)
+    points = check_points(_as_points(doc["points"], what), max_points, what)
+    return PointsBody(points, idx, mt, doc.get("sensor_pose"))
 
 
 @dataclass
@@ -287,6 +295,8 @@ class WindowBody:
     """Oldest first, each (N_i, 3) meters."""
     center: list[float] | None
     """Optional centre (meters)."""
+    sensor_pose: Any = None
+    """Optional world-from-sensor transform of every cloud, unvalidated."""
 
 
 async def read_window(
@@ -301,7 +311,7 @@ async def read_window(
 
 def parse_window(mt: str, body: bytes, max_clouds: int, max_points: int) -> WindowBody:
     """A whole body of media type ``mt`` -> a checked window."""
-    center = None
+    center = pose = None
     if mt == NPZ:
         clouds = []
         try:
@@ -322,6 +332,8 @@ def parse_window(mt: str, body: bytes, max_clouds: int, max_points: int) -> Wind
                         center = (
                             np.load(io.BytesIO(data), allow_pickle=False).astype(np.float64).ravel().tolist()
                         )
+                    elif name.removesuffix(".npy") == "sensor_pose":
+                        pose = np.load(io.BytesIO(data), allow_pickle=False)
                     else:
                         clouds.append(parse_npy(data, max_points))
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
@@ -329,14 +341,14 @@ def parse_window(mt: str, body: bytes, max_clouds: int, max_points: int) -> Wind
     else:
         doc = _json(body)
         if isinstance(doc, dict):
-            unknown = sorted(set(doc) - {"clouds", "center"})
+            unknown = sorted(set(doc) - {"clouds", "center", "sensor_pose"})
             if unknown or "clouds" not in doc:
                 raise unprocessable(
                     "invalid-body",
                     "the JSON body must be a list of clouds or an object "
-                    '{"clouds": [...], "center": [x, y, z]}',
+                    '{"clouds": [...], "center": [x, y, z], "sensor_pose": [[...], ...]}',
                 )
-            center, doc = doc.get("center"), doc["clouds"]
+            center, pose, doc = doc.get("center"), doc.get("sensor_pose"), doc["clouds"]
         if not isinstance(doc, list):
             raise unprocessable(
                 "invalid-body", "the JSON body must be a list of clouds ([[x, y, z], ...] each)"
@@ -349,10 +361,22 @@ def parse_window(mt: str, body: bytes, max_clouds: int, max_points: int) -> Wind
             "invalid-window", f"{len(clouds)} clouds in one window; the model takes at most T = {max_clouds}"
         )
     clouds = [check_points(c, max_points, "points") for c in clouds]
-    return WindowBody(clouds, center)
+    return WindowBody(clouds, center, pose)
 
 
-def openapi_points_body(what: str = "points", frame_idx: bool = True) -> dict[str, Any]:
+POSE_SCHEMA: dict[str, Any] = {
+    "type": "array",
+    "description": "4x4 world-from-sensor rigid transform (rows, meters): the points are in the sensor's "
+    "frame, world = R @ p + t. Binary bodies use the query parameter.",
+    "items": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
+    "minItems": 4,
+    "maxItems": 4,
+}
+
+
+def openapi_points_body(
+    what: str = "points", frame_idx: bool = True, sensor_pose: bool = False
+) -> dict[str, Any]:
     """``openapi_extra`` describing a one-cloud body in every accepted format."""
     props: dict[str, Any] = {
         "points": {
@@ -367,6 +391,8 @@ def openapi_points_body(what: str = "points", frame_idx: bool = True) -> dict[st
             "minimum": 0,
             "description": "Frame index (optional; binary bodies use the query parameter)",
         }
+    if sensor_pose:
+        props["sensor_pose"] = POSE_SCHEMA
     binary = {"schema": {"type": "string", "format": "binary"}}
     return {
         "requestBody": {
@@ -407,9 +433,11 @@ def openapi_window_body() -> dict[str, Any]:
         "requestBody": {
             "required": True,
             "description": (
-                "1..T clouds, oldest first, each N_i x 3 world meters: JSON (a list of clouds, or an "
-                "object with 'clouds' and an optional 'center'), or an .npz of arrays in archive order "
-                "(np.savez(f, *clouds)); an array named 'center' (3,) in the .npz is the centre."
+                "1..T clouds, oldest first, each N_i x 3 world meters (or in a sensor's frame with a "
+                "sensor_pose): JSON (a list of clouds, or an object with 'clouds' and optional 'center' "
+                "and 'sensor_pose'), or an .npz of arrays in archive order (np.savez(f, *clouds)); "
+                "arrays named 'center' (3,) and 'sensor_pose' (4, 4) in the .npz are the centre and "
+                "the pose."
             ),
             "content": {
                 JSON: {
@@ -428,6 +456,7 @@ def openapi_window_body() -> dict[str, Any]:
                                         "minItems": 3,
                                         "maxItems": 3,
                                     },
+                                    "sensor_pose": POSE_SCHEMA,
                                 },
                             },
                         ]
@@ -445,6 +474,7 @@ __all__ = [
     "NPZ",
     "PLY",
     "POINT_TYPES",
+    "POSE_SCHEMA",
     "RAW",
     "WINDOW_TYPES",
     "NpyHeaderGuard",

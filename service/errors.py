@@ -24,6 +24,7 @@ from service.engine.errors import (
     InvalidInputError,
     InvalidMeshRequestError,
     InvalidPointsError,
+    InvalidSensorPoseError,
     InvalidWindowError,
     TooFewPointsError,
     TooManyPointsError,
@@ -98,6 +99,8 @@ def from_engine(e: InvalidInputError) -> Problem:
         return unprocessable("invalid-points", str(e))
     if isinstance(e, InvalidCenterError):
         return unprocessable("invalid-center", str(e))
+    if isinstance(e, InvalidSensorPoseError):
+        return unprocessable("invalid-sensor-pose", str(e))
     if isinstance(e, InvalidWindowError):
         return unprocessable("invalid-window", str(e))
     if isinstance(e, InvalidMeshRequestError):
@@ -201,7 +204,7 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         "(checked from Content-Length and the .npy header before the body is read).",
         415: "Content-Type is not one of the documented body formats.",
         422: "Valid syntax, invalid values: wrong shape, NaN/Inf, too few points in the model domain, "
-        "resolution or window out of range.",
+        "resolution or window out of range, a sensor_pose that is not a 4x4 rigid transform.",
         429: "Too many requests pending on this session; retry after Retry-After seconds.",
         503: "Server saturated (max_in_flight) or the model is not loaded yet; retry after "
         "Retry-After seconds.",

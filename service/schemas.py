@@ -6,12 +6,15 @@ the routes describe them in OpenAPI with ``openapi_extra`` / ``responses=``.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+Row4 = Annotated[list[Finite], Field(min_length=4, max_length=4)]
+Pose = Annotated[list[Row4], Field(min_length=4, max_length=4)]
+"""A 4x4 world-from-sensor rigid transform (rows; meters): world = R @ sensor + t."""
 
 
 class SessionCreate(BaseModel):
@@ -22,8 +25,17 @@ class SessionCreate(BaseModel):
     window: int | None = Field(None, ge=1, description="Frames kept, 1..T of the model (default T).")
     center: Vec3 | None = Field(
         None,
-        description="World point (m) at the centre of the model's domain "
-        "(default: the manifest's frame centre).",
+        description="World point (m) at the centre of the model's domain, fixed for the session. "
+        "Without it the domain is the model's: for canonical models (anchor observed_median in "
+        "/v1/model) it follows the observations, centred on the newest cloud's coordinate-wise median "
+        "and re-centred when the band moves farther than reanchor_m; for fixed-anchor models it is "
+        "the manifest's frame centre.",
+    )
+    sensor_pose: Pose | None = Field(
+        None,
+        description="Default 4x4 world-from-sensor rigid transform (meters) of the session's clouds: "
+        "they are in the sensor's frame and world = R @ p + t. A frame's own sensor_pose overrides it. "
+        "Default: clouds are in world coordinates.",
     )
     idle_ttl_s: float | None = Field(
         None,
@@ -42,7 +54,18 @@ class SessionInfo(BaseModel):
     frames_seen: int = Field(description="Frames accepted since creation.")
     last_frame_idx: int | None = Field(description="Index of the newest frame, null before the first.")
     frame_indices: list[int] = Field(description="Indices of the frames in the window, oldest first.")
-    center: list[float] = Field(description="World point (m) mapped to the model origin.")
+    center: list[float] = Field(
+        description="World point (m) mapped to the model origin now (the centre of the model domain; "
+        "in observed mode it moves with the band, and is the manifest's centre before the first frame)."
+    )
+    center_mode: Literal["fixed", "observed"] = Field(
+        description='"fixed": the client gave a centre, or the model is a fixed-anchor model; '
+        '"observed": the domain follows the observations.'
+    )
+    reanchors: int = Field(description="How often the domain re-centred on a moved band (observed mode).")
+    sensor_pose: list[list[float]] | None = Field(
+        description="The session's default world-from-sensor transform (4x4), or null (world clouds)."
+    )
     idle_ttl_s: float = Field(description="Idle time-to-live, seconds.")
     created_at: str = Field(description="Creation time, ISO 8601 UTC.")
     last_used_at: str = Field(description="Last successful request on the session, ISO 8601 UTC.")
@@ -62,6 +85,16 @@ class FrameAck(BaseModel):
     points_inside: int = Field(description="Of those, inside the model domain (the rest are dropped).")
 
 
+class ObservationResidual(BaseModel):
+    """How well the surface explains what was seen: |SDF| at the newest frame's points."""
+
+    median_mm: float = Field(description="Median |SDF| (mm) over the newest frame's points in the domain.")
+    p90_mm: float = Field(description="90th percentile of the same (mm).")
+    fits: bool = Field(
+        description="median_mm is within the server's residual_alarm_mm (false: e.g. not a band)."
+    )
+
+
 class SdfQuery(BaseModel):
     """Signed distances at query points."""
 
@@ -73,6 +106,8 @@ class SdfQuery(BaseModel):
         "extrapolated by the network, not reconstructed)."
     )
     sdf: list[float] = Field(description="Signed distance per point, meters, negative inside.")
+    center: list[float] = Field(description="World point (m) at the centre of the model domain.")
+    residual: ObservationResidual = Field(description="Observation residual of the window's newest frame.")
 
 
 class SdfGrid(BaseModel):
@@ -87,6 +122,8 @@ class SdfGrid(BaseModel):
         description="Lattice spacing, meters: grid[i, j, k] is at origin + voxel * (i, j, k)."
     )
     sdf: list[float] = Field(description="R^3 signed distances in meters, C order (z fastest).")
+    center: list[float] = Field(description="World point (m) at the centre of the model domain.")
+    residual: ObservationResidual = Field(description="Observation residual of the window's newest frame.")
 
 
 class ModelInfo(BaseModel):
@@ -103,7 +140,19 @@ class ModelInfo(BaseModel):
     code_dim: int = Field(description="Width of a frame code.")
     frame: dict[str, Any] = Field(description="World (m) -> model transform: center, scale, half_extent.")
     domain_world: dict[str, list[float]] = Field(
-        description="The model domain in world meters around the default centre: min and max corners."
+        description="The model domain in world meters around the manifest's centre: min and max corners "
+        "(canonical models move it with the observations; see anchor)."
+    )
+    anchor: str = Field(
+        description='Where a window\'s domain sits: "fixed" at frame.center, or "observed_median", '
+        "centred on the coordinate-wise median of the window's newest cloud (a client's centre always "
+        "overrides)."
+    )
+    residual_alarm_mm: float = Field(
+        description="Median observation residual (mm) above which a surface is flagged fits: false."
+    )
+    reanchor_m: float = Field(
+        description="observed_median: a session re-centres when the band's median moves farther (m)."
     )
     opset: int = Field(description="ONNX opset.")
     created_at: str = Field(description="Export time.")
@@ -126,4 +175,15 @@ class Ready(BaseModel):
     model_id: str = Field(description="The loaded model.")
 
 
-__all__ = ["FrameAck", "Health", "ModelInfo", "Ready", "SdfGrid", "SdfQuery", "SessionCreate", "SessionInfo"]
+__all__ = [
+    "FrameAck",
+    "Health",
+    "ModelInfo",
+    "ObservationResidual",
+    "Pose",
+    "Ready",
+    "SdfGrid",
+    "SdfQuery",
+    "SessionCreate",
+    "SessionInfo",
+]

@@ -29,7 +29,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from service.engine import Engine, FrameStream, Reconstruction
+from service.engine import Engine, FrameStream, Reconstruction, Residual
 from service.errors import Problem, overloaded
 from service.metrics import Metrics
 from service.settings import Settings
@@ -85,6 +85,8 @@ class Session:
         event loop without waiting for a worker that holds ``mutex``."""
         self._mesh: tuple[tuple[int, int, str], Reconstruction] | None = None
         self._mesh_bytes: dict[str, bytes] = {}
+        self._residual: tuple[int, Residual] | None = None
+        """(version, the window's observation residual): computed once per window."""
 
     @property
     def window(self) -> int:
@@ -100,8 +102,16 @@ class Session:
             return IDLE
         return None
 
+    @property
+    def center_mode(self) -> str:
+        """How the domain is placed: "fixed" (a client's centre, or a fixed-anchor model) or "observed"."""
+        st = self.stream
+        follows = st.fixed_center is None and st.engine.anchor_mode == "observed_median"
+        return "observed" if follows else "fixed"
+
     def info(self, max_lifetime_s: float, model: str) -> dict[str, Any]:
         held, last, seen = self.snapshot
+        pose = self.stream.sensor_pose
         return {
             "id": self.id,
             "window": self.window,
@@ -110,6 +120,9 @@ class Session:
             "last_frame_idx": last,
             "frame_indices": list(held),
             "center": [float(v) for v in self.stream.center],
+            "center_mode": self.center_mode,
+            "reanchors": int(self.stream.reanchors),
+            "sensor_pose": None if pose is None else pose.tolist(),
             "idle_ttl_s": self.idle_ttl_s,
             "created_at": iso(self.created_at),
             "last_used_at": iso(self.last_used),
@@ -129,9 +142,12 @@ class Session:
             return "stale", frame_idx
         return "new", frame_idx
 
-    def add_frame(self, points: np.ndarray, frame_idx: int) -> dict[str, Any]:
-        """Encode and append one frame; the engine validates fully before it changes anything."""
-        prepared = self.stream.add_frame(points)  # raises (state untouched) on a bad cloud
+    def add_frame(
+        self, points: np.ndarray, frame_idx: int, sensor_pose: np.ndarray | None = None
+    ) -> dict[str, Any]:
+        """Encode and append one frame (``sensor_pose``: its world-from-sensor transform, default the
+        session's); the engine validates fully before it changes anything."""
+        prepared = self.stream.add_frame(points, sensor_pose)  # raises (state untouched) on a bad cloud
         if len(self.held) == self.held.maxlen:
             self.acks.pop(self.held[0], None)
         self.held.append(frame_idx)
@@ -152,11 +168,21 @@ class Session:
         self.acks[frame_idx] = ack
         return ack
 
+    def residual(self) -> Residual:
+        """The current window's observation residual (|SDF| at its newest frame), once per window."""
+        if self._residual is None or self._residual[0] != self.version:
+            self._residual = (self.version, self.stream.residual())
+        return self._residual[1]
+
     def mesh(self, resolution: int, method: str) -> Reconstruction:
-        """The current window's surface; the last one is cached until the next frame."""
+        """The current window's surface with its residual; the last one is cached until the next frame."""
         key = (self.version, resolution, method)
         if self._mesh is None or self._mesh[0] != key:
-            self._mesh = (key, self.stream.mesh(resolution, method))
+            # ``FrameStream.mesh`` without recomputing the residual the session already holds
+            st = self.stream
+            rec = st.engine.mesh(st.field(), resolution, method, st.center)
+            rec.residual = self.residual()
+            self._mesh = (key, rec)
             self._mesh_bytes = {}
         return self._mesh[1]
 

@@ -81,6 +81,20 @@ class Settings(BaseSettings):
     max_sdf_resolution: int = Field(128, description="Largest SDF grid resolution (R^3 values; 422 above).")
     default_resolution: int = Field(128, description="Mesh resolution when none is given.")
 
+    # ---- canonical frame and observation residual
+    residual_alarm_mm: float = Field(
+        5.0,
+        gt=0,
+        description="A surface whose median distance to the newest frame's points exceeds this (mm) is "
+        "flagged Parco-Observation-Fit: false (e.g. a cloud that is not a band).",
+    )
+    reanchor_m: float = Field(
+        0.01,
+        ge=0,
+        description="Canonical (observed_median) models: a session's domain re-centres when the newest "
+        "cloud's median moves farther than this (m) from it.",
+    )
+
     @model_validator(mode="after")
     def _check(self) -> Settings:
         if self.backend not in BACKENDS:

@@ -1,15 +1,17 @@
 """Dependencies shared by the routes, as ``Annotated`` aliases: the service, the loaded engine (503 until
-it is), a session by id (404 / 410), the API key check and validated resolutions. They are ``async``
-so they run on the event loop, which owns the session store, instead of FastAPI's thread pool."""
+it is), a session by id (404 / 410), the API key check, validated resolutions and the ``sensor_pose``
+query parameter (validated before the body is read). They are ``async`` so they run on the event
+loop, which owns the session store, instead of FastAPI's thread pool."""
 
 from __future__ import annotations
 
 import hmac
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
+import numpy as np
 from fastapi import Depends, Query, Request
 
-from service.engine import Engine
+from service.engine import Engine, InvalidSensorPoseError
 from service.errors import Problem, unprocessable
 from service.sessions import Service, Session
 
@@ -113,6 +115,65 @@ async def sdf_resolution(
 MeshResolution = Annotated[int, Depends(mesh_resolution)]
 SdfResolution = Annotated[int, Depends(sdf_resolution)]
 
+
+def parse_sensor_pose(text: str | None, where: str = "query parameter 'sensor_pose'") -> np.ndarray | None:
+    """16 comma-separated numbers (a row-major 4x4) -> a validated world-from-sensor transform."""
+    if text is None:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 16:
+        raise unprocessable(
+            "invalid-sensor-pose",
+            f"{where} must be 16 comma-separated numbers (a row-major 4x4 world-from-sensor transform, "
+            f"meters), got {len(parts)}",
+        )
+    values = []
+    for p in parts:
+        try:
+            values.append(float(p))
+        except ValueError:
+            raise unprocessable("invalid-sensor-pose", f"{where}: {p!r} is not a number") from None
+    return validate_sensor_pose(np.reshape(values, (4, 4)), where)
+
+
+def validate_sensor_pose(pose: Any, where: str) -> np.ndarray | None:
+    """``Engine.sensor_pose`` (a 422 naming ``where`` and the problem) of a pose as it came, or None."""
+    try:
+        return Engine.sensor_pose(pose)
+    except InvalidSensorPoseError as e:
+        raise unprocessable("invalid-sensor-pose", f"{where}: {e}") from None
+
+
+def resolve_sensor_pose(query: np.ndarray | None, body: Any) -> np.ndarray | None:
+    """The pose of a request from its query parameter (already validated) and its body's field."""
+    if body is None:
+        return query
+    pose = validate_sensor_pose(body, "body field 'sensor_pose'")
+    if query is not None and not np.array_equal(query, pose):
+        raise unprocessable(
+            "invalid-sensor-pose",
+            "sensor_pose differs between the body and the query string; give it in one place",
+        )
+    return pose
+
+
+async def sensor_pose_query(
+    sensor_pose: Annotated[
+        str | None,
+        Query(
+            description="World-from-sensor rigid transform of the body's points: 16 comma-separated "
+            "numbers, a row-major 4x4 (rotation and translation in meters, last row 0,0,0,1); the "
+            "points are then in the sensor's frame (world = R p + t). JSON bodies may carry it as a "
+            "4x4 'sensor_pose' field instead.",
+            examples=["1,0,0,0.1,0,1,0,0,0,0,1,0.5,0,0,0,1"],
+        ),
+    ] = None,
+) -> np.ndarray | None:
+    return parse_sensor_pose(sensor_pose)
+
+
+SensorPoseQuery = Annotated[np.ndarray | None, Depends(sensor_pose_query)]
+
 __all__ = [
     "MESH_TYPES",
     "EngineDep",
@@ -120,10 +181,14 @@ __all__ = [
     "MeshResolution",
     "Method",
     "SdfResolution",
+    "SensorPoseQuery",
     "ServiceDep",
     "SessionDep",
     "get_engine",
     "get_service",
     "get_session",
+    "parse_sensor_pose",
     "require_api_key",
+    "resolve_sensor_pose",
+    "validate_sensor_pose",
 ]

@@ -4,6 +4,10 @@ Frames are ordered by ``frame_idx``: a new, larger index is encoded and appended
 out at T); a repeat of a frame still in the window replays its original response (``Parco-Replayed:
 true``) and changes nothing; an older index is refused with 409 and changes nothing. Without an index
 the server numbers the frame ``last + 1``.
+
+A frame may come in a sensor's frame: its ``sensor_pose`` (JSON field, or the query parameter for any
+body) overrides the session's default. A bad pose is refused with 422 before any encoding (one in the
+query string before the body is read), and the session is left as it was.
 """
 
 from __future__ import annotations
@@ -17,7 +21,13 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from service.bodies import openapi_points_body, read_points
 from service.engine import InvalidInputError
 from service.errors import Problem, problem_responses, unprocessable
-from service.routes.deps import ServiceDep, SessionDep, require_api_key
+from service.routes.deps import (
+    SensorPoseQuery,
+    ServiceDep,
+    SessionDep,
+    require_api_key,
+    resolve_sensor_pose,
+)
 from service.schemas import FrameAck
 from service.sessions import Service, Session
 
@@ -25,7 +35,11 @@ router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Depends
 
 
 def _push(
-    service: Service, session: Session, points: np.ndarray, frame_idx: int | None
+    service: Service,
+    session: Session,
+    points: np.ndarray,
+    frame_idx: int | None,
+    sensor_pose: np.ndarray | None = None,
 ) -> tuple[dict[str, Any], str]:
     with session.mutex:
         kind, idx = session.classify(frame_idx)
@@ -42,7 +56,7 @@ def _push(
                 last_frame_idx=session.last_frame_idx,
             )
         t0 = time.perf_counter()
-        ack = session.add_frame(points, idx)
+        ack = session.add_frame(points, idx, sensor_pose)
         service.stage("encode", t0)
         return ack, kind
 
@@ -50,7 +64,7 @@ def _push(
 @router.post(
     "/{session_id}/frames",
     response_model=FrameAck,
-    openapi_extra=openapi_points_body(),
+    openapi_extra=openapi_points_body(sensor_pose=True),
     responses={
         200: {
             "description": "The frame was added (or replayed: header Parco-Replayed: true).",
@@ -69,6 +83,7 @@ async def push_frame(
     response: Response,
     service: ServiceDep,
     session: SessionDep,
+    sensor_pose: SensorPoseQuery,
     frame_idx: Annotated[
         int | None,
         Query(
@@ -86,7 +101,7 @@ async def push_frame(
                 request,
                 s.max_points,
                 s.max_body_bytes,
-                json_fields=("points", "frame_idx"),
+                json_fields=("points", "frame_idx", "sensor_pose"),
                 run=service.pool.run,
             )
             if body.frame_idx is not None and frame_idx is not None and body.frame_idx != frame_idx:
@@ -94,10 +109,11 @@ async def push_frame(
                     "invalid-frame-idx",
                     f"frame_idx is {body.frame_idx} in the body but {frame_idx} in the query string",
                 )
+            pose = resolve_sensor_pose(sensor_pose, body.sensor_pose)
             service.stage("parse", t0)
             idx = body.frame_idx if body.frame_idx is not None else frame_idx
             async with service.store.use(session):
-                ack, kind = await service.pool.run(_push, service, session, body.points, idx)
+                ack, kind = await service.pool.run(_push, service, session, body.points, idx, pose)
     except Problem as e:
         service.metrics.frames.inc(result="stale" if e.status == 409 else "rejected")
         raise

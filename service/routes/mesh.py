@@ -2,18 +2,22 @@
 
 The facts of the mesh travel in headers (the body is the file): ``Parco-Frame-Index`` (the newest
 frame it reflects), ``Parco-Empty``, ``Parco-Genus``, ``Parco-Components``, ``Parco-Watertight``,
-``Parco-Vertices``, ``Parco-Faces``, ``Parco-Resolution``, ``Parco-Method`` and ``Server-Timing``.
+``Parco-Vertices``, ``Parco-Faces``, ``Parco-Resolution``, ``Parco-Method`` and ``Server-Timing``, and
+how well the surface explains what was seen (``OBSERVATION_HEADERS``, on the SDF routes too):
+``Parco-Observation-Residual-Mm`` / ``-P90-Mm`` (|SDF| at the newest frame's points),
+``Parco-Observation-Fit`` and ``Parco-Domain-Center``.
 A field without a zero crossing is not an error: 200 with a valid empty file and ``Parco-Empty: true``.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response
 
-from service.engine import Reconstruction
+from service.engine import Reconstruction, Residual
 from service.errors import Problem, problem_responses
 from service.routes.deps import (
     MESH_TYPES,
@@ -28,6 +32,34 @@ from service.sessions import Service, Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["mesh"], dependencies=[Depends(require_api_key)])
 
+OBSERVATION_HEADERS = {
+    "Parco-Observation-Residual-Mm": "Median |SDF| (mm, 3 decimals) at the newest frame's points in the "
+    "domain: how well the surface explains what was seen.",
+    "Parco-Observation-Residual-P90-Mm": "90th percentile of the same (mm).",
+    "Parco-Observation-Fit": "false when the median residual exceeds the server's residual_alarm_mm "
+    "(e.g. a cloud that is not a band), else true.",
+    "Parco-Domain-Center": "x,y,z meters: the centre of the model domain used (it follows the band for "
+    "canonical models unless a centre was given).",
+}
+
+
+def observation_headers(residual: Residual | None, center: Sequence[float] | None) -> dict[str, str]:
+    """``OBSERVATION_HEADERS`` of a residual and a domain centre (those that are known)."""
+    headers = {}
+    if residual is not None:
+        headers["Parco-Observation-Residual-Mm"] = f"{residual.median_mm:.3f}"
+        headers["Parco-Observation-Residual-P90-Mm"] = f"{residual.p90_mm:.3f}"
+        headers["Parco-Observation-Fit"] = str(bool(residual.fits)).lower()
+    if center is not None:
+        headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
+    return headers
+
+
+def header_docs(headers: dict[str, str]) -> dict[str, dict]:
+    """OpenAPI ``headers`` entries from name -> description."""
+    return {k: {"description": v, "schema": {"type": "string"}} for k, v in headers.items()}
+
+
 MESH_HEADERS = {
     "Parco-Frame-Index": "Newest frame of the window the mesh reflects (absent for /v1/reconstruct).",
     "Parco-Empty": "true when the field has no zero crossing (the body is then a valid empty file).",
@@ -39,6 +71,7 @@ MESH_HEADERS = {
     "Parco-Resolution": "Lattice points per axis used.",
     "Parco-Method": "sparse (narrow band) or dense.",
     "Server-Timing": "Seconds per stage as name;dur=milliseconds.",
+    **OBSERVATION_HEADERS,
 }
 
 
@@ -48,7 +81,7 @@ def mesh_openapi(statuses: tuple[int, ...]) -> dict:
         200: {
             "description": "The mesh file, world meters, vertex normals from the SDF gradient.",
             "content": {mt: {"schema": {"type": "string", "format": "binary"}} for mt in MESH_TYPES.values()},
-            "headers": {k: {"description": v, "schema": {"type": "string"}} for k, v in MESH_HEADERS.items()},
+            "headers": header_docs(MESH_HEADERS),
         },
         **problem_responses(*statuses),
     }
@@ -74,6 +107,7 @@ def mesh_response(
         "Parco-Method": rec.stats.method,
         "Server-Timing": ", ".join(f"{k};dur={v * 1e3:.1f}" for k, v in timings.items()),
         "Content-Disposition": f'attachment; filename="{name}.{fmt}"',
+        **observation_headers(rec.residual, rec.center),
     }
     if frame_idx is not None:
         headers["Parco-Frame-Index"] = str(frame_idx)

@@ -3,7 +3,9 @@ points (POST), in meters, negative inside.
 
 The grid covers the model domain around the session's centre: ``grid[i, j, k]`` is the distance at
 ``origin + voxel_size * (i, j, k)``; the .npy form carries origin and voxel size in the headers
-``Parco-Origin`` (x,y,z) and ``Parco-Voxel-Size``, the JSON form in fields.
+``Parco-Origin`` (x,y,z) and ``Parco-Voxel-Size``, the JSON form in fields. Both routes, in both
+forms, carry the window's observation residual and domain centre (``Parco-Observation-*`` and
+``Parco-Domain-Center`` headers; ``residual`` and ``center`` fields in JSON).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from model.geometry.meshing import dense_grid
 from service.bodies import openapi_points_body, read_points
 from service.errors import problem_responses
 from service.routes.deps import SdfResolution, ServiceDep, SessionDep, require_api_key
-from service.routes.mesh import no_frames
+from service.routes.mesh import OBSERVATION_HEADERS, header_docs, no_frames, observation_headers
 from service.schemas import SdfGrid, SdfQuery
 from service.sessions import Service, Session
 
@@ -39,7 +41,15 @@ def json_bytes(doc: dict) -> bytes:
     return json.dumps(doc, separators=(",", ":")).encode()
 
 
-def _grid(service: Service, session: Session, resolution: int) -> tuple[np.ndarray, np.ndarray, float, int]:
+def _observed(session: Session) -> tuple[dict[str, str], dict[str, Any]]:
+    """The window's residual and domain centre as headers and as JSON fields (under ``mutex``)."""
+    residual, center = session.residual(), [float(v) for v in session.stream.center]
+    return observation_headers(residual, center), {"center": center, "residual": residual.to_dict()}
+
+
+def _grid(
+    service: Service, session: Session, resolution: int
+) -> tuple[np.ndarray, np.ndarray, float, int, tuple[dict[str, str], dict[str, Any]]]:
     with session.mutex:
         if session.last_frame_idx is None:
             raise no_frames(session)
@@ -49,7 +59,8 @@ def _grid(service: Service, session: Session, resolution: int) -> tuple[np.ndarr
         grid = dense_grid(f.sdf, frame, resolution) * np.float32(frame.scale)  # (R, R, R) meters
         service.stage("sdf_grid", t0)
         origin = session.stream.center + frame.origin * frame.scale
-        return grid, origin, float(frame.voxel_size(resolution) * frame.scale), session.last_frame_idx
+        voxel = float(frame.voxel_size(resolution) * frame.scale)
+        return grid, origin, voxel, session.last_frame_idx, _observed(session)
 
 
 @router.get(
@@ -67,6 +78,7 @@ def _grid(service: Service, session: Session, resolution: int) -> tuple[np.ndarr
                 },
                 "Parco-Voxel-Size": {"schema": {"type": "string"}, "description": "lattice spacing, meters"},
                 "Parco-Frame-Index": {"schema": {"type": "string"}, "description": "newest frame reflected"},
+                **header_docs(OBSERVATION_HEADERS),
             },
         },
         **problem_responses(401, 404, 409, 410, 422, 429, 503),
@@ -80,7 +92,16 @@ async def get_sdf_grid(
 ) -> Any:
     """The SDF of the session's current window on an R^3 grid over the model domain (meters)."""
     async with service.pool.admit(), service.store.use(session):
-        grid, origin, voxel, idx = await service.pool.run(_grid, service, session, resolution)
+        grid, origin, voxel, idx, (observed, fields) = await service.pool.run(
+            _grid, service, session, resolution
+        )
+        headers = {
+            "Parco-Origin": ",".join(repr(float(v)) for v in origin),
+            "Parco-Voxel-Size": repr(voxel),
+            "Parco-Resolution": str(resolution),
+            "Parco-Frame-Index": str(idx),
+            **observed,
+        }
         if format == "json":  # R^3 floats: encoded on a worker, not on the event loop
             doc = {
                 "session_id": session.id,
@@ -90,18 +111,17 @@ async def get_sdf_grid(
                 "origin": origin.tolist(),
                 "voxel_size": voxel,
                 "sdf": grid.ravel().tolist(),
+                **fields,
             }
-            return Response(await service.pool.run(json_bytes, doc), media_type="application/json")
-    headers = {
-        "Parco-Origin": ",".join(repr(float(v)) for v in origin),
-        "Parco-Voxel-Size": repr(voxel),
-        "Parco-Resolution": str(resolution),
-        "Parco-Frame-Index": str(idx),
-    }
+            return Response(
+                await service.pool.run(json_bytes, doc), media_type="application/json", headers=headers
+            )
     return Response(npy_bytes(grid), media_type=NPY, headers=headers)
 
 
-def _query(service: Service, session: Session, points: np.ndarray) -> tuple[np.ndarray, int, int]:
+def _query(
+    service: Service, session: Session, points: np.ndarray
+) -> tuple[np.ndarray, int, int, tuple[dict[str, str], dict[str, Any]]]:
     with session.mutex:
         if session.last_frame_idx is None:
             raise no_frames(session)
@@ -111,7 +131,7 @@ def _query(service: Service, session: Session, points: np.ndarray) -> tuple[np.n
         outside = int((~frame.contains(frame.to_model(points, session.stream.center))).sum())
         d = f.sdf_world(points, session.stream.center)
         service.stage("query", t0)
-        return d, outside, session.last_frame_idx
+        return d, outside, session.last_frame_idx, _observed(session)
 
 
 @router.post(
@@ -122,6 +142,13 @@ def _query(service: Service, session: Session, points: np.ndarray) -> tuple[np.n
         200: {
             "description": "json: an SdfQuery object; npy: (Q,) float32 meters.",
             "content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
+            "headers": header_docs(
+                {
+                    "Parco-Frame-Index": "Newest frame of the window the distances reflect.",
+                    "Parco-Outside-Domain": "Query points outside the model domain (extrapolated).",
+                    **OBSERVATION_HEADERS,
+                }
+            ),
         },
         **problem_responses(400, 401, 404, 409, 410, 413, 415, 422, 429, 503),
     },
@@ -139,8 +166,10 @@ async def query_sdf(
             request, s.max_query_points, s.max_body_bytes, "query points", run=service.pool.run
         )
         async with service.store.use(session):
-            d, outside, idx = await service.pool.run(_query, service, session, body.points)
-        headers = {"Parco-Frame-Index": str(idx), "Parco-Outside-Domain": str(outside)}
+            d, outside, idx, (observed, fields) = await service.pool.run(
+                _query, service, session, body.points
+            )
+        headers = {"Parco-Frame-Index": str(idx), "Parco-Outside-Domain": str(outside), **observed}
         if format == "npy":
             return Response(npy_bytes(d.astype(np.float32)), media_type=NPY, headers=headers)
         doc = {
@@ -149,6 +178,7 @@ async def query_sdf(
             "n_points": len(d),
             "outside_domain": outside,
             "sdf": d.tolist(),
+            **fields,
         }
         return Response(
             await service.pool.run(json_bytes, doc), media_type="application/json", headers=headers

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Response
 
 from service.errors import problem_responses, unprocessable
-from service.routes.deps import EngineDep, ServiceDep, SessionDep, require_api_key
+from service.routes.deps import EngineDep, ServiceDep, SessionDep, require_api_key, validate_sensor_pose
 from service.schemas import SessionCreate, SessionInfo
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_api_key)])
@@ -28,7 +28,8 @@ async def create_session(
             "invalid-idle-ttl",
             f"idle_ttl_s must be at most {s.max_idle_ttl_s:g} (max_idle_ttl_s), got {ttl:g}",
         )
-    stream = engine.stream(body.center, body.window)  # validates the centre (422 via the engine's error)
+    pose = validate_sensor_pose(body.sensor_pose, "body field 'sensor_pose'")
+    stream = engine.stream(body.center, body.window, pose)  # validates the centre (422 via the engine)
     session = service.store.create(stream, ttl)
     response.headers["Location"] = f"/v1/sessions/{session.id}"
     return session.info(s.max_lifetime_s, service.model_id)

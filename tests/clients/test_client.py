@@ -26,7 +26,8 @@ from clients import (
     TooLargeError,
     __version__,
 )
-from clients.cli import read_recording
+from clients.cli import parse_pose, read_poses, read_recording
+from clients.client import MeshInfo, pose_param
 
 INFO = {
     "id": "abc",
@@ -294,3 +295,87 @@ def test_read_recording_npz(tmp_path):
     np.savez(path, frame_0=clouds[0], frame_1=clouds[1], frame_idx=np.array([7]))
     with pytest.raises(ValueError, match="frame_idx has 1 entries for 2 clouds"):
         read_recording(path)
+
+
+def rigid(t=(0.1, -0.2, 0.3)) -> np.ndarray:
+    """A quarter turn about z and a translation: a 4x4 world-from-sensor transform."""
+    pose = np.eye(4)
+    pose[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    pose[:3, 3] = t
+    return pose
+
+
+OBSERVED = {
+    "parco-observation-residual-mm": "1.234",
+    "parco-observation-residual-p90-mm": "3.500",
+    "parco-observation-fit": "true",
+    "parco-domain-center": "0.01,-0.02,0.125",
+}
+
+
+def test_sensor_poses_and_observation_facts_on_the_wire():
+    pose, other = rigid(), rigid((1 / 3, 0.0, -0.7))
+    info = {**INFO, "center_mode": "observed", "reanchors": 2, "sensor_pose": pose.tolist()}
+    rec = Recorder(
+        httpx.Response(201, json=info),
+        httpx.Response(200, json=ACK),
+        httpx.Response(200, content=b"ply\n", headers=OBSERVED),
+        httpx.Response(200, json=info),
+        httpx.Response(200, content=b"ply\n", headers={**OBSERVED, "parco-observation-fit": "false"}),
+    )
+    c, _ = client(rec)
+    s = c.create_session(sensor_pose=pose)
+    s.push(np.ones((5, 3)), frame_idx=3, sensor_pose=other)
+    _, mesh = s.mesh_with_info("ply")
+    si = s.info()
+    _, recon = c.reconstruct_with_info([np.ones((5, 3))], format="ply", sensor_pose=pose.tolist())
+    create, push, _, _, post = rec.requests
+    assert json.loads(create.content) == {"sensor_pose": pose.tolist()}
+    sent = [float(v) for v in push.url.params["sensor_pose"].split(",")]
+    assert sent == other.ravel().tolist()  # 16 numbers, row-major, exactly (1/3 survives the trip)
+    assert push.headers["content-type"] == "application/x-npy" and push.url.params["frame_idx"] == "3"
+    assert (mesh.residual_median_mm, mesh.residual_p90_mm, mesh.fits) == (1.234, 3.5, True)
+    assert mesh.center == [0.01, -0.02, 0.125]
+    assert (si.center_mode, si.reanchors, si.sensor_pose) == ("observed", 2, pose.tolist())
+    assert post.url.params["sensor_pose"] == pose_param(pose) and recon.fits is False
+    assert recon.residual_median_mm == 1.234 and recon.center == [0.01, -0.02, 0.125]
+    # a pose that is not 16 numbers is refused before anything is sent
+    with pytest.raises(ValueError, match="4x4"):
+        c.create_session(sensor_pose=np.eye(3))
+    with pytest.raises(ValueError, match="4x4"):
+        s.push(np.ones((5, 3)), sensor_pose=[1.0, 2.0])
+    with pytest.raises(ValueError, match="4x4"):
+        c.reconstruct([np.ones((5, 3))], sensor_pose=np.eye(4)[:3])
+    assert len(rec.requests) == 5
+
+
+def test_facts_an_older_server_does_not_send_are_none():
+    info = MeshInfo.from_headers(httpx.Headers({"parco-faces": "3"}))
+    assert info.n_faces == 3
+    assert (info.residual_median_mm, info.residual_p90_mm, info.fits, info.center) == (None,) * 4
+    rec = Recorder(httpx.Response(200, json=INFO))  # no center_mode / reanchors / sensor_pose
+    c, _ = client(rec)
+    si = c.session("abc").info()
+    assert (si.center_mode, si.reanchors, si.sensor_pose) == ("fixed", 0, None)
+
+
+def test_read_recording_sensor_poses(tmp_path):
+    clouds = [np.full((4, 3), i, np.float64) for i in range(3)]
+    per_frame = np.stack([rigid((float(i), 0.0, 0.0)) for i in range(3)])
+    path = tmp_path / "rec.npz"
+    np.savez(path, **{f"frame_{i:04d}": c for i, c in enumerate(clouds)}, sensor_pose=per_frame)
+    idx, it, _, n = read_recording(path, start=1)
+    assert idx == [1, 2] and n == 2 and [int(c[0, 0]) for c in it] == [1, 2]  # the pose is not a cloud
+    np.testing.assert_array_equal(read_poses(path, start=1), per_frame[1:])
+    np.savez(path, frame_0=clouds[0], frame_1=clouds[1], sensor_pose=rigid())
+    np.testing.assert_array_equal(read_poses(path), rigid())
+    np.savez(path, frame_0=clouds[0], frame_1=clouds[1], sensor_pose=per_frame)
+    with pytest.raises(ValueError, match=r"\(4, 4\) or \(2, 4, 4\), got \(3, 4, 4\)"):
+        read_poses(path)
+    np.savez(path, frame_0=clouds[0])
+    assert read_poses(path) is None and read_poses(tmp_path) is None
+    np.testing.assert_array_equal(parse_pose(pose_param(rigid())), rigid())
+    with pytest.raises(ValueError, match="16 comma-separated numbers, got 2"):
+        parse_pose("1,2")
+    with pytest.raises(ValueError, match="16 comma-separated"):
+        parse_pose("a,b")

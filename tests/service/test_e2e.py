@@ -266,6 +266,70 @@ def test_client_cli_replays_a_recording(server, band_clouds, tmp_path, capsys):
         client_main(["--url", server.url, "stream", str(rec), "--out", str(out), "--start", "9", "--quiet"])
 
 
+def test_client_cli_replays_a_recording_in_a_sensor_frame(server, band_clouds, tmp_path, capsys):
+    """Clouds in a sensor's frame with their poses (per frame in the .npz, or one --sensor-pose) are
+    replayed with those poses: the records equal a client's replay of the same clouds and poses, and
+    carry the observation residual and the domain centre."""
+
+    def pose(angle: float, t: tuple[float, float, float]) -> np.ndarray:
+        out = np.eye(4)
+        out[:2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+        out[:3, 3] = t
+        return out
+
+    clouds = band_clouds[:3]
+    poses = np.stack([pose(0.4 * i, (0.1 * i, -0.2, 0.5)) for i in range(3)])
+    runs = {  # name: (sensor clouds, the pose of each)
+        "per_frame": ([(c - t[:3, 3]) @ t[:3, :3] for c, t in zip(clouds, poses, strict=True)], list(poses)),
+        "flag": ([(c - poses[1][:3, 3]) @ poses[1][:3, :3] for c in clouds], [poses[1]] * 3),
+    }
+    with ParcoClient(server.url) as c:
+        for name, (sensor, sensor_poses) in runs.items():
+            rec = tmp_path / f"{name}.npz"
+            extra = {"sensor_pose": poses} if name == "per_frame" else {}
+            np.savez(rec, **{f"frame_{i:04d}": x for i, x in enumerate(sensor)}, **extra)
+            argv = [
+                "--url",
+                server.url,
+                "stream",
+                str(rec),
+                "--out",
+                str(tmp_path / name),
+                "--resolution",
+                "16",
+            ]
+            if name == "flag":
+                argv += ["--sensor-pose", ",".join(repr(float(v)) for v in poses[1].ravel())]
+            client_main([*argv, "--format", "ply", "--quiet"])
+            printed = json.loads(capsys.readouterr().out)
+            records = json.loads((tmp_path / name / "stream.json").read_text())["records"]
+            assert printed["unfit_meshes"] == sum(r["fits"] is False for r in records)
+            with c.create_session() as s:
+                for r, x, p in zip(records, sensor, sensor_poses, strict=True):
+                    s.push(x, sensor_pose=p)
+                    _, info = s.mesh_with_info("ply", 16)
+                    assert (r["residual_median_mm"], r["residual_p90_mm"]) == (
+                        info.residual_median_mm,
+                        info.residual_p90_mm,
+                    )
+                    assert (r["fits"], r["center"], r["faces"]) == (info.fits, info.center, info.n_faces)
+                    assert r["residual_median_mm"] > 0 and r["center"] == list(CENTER)
+    with pytest.raises(SystemExit, match="16 comma-separated numbers, got 3"):
+        client_main(
+            [
+                "--url",
+                server.url,
+                "stream",
+                str(tmp_path / "flag.npz"),
+                "--out",
+                str(tmp_path / "x"),
+                "--sensor-pose",
+                "1,2,3",
+                "--quiet",
+            ]
+        )
+
+
 class NoSurfaceEngine(Engine):
     """A field that is positive everywhere: no zero crossing, so no surface."""
 

@@ -34,6 +34,18 @@ CLOUD = np.random.default_rng(0).normal(0, 0.04, (300, 3)) + np.array([0.0, 0.0,
 J, NPY, RAW, PLY = "application/json", "application/x-npy", "application/octet-stream", "application/ply"
 NAN = json.dumps({"points": CLOUD.tolist()}).replace(str(CLOUD[5, 1]), "NaN").encode()
 
+
+def pose_text(t) -> str:
+    """The sensor_pose query parameter of a 4x4 (16 comma-separated numbers, row-major)."""
+    return ",".join(str(float(v)) for v in np.asarray(t, float).ravel())
+
+
+EYE = np.eye(4)
+SHEARED, MIRRORED, LAST_ROW, FAR = EYE.copy(), np.diag([1.0, 1.0, -1.0, 1.0]), EYE.copy(), EYE.copy()
+SHEARED[0, 1] = 0.2
+LAST_ROW[3, 0] = 0.5
+FAR[:3, 3] = [5.0, 0.0, 0.0]  # a valid pose that moves the cloud out of the model domain
+
 # (case, method, path under the session, content type, body, query, status, type slug, words in detail)
 CASES = [
     (
@@ -323,6 +335,127 @@ CASES = [
         "unsupported-media-type",
         "image/png",
     ),
+    (
+        "pose wrong count",
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": "1,0,0,0,0,1,0,0,0,0,1,0"},
+        422,
+        "invalid-sensor-pose",
+        "16 comma-separated numbers (a row-major 4x4 world-from-sensor transform, meters), got 12",
+    ),
+    (
+        "pose not numbers",
+        "POST",
+        "frames",
+        RAW,
+        CLOUD.astype("<f4").tobytes(),
+        {"sensor_pose": pose_text(EYE).replace("0.0", "x", 1)},
+        422,
+        "invalid-sensor-pose",
+        "'x' is not a number",
+    ),
+    (
+        "pose NaN",
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": pose_text(EYE).replace("1.0", "nan", 1)},
+        422,
+        "invalid-sensor-pose",
+        "query parameter 'sensor_pose': sensor_pose contains non-finite values",
+    ),
+    (
+        "pose not a rotation",
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": pose_text(SHEARED)},
+        422,
+        "invalid-sensor-pose",
+        "must be a rotation",
+    ),
+    (
+        "pose a reflection",
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": pose_text(MIRRORED)},
+        422,
+        "invalid-sensor-pose",
+        "det +1",
+    ),
+    (
+        "pose last row",
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": pose_text(LAST_ROW)},
+        422,
+        "invalid-sensor-pose",
+        "last row must be [0, 0, 0, 1], got [0.5, 0.0, 0.0, 1.0]",
+    ),
+    (
+        "pose json 3x3",
+        "POST",
+        "frames",
+        J,
+        json.dumps({"points": CLOUD.tolist(), "sensor_pose": np.eye(3).tolist()}).encode(),
+        {},
+        422,
+        "invalid-sensor-pose",
+        "body field 'sensor_pose': sensor_pose must be a 4x4 matrix (16 numbers), got shape (3, 3)",
+    ),
+    (
+        "pose json not a rotation",
+        "POST",
+        "frames",
+        J,
+        json.dumps({"points": CLOUD.tolist(), "sensor_pose": SHEARED.tolist()}).encode(),
+        {},
+        422,
+        "invalid-sensor-pose",
+        "body field 'sensor_pose'",
+    ),
+    (
+        "pose body and query disagree",
+        "POST",
+        "frames",
+        J,
+        json.dumps({"points": CLOUD.tolist(), "sensor_pose": EYE.tolist()}).encode(),
+        {"sensor_pose": pose_text(FAR)},
+        422,
+        "invalid-sensor-pose",
+        "differs between the body and the query string",
+    ),
+    (
+        "pose with a stale frame_idx",  # the pose is checked first, before any work
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": pose_text(SHEARED), "frame_idx": 0},
+        422,
+        "invalid-sensor-pose",
+        "must be a rotation",
+    ),
+    (
+        "pose moves the cloud out of the domain",
+        "POST",
+        "frames",
+        NPY,
+        npy(CLOUD),
+        {"sensor_pose": pose_text(FAR)},
+        422,
+        "too-few-points",
+        "inside the model domain",
+    ),
 ]
 
 
@@ -407,6 +540,60 @@ def test_session_create_validation(server):
         r = http.post("/v1/sessions", json={"window": 2, "center": [0.1, 0, 0.1], "idle_ttl_s": 30})
         assert r.status_code == 201 and r.headers["location"] == f"/v1/sessions/{r.json()['id']}"
         assert (r.json()["window"], r.json()["center"], r.json()["idle_ttl_s"]) == (2, [0.1, 0, 0.1], 30)
+
+
+def test_session_create_and_reconstruct_refuse_a_bad_sensor_pose(server):
+    with httpx.Client(base_url=server.url) as http:
+        check_problem(
+            http.post("/v1/sessions", json={"sensor_pose": LAST_ROW.tolist()}),
+            422,
+            "invalid-sensor-pose",
+            "body field 'sensor_pose': sensor_pose's last row must be [0, 0, 0, 1]",
+        )
+        check_problem(
+            http.post("/v1/sessions", json={"sensor_pose": SHEARED.tolist()}),
+            422,
+            "invalid-sensor-pose",
+            "must be a rotation",
+        )
+        check_problem(
+            http.post("/v1/sessions", json={"sensor_pose": EYE[:3].tolist()}),
+            422,
+            "validation-error",
+            "'sensor_pose'",
+        )
+        check_problem(
+            http.post(
+                "/v1/sessions",
+                content=json.dumps({"sensor_pose": EYE.tolist()}).replace("1.0", "NaN", 1).encode(),
+                headers={"content-type": J},
+            ),
+            422,
+            "validation-error",
+            "'sensor_pose",
+        )
+        check_problem(
+            http.post("/v1/reconstruct", json=[CLOUD.tolist()], params={"sensor_pose": "1,2,3"}),
+            422,
+            "invalid-sensor-pose",
+            "got 3",
+        )
+        check_problem(
+            http.post("/v1/reconstruct", json={"clouds": [CLOUD.tolist()], "sensor_pose": MIRRORED.tolist()}),
+            422,
+            "invalid-sensor-pose",
+            "body field 'sensor_pose'",
+        )
+        buf = io.BytesIO()
+        np.savez(buf, CLOUD, sensor_pose=SHEARED)
+        check_problem(
+            http.post(
+                "/v1/reconstruct", content=buf.getvalue(), headers={"content-type": "application/x-npz"}
+            ),
+            422,
+            "invalid-sensor-pose",
+            "must be a rotation",
+        )
 
 
 def test_mesh_and_sdf_of_a_session_without_frames_is_409(server):
