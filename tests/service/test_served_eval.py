@@ -1,0 +1,97 @@
+"""parco evaluate through the served path: the engine in-process and a live service over HTTP score
+the same windows identically, and the scores mean what they say."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from model.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served, tilt_bin
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    from model.data.dataset import GenerateConfig, generate
+
+    out = tmp_path_factory.mktemp("suite") / "broad"
+    cfg = GenerateConfig(
+        sequences=3,
+        frames=6,
+        seed=21,
+        surface_points=1024,
+        workers=1,
+        chunk=6,
+        scene="broad",
+        camera="all",
+        val_sequences=2,
+    )
+    generate(out, cfg, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def backend(service_bundle):
+    b = EngineBackend(service_bundle)
+    b.engine.anchor_mode = "observed_median"  # as a canonical bundle declares
+    yield b
+    b.engine.close()
+
+
+CFG = ServedEvalConfig(resolution=24, stride=2, observations=("camera", "masking"))
+
+
+def test_engine_path_scores_every_window(backend, suite, tmp_path):
+    summary = evaluate_served(backend, suite, tmp_path, CFG, progress=False)
+    rows = (tmp_path / "frames.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 2 * 2  # header + kinds x val sequences x window ends (3, 5)
+    assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    for kind in ("camera", "masking"):
+        s = summary["observations"][kind]
+        assert s["frames"] == 4 and 0.0 <= s["tsr"] <= 1.0 and 0.0 <= s["fscore_5mm"] <= 1.0
+        assert s["rejected"] == 0
+        assert np.isfinite(s["residual_median_mm"]) and s["residual_median_mm"] >= 0
+        assert sum(v["frames"] for v in s["by_tilt"].values()) == 4
+        assert sum(v["frames"] for v in s["by_action"].values()) == 4
+    assert summary["scene"] == "broad" and summary["window"] == backend.window
+
+
+def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):
+    engine_summary = evaluate_served(backend, suite, tmp_path / "engine", CFG, progress=False)
+    with live_server(engine=backend.engine, max_resolution=64, default_resolution=24) as srv:
+        http = HttpBackend(srv.url)
+        assert http.window == backend.window and http.min_points == backend.min_points
+        http_summary = evaluate_served(http, suite, tmp_path / "http", CFG, progress=False)
+    for kind in CFG.observations:
+        a, b = engine_summary["observations"][kind], http_summary["observations"][kind]
+        for key in ("frames", "tsr", "cd_mm_mean", "fscore_5mm", "residual_median_mm", "rejected"):
+            assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-6), (kind, key)
+
+
+def test_a_window_the_service_cannot_take_is_a_counted_failure(backend, suite, tmp_path, monkeypatch):
+    from model.served_eval import Refused
+
+    def refuse(clouds, resolution):
+        raise Refused("422: too few points")
+
+    monkeypatch.setattr(backend, "reconstruct", refuse)
+    s = evaluate_served(
+        backend,
+        suite,
+        tmp_path,
+        ServedEvalConfig(resolution=24, stride=2, observations=("camera",)),
+        progress=False,
+    )["observations"]["camera"]
+    assert s["rejected"] == s["frames"] == 4 and s["tsr"] == 0.0 and s["fscore_5mm"] == 0.0
+
+
+def test_tilt_bins():
+    assert [tilt_bin(t) for t in (0.0, 14.9, 15.0, 44.0, 50.0, 89.0)] == [
+        "0-15",
+        "0-15",
+        "15-30",
+        "30-45",
+        "45-60",
+        "75-90",
+    ]
