@@ -33,7 +33,14 @@ def _data_generate(args: argparse.Namespace) -> None:
 def _data_preview(args: argparse.Namespace) -> None:
     from model.data.preview import write_preview
 
-    write_preview(args.data, args.out, sequence=args.sequence, frames=args.frames, seed=args.seed)
+    write_preview(
+        args.data,
+        args.out,
+        sequence=args.sequence,
+        frames=args.frames,
+        seed=args.seed,
+        episodes=args.episodes,
+    )
     print(f"wrote {args.out}")
 
 
@@ -150,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--sequence", type=int, default=-1, help="sequence index (default: the held-out one)")
     v.add_argument("--frames", type=int, nargs="+", default=None, help="frame indices (default: 4 spread)")
     v.add_argument("--seed", type=int, default=0, help="seed of the masking augmentation")
+    v.add_argument(
+        "--episodes", type=int, default=0, help="instead: the middle frame of this many episodes (v2 breadth)"
+    )
     v.set_defaults(func=_data_preview)
 
     s = dsub.add_parser("stats", help="statistics of a dataset (deformation, genus, visibility)")

@@ -24,15 +24,28 @@ def _scatter(ax, pts: np.ndarray, color, title: str, half: float, s: float = 0.6
 
 
 def write_preview(
-    data: str | Path, out: str | Path, sequence: int = -1, frames: list[int] | None = None, seed: int = 0
+    data: str | Path,
+    out: str | Path,
+    sequence: int = -1,
+    frames: list[int] | None = None,
+    seed: int = 0,
+    episodes: int = 0,
 ) -> None:
-    """Rows: complete cloud (coloured by normal), masked observation, depth-camera observation."""
+    """Rows: complete cloud (coloured by normal), masked observation, depth-camera observation.
+
+    Columns are frames of one sequence, or with ``episodes`` > 0 the middle frame of that many
+    episodes spread over the dataset (the breadth of a v2 dataset: sizes, poses, cameras)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ds = BandDataset(data)
+    if episodes > 0:
+        picks = np.linspace(0, len(ds.sequences) - 1, episodes).round().astype(int)
+        columns = [(ds.sequences[i], len(ds.sequences[i]) // 2) for i in dict.fromkeys(picks.tolist())]
+        _figure(ds, columns, out, seed, plt)
+        return
     seq = ds.sequences[sequence]
     n = len(seq)
     if frames is None:
@@ -48,31 +61,37 @@ def write_preview(
             if len(want):
                 picks.append(int(want[len(want) // 2]))
         frames = list(dict.fromkeys(picks))[:5]
-    frames = [f % n for f in frames]
-    rows = 3 if seq.has_camera else 2
-    fig = plt.figure(figsize=(3.0 * len(frames), 3.0 * rows), dpi=110)
+    _figure(ds, [(seq, f % n) for f in frames], out, seed, plt)
+
+
+def _figure(ds: BandDataset, columns: list, out: str | Path, seed: int, plt) -> None:
+    n_col = len(columns)
+    rows = 3 if all(seq.has_camera for seq, _ in columns) else 2
+    fig = plt.figure(figsize=(3.0 * n_col, 3.0 * rows), dpi=110)
     half = ds.frame.half_extent
     rng = np.random.default_rng(seed)
-    for j, f in enumerate(frames):
+    for j, (seq, f) in enumerate(columns):
         pts, nrm = seq.surface(f)
         label = ActionKind(int(seq.state.action[f])).name.lower()
         genus_hint = 1 + int(seq.state.contacts[f])
-        ax = fig.add_subplot(rows, len(frames), j + 1, projection="3d")
+        sc = seq.scene
+        scale = f", x{sc.band_scale:.2f}/{sc.tube_scale:.2f}" if sc.band_scale != 1.0 else ""
+        ax = fig.add_subplot(rows, n_col, j + 1, projection="3d")
         _scatter(
             ax,
             pts,
             0.5 * (nrm + 1.0),
-            f"{seq.directory.name} f{f} ({label}, contacts->genus {genus_hint})",
+            f"{seq.directory.name} f{f} ({label}, contacts->genus {genus_hint}{scale})",
             half,
         )
         view = mask_augment(pts, nrm, rng)
-        ax = fig.add_subplot(rows, len(frames), len(frames) + j + 1, projection="3d")
+        ax = fig.add_subplot(rows, n_col, n_col + j + 1, projection="3d")
         _scatter(
             ax, view.points, "tab:orange", f"masked: {len(view.points)} pts, K={len(view.radii)}", half, 1.2
         )
-        if seq.has_camera:
+        if rows == 3:
             cam = ds.frame.to_model(seq.camera_points(f))
-            ax = fig.add_subplot(rows, len(frames), 2 * len(frames) + j + 1, projection="3d")
+            ax = fig.add_subplot(rows, n_col, 2 * n_col + j + 1, projection="3d")
             _scatter(ax, cam, "tab:blue", f"depth camera: {len(cam)} pts", half, 1.2)
     fig.suptitle(f"{ds.root} (model units; domain +-{half})", fontsize=9)
     fig.tight_layout()
