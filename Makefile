@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: serve test lint format data preview bench clean
+.PHONY: serve test lint format data data-broad preview bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,16 @@ format: $(VENV)/.dev-stamp
 
 data: $(VENV)/.serve-stamp
 	$(BIN)/parco data generate --out data/default
+
+# Format v2: the broad training set (160 episodes x 32 frames) and the two test suites, from seeds the
+# training set never uses. Each is resumable: run it again after an interruption.
+data-broad: $(VENV)/.serve-stamp
+	$(BIN)/parco data generate --scene broad --sequences 160 --val-sequences 8 --frames 32 --seed 100 \
+		--surface-points 2048 --camera all --store-points 2048 --chunk 32 --out data/broad
+	$(BIN)/parco data generate --scene broad --sequences 24 --val-sequences 23 --frames 12 --seed 200 \
+		--surface-points 8192 --camera all --chunk 12 --out data/suite_in
+	$(BIN)/parco data generate --scene shifted --sequences 24 --val-sequences 23 --frames 12 --seed 300 \
+		--surface-points 8192 --camera all --chunk 12 --out data/suite_shifted
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png

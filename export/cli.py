@@ -29,6 +29,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "--evaluation",
         help="a `parco evaluate` summary.json that scored this checkpoint; recorded in the manifest",
     )
+    p.add_argument(
+        "--served-evaluation",
+        nargs="+",
+        default=[],
+        metavar="SUMMARY",
+        help="`parco evaluate --bundle/--url` summaries of a bundle of this checkpoint; recorded too",
+    )
     p.set_defaults(func=main)
     return p
 
@@ -39,7 +46,12 @@ def main(args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     try:
         m = export_checkpoint(
-            args.checkpoint, args.out, opset=args.opset, check=not args.no_check, evaluation=args.evaluation
+            args.checkpoint,
+            args.out,
+            opset=args.opset,
+            check=not args.no_check,
+            evaluation=args.evaluation,
+            served=args.served_evaluation,
         )
     except ExportError as e:
         raise SystemExit(f"parco export: error: {e}") from e

@@ -353,11 +353,14 @@ def export_checkpoint(
     opset: int = DEFAULT_OPSET,
     check: bool = True,
     evaluation: str | Path | None = None,
+    served: list[str | Path] | tuple[str | Path, ...] = (),
 ) -> Manifest:
     """``parco export``: rebuild the model from a self-describing checkpoint and export it.
 
     ``evaluation``: a ``parco evaluate`` summary.json that scored this very checkpoint; its entry
-    for the method is recorded in the manifest's metrics under ``"evaluation"``."""
+    for the method is recorded in the manifest's metrics under ``"evaluation"``. ``served``:
+    summaries of ``parco evaluate --bundle/--url`` runs on a bundle of this very checkpoint, recorded
+    under ``"served_evaluation"`` by dataset (the figures users get, shown by ``GET /v1/model``)."""
     from model.checkpoint import load_model
 
     checkpoint = Path(checkpoint)
@@ -366,10 +369,15 @@ def export_checkpoint(
     metrics = dict(blob.get("metrics") or {})
     if evaluation is not None:
         metrics["evaluation"] = evaluation_entry(evaluation, cfg.method, step)
+    digest = sha256_file(checkpoint)
+    if served:
+        metrics["served_evaluation"] = {
+            Path(json.loads(Path(p).read_text())["data"]).name: served_entry(p, digest) for p in served
+        }
     frame = ModelFrame.from_dict(blob["frame"])
     source = {
         "file": checkpoint.name,
-        "sha256": sha256_file(checkpoint),
+        "sha256": digest,
         "step": step,
         "saved_at": blob.get("saved_at", ""),
     }
@@ -387,6 +395,25 @@ def evaluation_entry(summary_path: str | Path, method: str, step: int) -> dict[s
             f"{summary_path} scored {method} at step {entry.get('step')}, but the checkpoint is step {step}"
         )
     return {"resolution": summary.get("resolution"), "stride": summary.get("stride"), **entry}
+
+
+SERVED_KEYS = ("frames", "tsr", "cd_mm_mean", "cd_mm_median", "fscore_5mm", "rejected", "residual_median_mm")
+
+
+def served_entry(summary_path: str | Path, checkpoint_sha256: str) -> dict[str, Any]:
+    """The headline figures of a served-path summary, checked to be of this checkpoint's bundle."""
+    summary = json.loads(Path(summary_path).read_text())
+    got = (summary.get("checkpoint") or {}).get("sha256")
+    if got != checkpoint_sha256:
+        raise ExportError(f"{summary_path} scored a bundle of another checkpoint (sha256 {got})")
+    return {
+        "scene": summary.get("scene"),
+        "resolution": summary.get("resolution"),
+        "stride": summary.get("stride"),
+        "observations": {
+            kind: {k: v[k] for k in SERVED_KEYS if k in v} for kind, v in summary["observations"].items()
+        },
+    }
 
 
 __all__ = [

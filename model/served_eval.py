@@ -72,6 +72,7 @@ class Refused(Exception):
 
 class Backend(Protocol):
     label: str
+    checkpoint: dict
     frame: ModelFrame
     min_points: int
     window: int
@@ -87,6 +88,7 @@ class EngineBackend:
 
         self.engine = Engine.load(bundle_dir, EngineConfig())
         self.label = f"engine:{bundle_dir}"
+        self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
         self.min_points = self.engine.min_points
         self.window = self.engine.window
@@ -117,6 +119,7 @@ class HttpBackend:
         self.client = ParcoClient(url, api_key=api_key)
         info = self.client.model()
         self.label = f"http:{url}"
+        self.checkpoint = dict(info.get("checkpoint") or {})
         self.frame = ModelFrame.from_dict(info["frame"])
         self.min_points = int(info.get("limits", {}).get("min_points", 16))
         self.window = int(info["window"])
@@ -184,6 +187,7 @@ def evaluate_served(
     T = backend.window
     summary: dict[str, Any] = {
         "backend": backend.label,
+        "checkpoint": backend.checkpoint,
         "data": str(data_dir),
         "scene": data.meta.get("scene", {}).get("name", "fixed"),
         "resolution": cfg.resolution,

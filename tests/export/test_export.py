@@ -191,3 +191,41 @@ def test_export_records_the_evaluation_of_this_checkpoint(tmp_path):
     with pytest.raises(SystemExit, match="no evaluation of method 'parco'"):
         args.func(args)
     assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()
+
+
+def test_export_records_served_evaluations_of_this_checkpoint_only(tmp_path):
+    """``--served-evaluation`` keeps the headline figures of served-path summaries by dataset, and refuses
+    one that scored a bundle of another checkpoint; a canonical model's manifest declares its anchor."""
+    cfg = small_cfg("data.canonical=true")
+    model = build_model(cfg, fit_init=False).eval()
+    ckpt = save_checkpoint(tmp_path / "m.pt", model, cfg, ModelFrame(), step=3, strip=True)
+    obs = {"frames": 5, "tsr": 0.6, "cd_mm_mean": 9.5, "residual_median_mm": 1.5, "by_tilt": {}}
+    summary = {
+        "data": "data/suite_in",
+        "scene": "broad",
+        "resolution": 128,
+        "stride": 4,
+        "checkpoint": {"sha256": sha256_file(ckpt)},
+        "observations": {"camera": obs},
+    }
+    good = tmp_path / "served.json"
+    good.write_text(json.dumps(summary))
+    m = export_checkpoint(ckpt, tmp_path / "b", check=False, served=[good])
+    entry = Manifest.read(tmp_path / "b").metrics["served_evaluation"]["suite_in"]
+    assert entry["scene"] == "broad" and entry["observations"]["camera"]["tsr"] == 0.6
+    assert "by_tilt" not in entry["observations"]["camera"]  # headline figures only
+    assert m.anchor == "observed_median"
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**summary, "checkpoint": {"sha256": "0" * 64}}))
+    with pytest.raises(ExportError, match="another checkpoint"):
+        export_checkpoint(ckpt, tmp_path / "c", check=False, served=[other])
+    assert export_checkpoint(ckpt, tmp_path / "d", check=False).anchor == "observed_median"
+    fixed = save_checkpoint(
+        tmp_path / "f.pt",
+        build_model(small_cfg(), fit_init=False),
+        small_cfg(),
+        ModelFrame(),
+        step=1,
+        strip=True,
+    )
+    assert export_checkpoint(fixed, tmp_path / "e", check=False).anchor == "fixed"
