@@ -87,6 +87,7 @@ def _evaluate(args: argparse.Namespace) -> None:
             observations=kinds,
             split=args.split,
             max_windows=args.max_windows,
+            plots=args.plots,
         )
         summary = evaluate_served(backend, args.data, args.out, cfg, progress=not args.quiet)
         print(json.dumps(summary, indent=2))
@@ -207,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--max-windows", type=int, default=0, help="served path: at most this many windows per kind"
     )
+    e.add_argument("--plots", type=int, default=0, help="served path: pictures of this many windows per kind")
     e.add_argument(
         "--observations",
         nargs="+",

@@ -50,6 +50,9 @@ class ServedEvalConfig:
     """Seed of the masking draws (the same for every model)."""
     max_windows: int = 0
     """Score at most this many windows per observation kind (0: all)."""
+    plots: int = 0
+    """Write this many pictures per kind (evenly spread windows): what was sent, what came back and the
+    truth, side by side (``views/*.png``)."""
 
 
 @dataclass
@@ -202,7 +205,10 @@ def evaluate_served(
             ends = ends[: cfg.max_windows]
         per: list[dict[str, Any]] = []
         t0 = time.perf_counter()
-        for s, t in tqdm(ends, desc=f"served/{kind}", disable=not progress):
+        to_plot = (
+            set(np.linspace(0, len(ends) - 1, cfg.plots).round().astype(int).tolist()) if cfg.plots else set()
+        )
+        for w, (s, t) in enumerate(tqdm(ends, desc=f"served/{kind}", disable=not progress)):
             rng = np.random.default_rng([cfg.seed, s.index, t])
             clouds = world_clouds(data, s, range(t - T + 1, t + 1), kind, rng)
             row: dict[str, Any] = {
@@ -240,6 +246,12 @@ def evaluate_served(
                     fits=served.fits,
                 )
             per.append(row)
+            if w in to_plot:
+                truth_world = data.frame.to_world(s.surface(t)[0])
+                mesh = served.mesh if served is not None else Mesh.empty()
+                plot_window(
+                    out / "views" / f"{kind}_seq{s.index:03d}_f{t:03d}.png", clouds, mesh, truth_world, row
+                )
         rows += per
         summary["observations"][kind] = summarise_served(per, time.perf_counter() - t0)
     with (out / "frames.csv").open("w", newline="") as fh:
@@ -249,6 +261,46 @@ def evaluate_served(
         w.writerows(rows)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def plot_window(path: Path, clouds: list[np.ndarray], mesh: Mesh, truth: np.ndarray, row: dict) -> None:
+    """Three views of one window: the clouds sent (newest in red), the returned surface (blue) and the
+    true surface (grey), on common axes around the truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    c = truth.mean(axis=0)
+    r = 0.6 * float(np.ptp(truth, axis=0).max()) + 0.02
+    fig = plt.figure(figsize=(13.5, 4.6), dpi=90)
+    views = [(25, -60), (85, -90), (0, 0)]
+    verts = mesh.sample(6000) if not mesh.is_empty else np.zeros((0, 3))
+    for k, (elev, azim) in enumerate(views):
+        ax = fig.add_subplot(1, 3, k + 1, projection="3d")
+        ax.scatter(*truth[::3].T, s=0.4, c="0.75", depthshade=False, linewidths=0, label="truth")
+        if len(verts):
+            ax.scatter(*verts.T, s=0.4, c="tab:blue", depthshade=False, linewidths=0, label="returned")
+        for old in clouds[:-1]:
+            ax.scatter(*old.T, s=0.6, c="tab:orange", alpha=0.3, depthshade=False, linewidths=0)
+        ax.scatter(*clouds[-1].T, s=1.5, c="tab:red", depthshade=False, linewidths=0, label="newest cloud")
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(c[2] - r, c[2] + r)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=elev, azim=azim)
+        ax.tick_params(labelsize=5)
+        if k == 0:
+            ax.legend(fontsize=6, markerscale=8, loc="upper left")
+    fig.suptitle(
+        f"{path.stem}: genus {row['genus']} (truth {row['gt_genus']}), CD {row['cd_mm']:.1f} mm, "
+        f"residual {row['residual_median_mm']} mm, tilt {row['tilt_deg']} deg, {row['points_newest']} pts",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:

@@ -43,7 +43,10 @@ CFG = ServedEvalConfig(resolution=24, stride=2, observations=("camera", "masking
 
 
 def test_engine_path_scores_every_window(backend, suite, tmp_path):
-    summary = evaluate_served(backend, suite, tmp_path, CFG, progress=False)
+    import dataclasses
+
+    summary = evaluate_served(backend, suite, tmp_path, dataclasses.replace(CFG, plots=1), progress=False)
+    assert len(list((tmp_path / "views").glob("*.png"))) == 2  # one picture per observation kind
     rows = (tmp_path / "frames.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2 * 2  # header + kinds x val sequences x window ends (3, 5)
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
