@@ -50,6 +50,8 @@ class ServedEvalConfig:
     """Seed of the masking draws (the same for every model)."""
     max_windows: int = 0
     """Score at most this many windows per observation kind (0: all)."""
+    negatives: bool = True
+    """Also send clouds that are not a band (``negative_clouds``) and record the flag they get."""
     plots: int = 0
     """Write this many pictures per kind (evenly spread windows): what was sent, what came back and the
     truth, side by side (``views/*.png``)."""
@@ -189,6 +191,7 @@ def evaluate_served(
     seqs = data.split(cfg.split)
     T = backend.window
     summary: dict[str, Any] = {
+        "negatives": evaluate_negatives(backend, cfg.resolution, cfg.seed) if cfg.negatives else {},
         "backend": backend.label,
         "checkpoint": backend.checkpoint,
         "data": str(data_dir),
@@ -261,6 +264,47 @@ def evaluate_served(
         w.writerows(rows)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def negative_clouds(rng: np.random.Generator, n: int = 2000) -> dict[str, np.ndarray]:
+    """Clouds that are not a band (world meters, around an arbitrary point): what the service must
+    flag instead of inventing a ring. ``gaussian_blob`` is the README's example cloud."""
+    c = np.array([0.12, -0.05, 0.2])
+    u = rng.uniform(-1.0, 1.0, (n, 2))
+    sphere = rng.normal(size=(n, 3))
+    sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    sphere = sphere[sphere[:, 2] > 0]  # the half a camera above it sees
+    t = rng.uniform(-0.12, 0.12, n)
+    a = rng.uniform(0.0, np.pi, n)  # the visible half of a straight rod
+    return {
+        "gaussian_blob": c + rng.normal(0.0, 0.03, (n, 3)),
+        "uniform_box": c + rng.uniform(-0.1, 0.1, (n, 3)),
+        "plane_patch": c + np.column_stack([0.1 * u, rng.normal(0.0, 0.001, n)]),
+        "sphere_cap": c + 0.06 * sphere,
+        "straight_rod": c + np.column_stack([t, 0.025 * np.cos(a), 0.025 * np.sin(a)]),
+    }
+
+
+def evaluate_negatives(backend: Backend, resolution: int = 128, seed: int = 0) -> dict[str, Any]:
+    """Each negative cloud as a window of T noisy copies: the residual and flag the service returns."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for name, cloud in negative_clouds(rng).items():
+        window = [cloud + rng.normal(0.0, 0.001, cloud.shape) for _ in range(backend.window)]
+        try:
+            served = backend.reconstruct(window, resolution)
+        except Refused as e:
+            out[name] = {"refused": str(e)[:200]}
+            continue
+        topo = served.mesh.topology if not served.mesh.is_empty else None
+        out[name] = {
+            "residual_median_mm": round(served.residual_median_mm, 3),
+            "residual_p90_mm": round(served.residual_p90_mm, 3),
+            "fits": served.fits,
+            "genus": topo.genus if topo else None,
+            "empty": served.mesh.is_empty,
+        }
+    return out
 
 
 def plot_window(path: Path, clouds: list[np.ndarray], mesh: Mesh, truth: np.ndarray, row: dict) -> None:

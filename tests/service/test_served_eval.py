@@ -58,6 +58,16 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
         assert sum(v["frames"] for v in s["by_tilt"].values()) == 4
         assert sum(v["frames"] for v in s["by_action"].values()) == 4
     assert summary["scene"] == "broad" and summary["window"] == backend.window
+    # Clouds that are not a band are sent too, and what the service says of them is recorded.
+    assert set(summary["negatives"]) == {
+        "gaussian_blob",
+        "uniform_box",
+        "plane_patch",
+        "sphere_cap",
+        "straight_rod",
+    }
+    for v in summary["negatives"].values():
+        assert v["fits"] == (v["residual_median_mm"] <= backend.engine.cfg.residual_alarm_mm)
 
 
 def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):
@@ -66,6 +76,8 @@ def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):
         http = HttpBackend(srv.url)
         assert http.window == backend.window and http.min_points == backend.min_points
         http_summary = evaluate_served(http, suite, tmp_path / "http", CFG, progress=False)
+    for name, v in engine_summary["negatives"].items():
+        assert http_summary["negatives"][name]["residual_median_mm"] == pytest.approx(v["residual_median_mm"])
     for kind in CFG.observations:
         a, b = engine_summary["observations"][kind], http_summary["observations"][kind]
         for key in ("frames", "tsr", "cd_mm_mean", "fscore_5mm", "residual_median_mm", "rejected"):
