@@ -129,3 +129,46 @@ def test_evaluate_writes_per_frame_rows_and_summary(tiny_data, tmp_path):
     assert all(r["gt_genus"] == "1" for r in table)  # tiny sequences start from the rest ring
     assert (tmp_path / "eval" / "comparison.png").exists()
     assert json.loads((tmp_path / "eval" / "summary.json").read_text()) == json.loads(json.dumps(summary))
+
+
+@pytest.fixture(scope="module")
+def tiny_broad(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "broad"
+    generate(
+        out,
+        GenerateConfig(
+            sequences=3,
+            frames=8,
+            seed=4,
+            surface_points=512,
+            workers=1,
+            chunk=8,
+            scene="broad",
+            camera="all",
+            val_sequences=1,
+        ),
+        progress=False,
+    )
+    return out
+
+
+def test_broad_preset_trains_and_evaluates_in_the_canonical_frame(tiny_broad, tmp_path):
+    """The broad preset's windows (canonical, any rotation, mixed observations, chord queries) train,
+    validate and evaluate end to end; the meshes are scored in each window's own frame."""
+    cfg = apply_overrides(get_preset("broad"), [*TINY, "train.steps=4", "train.val_interval=4"])
+    assert cfg.data.canonical and cfg.data.augment_rotate_any and cfg.data.chord_share > 0
+    metrics = train(cfg, tiny_broad, tmp_path / "run", progress=False, **FAST_VAL)
+    assert 0 < metrics["val_cd_mm"] < 1e4 and 0.0 <= metrics["val_genus_match"] <= 1.0
+    summary = evaluate(
+        [tmp_path / "run" / "last.pt"],
+        tiny_broad,
+        tmp_path / "eval",
+        EvalConfig(resolution=24, stride=4),
+        progress=False,
+    )
+    s = summary["methods"]["parco"]["camera"]
+    assert s["frames"] == 2 and 0 < s["cd_mm_mean"] < 1e4
+    with (tmp_path / "eval" / "frames.csv").open() as fh:
+        table = list(csv.DictReader(fh))
+    assert {"tilt_deg"} <= set(table[0])
+    assert len(list((tmp_path / "eval" / "meshes").glob("*.glb"))) >= 1
