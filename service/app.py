@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import importlib.metadata
 import logging
 import time
@@ -67,6 +68,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         max_points=settings.max_points,
         residual_alarm_mm=settings.residual_alarm_mm,
         reanchor_m=settings.reanchor_m,
+        refine=dataclasses.replace(EngineConfig.refine, steps=settings.refine_steps),
     )
 
 

@@ -94,6 +94,13 @@ class Settings(BaseSettings):
         description="Canonical (observed_median) models: a session's domain re-centres when the newest "
         "cloud's median moves farther than this (m) from it.",
     )
+    refine_steps: int = Field(
+        40,
+        ge=0,
+        le=500,
+        description="Test-time refinement: Adam steps moving each window's FiLM shifts so the surface "
+        "passes through the newest frame (0: the feed-forward field alone).",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> Settings:

@@ -46,6 +46,7 @@ from service.engine.errors import (
     TooFewPointsError,
     TooManyPointsError,
 )
+from service.engine.refine import RefineConfig, refine
 
 MIN_POINTS = 16
 """Fewest points a frame may have (inside the domain); raised to the encoder's k-NN size if larger."""
@@ -84,6 +85,9 @@ class EngineConfig:
     than this (m); the models are trained with the centre jittered by as much."""
     residual_alarm_mm: float = 5.0
     """A reconstruction whose median observation residual exceeds this is flagged ``fits: false``."""
+    refine: RefineConfig = RefineConfig(steps=40, reference_points=512)
+    """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``);
+    ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
 
 
 @dataclass(frozen=True)
@@ -111,9 +115,14 @@ class Residual:
     fits: bool
     """``median_mm`` is within the engine's ``residual_alarm_mm``: the surface passes through the
     observations. False for a cloud that is not a band (or a band the model cannot explain)."""
+    feedforward_median_mm: float | None = None
+    """The same median before test-time refinement (None when the field was not refined)."""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
+        d = {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
+        if self.feedforward_median_mm is not None:
+            d["feedforward_median_mm"] = round(self.feedforward_median_mm, 3)
+        return d
 
 
 @dataclass
@@ -170,6 +179,29 @@ class SDFField:
         """The modulator's outputs, as decoder.onnx takes them."""
         self.params = siren.SirenParams.from_onnx(engine.manifest.siren.param_names, onnx_params)
         """The same parameters laid out for the numpy evaluator."""
+        self.refined = False
+        """Whether ``refine_to`` moved the biases (both evaluators then use the refined ones)."""
+        self.feedforward_residual_mm: float | None = None
+        """Median |SDF| (mm) at the refined-to frame's points before refinement."""
+
+    def refine_to(self, frame: PreparedFrame) -> SDFField:
+        """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place."""
+        cfg = self.engine.cfg.refine
+        if cfg.steps <= 0 or self.refined:
+            return self
+        before = np.abs(self.sdf(frame.points)).astype(np.float64) * self.engine.frame.scale * 1000.0
+        self.feedforward_residual_mm = float(np.median(before))
+        p = refine(self.params, frame.points, self.engine.frame.half_extent, cfg)
+        self.params = p
+        names = self.engine.manifest.siren.param_names
+        n = len(p.biases)
+        for i, b in enumerate(p.biases):
+            self.onnx_params[names[2 * i + 1]] = b.reshape(self.onnx_params[names[2 * i + 1]].shape)
+        self.onnx_params[names[2 * n + 1]] = np.asarray(p.b_out, np.float32).reshape(
+            self.onnx_params[names[2 * n + 1]].shape
+        )
+        self.refined = True
+        return self
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """(Q, 3) model units -> (Q,) float32 signed distance (negative inside)."""
@@ -356,7 +388,10 @@ class Engine:
         d = np.abs(sdf_field.sdf(frame.points)).astype(np.float64) * self.frame.scale * 1000.0
         med = float(np.median(d))
         return Residual(
-            median_mm=med, p90_mm=float(np.percentile(d, 90)), fits=med <= self.cfg.residual_alarm_mm
+            median_mm=med,
+            p90_mm=float(np.percentile(d, 90)),
+            fits=med <= self.cfg.residual_alarm_mm,
+            feedforward_median_mm=sdf_field.feedforward_residual_mm,
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -467,12 +502,15 @@ class Engine:
         t2 = time.perf_counter()
         f = self.field(z)
         t3 = time.perf_counter()
+        f.refine_to(frames[-1])
+        t4 = time.perf_counter()
         rec = self.mesh(f, resolution, method, frames[-1].center)
         rec.residual = self.residual(f, frames[-1])
         rec.timings = {
             "encode": t1 - t0,
             "aggregate": t2 - t1,
             "modulate": t3 - t2,
+            "refine": t4 - t3,
             **rec.timings,
             "total": time.perf_counter() - t0,
         }
@@ -589,7 +627,8 @@ class FrameStream:
             if self._field is None:
                 if not self._codes:
                     raise InvalidWindowError("the stream has no frames yet; add a frame first")
-                self._field = self.engine.field(self.engine.aggregate(np.stack(self._codes)))
+                field = self.engine.field(self.engine.aggregate(np.stack(self._codes)))
+                self._field = field.refine_to(self._frames[-1])
             return self._field
 
     def residual(self) -> Residual:

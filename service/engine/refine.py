@@ -1,0 +1,105 @@
+"""Test-time refinement: nudge a window's FiLM shifts so the surface passes through what was seen.
+
+The feed-forward network predicts the window's sine-MLP parameters once (``modulator.onnx``); its
+surface can miss the observed points by millimetres to centimetres. Refinement keeps every weight
+and moves only the sine layers' biases (where the FiLM shifts live) and the output bias, a few Adam
+steps on
+
+    L(b) = mean_i huber_delta(f(x_i; b))  +  lambda * mean_j (f(y_j; b) - f(y_j; b_0))^2
+
+over the newest frame's points x_i (those the feed-forward field already puts within ``trim`` of its
+surface: strays and outliers do not pull) and reference points y_j spread over the domain, whose
+feed-forward values it must keep (so the field away from the observations, and the parts of the band
+nobody saw, stay the network's prediction). The gradient is the closed-form reverse pass of the
+sine MLP with respect to its biases, in numpy. Everything is deterministic given the window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from service.engine.siren import SirenParams
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """How many steps, how fast, and what holds the rest of the field in place (model units)."""
+
+    steps: int = 0
+    """Adam steps (0: no refinement)."""
+    lr: float = 0.01
+    """Adam step size on the biases."""
+    delta: float = 0.01
+    """Huber threshold of the observation term (0.01 units = 1.5 mm): beyond it the pull is constant."""
+    trim: float = 0.2
+    """Points whose feed-forward |f| exceeds this (3 cm) are treated as strays and ignored."""
+    reference_points: int = 1024
+    """Reference points y_j, uniform in the domain."""
+    keep: float = 1.0
+    """lambda: weight of keeping the feed-forward values at the reference points."""
+    seed: int = 0
+    """Seed of the reference points."""
+
+
+def _forward(p: SirenParams, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """f(x) (N,) and the cosines of every sine layer's pre-activation (for the reverse pass)."""
+    cos, inp = [], x
+    for w, b in zip(p.weights, p.biases, strict=True):
+        a = inp @ w
+        a += b
+        cos.append(np.cos(a))
+        np.sin(a, out=a)
+        inp = a
+    return inp @ p.w_out + p.b_out, cos
+
+
+def _bias_grads(p: SirenParams, cos: list[np.ndarray], coef: np.ndarray) -> list[np.ndarray]:
+    """Gradients of sum_i coef_i f(x_i) with respect to each sine layer's bias (the output bias's is
+    sum_i coef_i)."""
+    g = (coef[:, None] * p.w_out[None, :]) * cos[-1]  # (N, H): d/d a_L
+    grads: list[np.ndarray] = [np.empty(0)] * len(p.weights)
+    for layer in range(len(p.weights) - 1, -1, -1):
+        grads[layer] = g.sum(axis=0, dtype=np.float64)
+        if layer:
+            g = g @ p.weights[layer].T
+            g *= cos[layer - 1]
+    return grads
+
+
+def refine(p: SirenParams, observed: np.ndarray, half_extent: float, cfg: RefineConfig) -> SirenParams:
+    """The window's parameters with refined biases (``cfg.steps`` Adam steps), or ``p`` unchanged."""
+    if cfg.steps <= 0 or not len(observed):
+        return p
+    x = np.ascontiguousarray(observed, np.float32)
+    f0, _ = _forward(p, x)
+    x = x[np.abs(f0) <= cfg.trim]
+    if len(x) < 8:
+        return p  # nothing the field is near: leave it (the residual reports the miss)
+    rng = np.random.default_rng(cfg.seed)
+    y = rng.uniform(-half_extent, half_extent, (cfg.reference_points, 3)).astype(np.float32)
+    xy = np.concatenate([x, y])  # one batch through the MLP per step
+    n = len(x)
+    fy0 = _forward(p, y)[0]
+    params = [*(b.astype(np.float64) for b in p.biases), np.array([float(p.b_out)])]
+    m = [np.zeros_like(q) for q in params]
+    v = [np.zeros_like(q) for q in params]
+    b1, b2, eps = 0.9, 0.999, 1e-12
+    cur = p
+    for t in range(1, cfg.steps + 1):
+        f, cos = _forward(cur, xy)
+        coef = np.empty(len(xy), np.float32)
+        coef[:n] = np.clip(f[:n] / cfg.delta, -1.0, 1.0) / n  # d/df of the mean Huber term (/ delta)
+        coef[n:] = 2.0 * cfg.keep / len(y) * (f[n:] - fy0)
+        grads = [*_bias_grads(cur, cos, coef), np.array([float(coef.sum(dtype=np.float64))])]
+        for k, g in enumerate(grads):
+            m[k] = b1 * m[k] + (1 - b1) * g
+            v[k] = b2 * v[k] + (1 - b2) * g * g
+            params[k] = params[k] - cfg.lr * (m[k] / (1 - b1**t)) / (np.sqrt(v[k] / (1 - b2**t)) + eps)
+        cur = replace(
+            p,
+            biases=tuple(np.ascontiguousarray(q, np.float32) for q in params[:-1]),
+            b_out=np.float32(params[-1][0]),
+        )
+    return cur
