@@ -79,7 +79,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     if args.bundle or args.url:
         from model.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
 
-        backend = EngineBackend(args.bundle) if args.bundle else HttpBackend(args.url)
+        backend = EngineBackend(args.bundle, args.refine_steps) if args.bundle else HttpBackend(args.url)
         kinds = tuple(args.observations or ("camera", "masking"))
         cfg = ServedEvalConfig(
             resolution=args.resolution,
@@ -209,6 +209,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-windows", type=int, default=0, help="served path: at most this many windows per kind"
     )
     e.add_argument("--plots", type=int, default=0, help="served path: pictures of this many windows per kind")
+    e.add_argument(
+        "--refine-steps",
+        type=int,
+        default=None,
+        help="--bundle: test-time refinement steps (default: the engine's)",
+    )
     e.add_argument(
         "--observations",
         nargs="+",

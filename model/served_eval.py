@@ -88,11 +88,16 @@ class Backend(Protocol):
 class EngineBackend:
     """The bundle in the service's engine, in this process."""
 
-    def __init__(self, bundle_dir: str | Path):
+    def __init__(self, bundle_dir: str | Path, refine_steps: int | None = None):
+        import dataclasses
+
         from service.engine import Engine, EngineConfig
 
-        self.engine = Engine.load(bundle_dir, EngineConfig())
-        self.label = f"engine:{bundle_dir}"
+        cfg = EngineConfig()
+        if refine_steps is not None:
+            cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, steps=refine_steps))
+        self.engine = Engine.load(bundle_dir, cfg)
+        self.label = f"engine:{bundle_dir} (refine steps {cfg.refine.steps})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
         self.min_points = self.engine.min_points

@@ -171,10 +171,14 @@ class Reconstruction:
 class SDFField:
     """One window's signed distance function; model units in, model units out."""
 
-    def __init__(self, engine: Engine, z: np.ndarray, onnx_params: list[np.ndarray]):
+    def __init__(
+        self, engine: Engine, z: np.ndarray, onnx_params: list[np.ndarray], center: np.ndarray | None = None
+    ):
         self.engine = engine
         self.z = z
         """(d,) the window's latent code."""
+        self.center = engine.center(None) if center is None else np.asarray(center, np.float64)
+        """World point (m) at the model origin of this field (the window's anchor)."""
         self.onnx_params = dict(zip(engine.manifest.siren.param_names, onnx_params, strict=True))
         """The modulator's outputs, as decoder.onnx takes them."""
         self.params = siren.SirenParams.from_onnx(engine.manifest.siren.param_names, onnx_params)
@@ -240,7 +244,8 @@ class SDFField:
     def sdf_world(self, points_world: np.ndarray, center: np.ndarray | None = None) -> np.ndarray:
         """(Q, 3) meters -> (Q,) signed distance in meters."""
         e = self.engine
-        x = e.frame.to_model(e._points(points_world, check_count=False), e.center(center))
+        c = self.center if center is None else e.center(center)
+        x = e.frame.to_model(e._points(points_world, check_count=False), c)
         return self.sdf(x) * np.float32(e.frame.scale)
 
 
@@ -437,16 +442,19 @@ class Engine:
         self._check_window_length(len(c))
         return self.sessions[AGGREGATOR].run(None, {"codes": np.ascontiguousarray(c)})[0]
 
-    def field(self, z: np.ndarray) -> SDFField:
-        """z (d,) -> the window's SDF (the modulator runs once here)."""
+    def field(self, z: np.ndarray, center: Sequence[float] | np.ndarray | None = None) -> SDFField:
+        """z (d,) -> the window's SDF around ``center`` (m; default the manifest's); runs the modulator."""
         z = np.ascontiguousarray(np.asarray(z, np.float32).reshape(self.code_dim))
-        return SDFField(self, z, self.sessions[MODULATOR].run(None, {"z": z}))
+        return SDFField(self, z, self.sessions[MODULATOR].run(None, {"z": z}), center)
 
     def window_field(
         self, clouds: Sequence[Any], center: Sequence[float] | np.ndarray | None = None
     ) -> SDFField:
-        """World-frame clouds, oldest first -> the window's SDF."""
-        return self.field(self.aggregate(self.encode_window(clouds, center)))
+        """World-frame clouds, oldest first -> the window's feed-forward SDF around its anchor
+        (``reconstruct`` and streams refine it; ``SDFField.refine_to`` does so here)."""
+        frames = self.prepare_window(clouds, center)
+        z = self.aggregate(np.stack([self.encode_prepared(f) for f in frames]))
+        return self.field(z, frames[-1].center)
 
     # ---- surfaces ----------------------------------------------------------------------------------
 
@@ -457,7 +465,8 @@ class Engine:
         method: str = "sparse",
         center: Sequence[float] | np.ndarray | None = None,
     ) -> Reconstruction:
-        """Marching cubes of a field over the model domain, returned in world meters around ``center``."""
+        """Marching cubes of a field over the model domain, returned in world meters around ``center``
+        (default: the field's own centre)."""
         if method not in METHODS:
             raise InvalidMeshRequestError(f"method must be one of {list(METHODS)}, got {method!r}")
         if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer):
@@ -466,7 +475,7 @@ class Engine:
             raise InvalidMeshRequestError(
                 f"resolution must be in [{MIN_RESOLUTION}, {MAX_RESOLUTION}], got {resolution}"
             )
-        c = self.center(center)
+        c = sdf_field.center if center is None else self.center(center)
         t0 = time.perf_counter()
         mesh, stats = mesh_sdf(
             sdf_field.sdf,
@@ -500,7 +509,7 @@ class Engine:
         t1 = time.perf_counter()
         z = self.aggregate(codes)
         t2 = time.perf_counter()
-        f = self.field(z)
+        f = self.field(z, frames[-1].center)
         t3 = time.perf_counter()
         f.refine_to(frames[-1])
         t4 = time.perf_counter()
@@ -627,7 +636,7 @@ class FrameStream:
             if self._field is None:
                 if not self._codes:
                     raise InvalidWindowError("the stream has no frames yet; add a frame first")
-                field = self.engine.field(self.engine.aggregate(np.stack(self._codes)))
+                field = self.engine.field(self.engine.aggregate(np.stack(self._codes)), self.center)
                 self._field = field.refine_to(self._frames[-1])
             return self._field
 
