@@ -124,6 +124,8 @@ class MeshInfo:
     """False when the server flags the surface as not explaining the observations (e.g. not a band)."""
     center: list[float] | None = None
     """World point (m) at the centre of the model domain used."""
+    feedforward_residual_mm: float | None = None
+    """The median residual before test-time refinement (None when the server did not refine)."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -135,6 +137,7 @@ class MeshInfo:
         idx = h.get("parco-frame-index")
         med, p90, fit = (h.get(f"parco-observation-{k}") for k in ("residual-mm", "residual-p90-mm", "fit"))
         center = h.get("parco-domain-center")
+        ff = h.get("parco-observation-residual-feedforward-mm")
         return cls(
             empty=h.get("parco-empty") == "true",
             genus=int(h.get("parco-genus", 0)),
@@ -150,6 +153,7 @@ class MeshInfo:
             residual_p90_mm=None if p90 is None else float(p90),
             fits=None if fit is None else fit == "true",
             center=None if center is None else [float(v) for v in center.split(",")],
+            feedforward_residual_mm=None if ff is None else float(ff),
         )
 
 

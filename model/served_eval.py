@@ -69,6 +69,7 @@ class Served:
     residual_p90_mm: float
     fits: bool
     frames_used: int
+    feedforward_median_mm: float | None = None
 
 
 class Refused(Exception):
@@ -117,7 +118,15 @@ class EngineBackend:
             except EngineError as e:
                 raise Refused(str(e)) from e
         r = rec.residual
-        return Served(rec.mesh, np.asarray(rec.center), r.median_mm, r.p90_mm, r.fits, len(clouds))
+        return Served(
+            rec.mesh,
+            np.asarray(rec.center),
+            r.median_mm,
+            r.p90_mm,
+            r.fits,
+            len(clouds),
+            r.feedforward_median_mm,
+        )
 
 
 class HttpBackend:
@@ -159,6 +168,7 @@ class HttpBackend:
             float(info.residual_p90_mm),
             bool(info.fits),
             len(clouds),
+            info.feedforward_residual_mm,
         )
 
 
@@ -239,7 +249,7 @@ def evaluate_served(
                 gt = world_truth(s, t, backend.frame, data.frame.to_world(s.surface(t)[0]).mean(axis=0))
                 row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
-                row.update(residual_p90_mm=float("nan"), fits=False)
+                row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -252,6 +262,7 @@ def evaluate_served(
                     residual_median_mm=round(served.residual_median_mm, 3),
                     residual_p90_mm=round(served.residual_p90_mm, 3),
                     fits=served.fits,
+                    feedforward_residual_mm=served.feedforward_median_mm,
                 )
             per.append(row)
             if w in to_plot:
@@ -306,6 +317,7 @@ def evaluate_negatives(backend: Backend, resolution: int = 128, seed: int = 0) -
             "residual_median_mm": round(served.residual_median_mm, 3),
             "residual_p90_mm": round(served.residual_p90_mm, 3),
             "fits": served.fits,
+            "feedforward_median_mm": served.feedforward_median_mm,
             "genus": topo.genus if topo else None,
             "empty": served.mesh.is_empty,
         }
@@ -352,6 +364,12 @@ def plot_window(path: Path, clouds: list[np.ndarray], mesh: Mesh, truth: np.ndar
     plt.close(fig)
 
 
+def _median(values: list) -> float | None:
+    v = np.array([x for x in values if x is not None], np.float64)
+    v = v[np.isfinite(v)]
+    return float(np.median(v)) if len(v) else None
+
+
 def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
     """``summarise`` plus the residuals, rejections and a breakdown by tilt."""
     res = np.array([r["residual_median_mm"] for r in rows], np.float64)
@@ -371,5 +389,6 @@ def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, An
         if len(res)
         else float("nan"),
         "fits_share": float(np.mean([r["fits"] for r in rows])),
+        "feedforward_residual_median_mm": _median([r["feedforward_residual_mm"] for r in rows]),
         "by_tilt": by_tilt,
     }

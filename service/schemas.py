@@ -93,6 +93,10 @@ class ObservationResidual(BaseModel):
     fits: bool = Field(
         description="median_mm is within the server's residual_alarm_mm (false: e.g. not a band)."
     )
+    feedforward_median_mm: float | None = Field(
+        None,
+        description="The median before test-time refinement (mm); absent when the server does not refine.",
+    )
 
 
 class SdfQuery(BaseModel):

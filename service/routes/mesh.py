@@ -36,6 +36,8 @@ OBSERVATION_HEADERS = {
     "Parco-Observation-Residual-Mm": "Median |SDF| (mm, 3 decimals) at the newest frame's points in the "
     "domain: how well the surface explains what was seen.",
     "Parco-Observation-Residual-P90-Mm": "90th percentile of the same (mm).",
+    "Parco-Observation-Residual-Feedforward-Mm": "The median before test-time refinement (mm; absent when "
+    "the server does not refine).",
     "Parco-Observation-Fit": "false when the median residual exceeds the server's residual_alarm_mm "
     "(e.g. a cloud that is not a band), else true.",
     "Parco-Domain-Center": "x,y,z meters: the centre of the model domain used (it follows the band for "
@@ -49,6 +51,8 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
     if residual is not None:
         headers["Parco-Observation-Residual-Mm"] = f"{residual.median_mm:.3f}"
         headers["Parco-Observation-Residual-P90-Mm"] = f"{residual.p90_mm:.3f}"
+        if residual.feedforward_median_mm is not None:
+            headers["Parco-Observation-Residual-Feedforward-Mm"] = f"{residual.feedforward_median_mm:.3f}"
         headers["Parco-Observation-Fit"] = str(bool(residual.fits)).lower()
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)

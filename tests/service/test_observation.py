@@ -209,6 +209,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "median_mm": info.residual_median_mm,
                 "p90_mm": info.residual_p90_mm,
                 "fits": info.fits,
+                "feedforward_median_mm": info.feedforward_residual_mm,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
