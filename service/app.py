@@ -67,6 +67,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         min_points=settings.min_points,
         max_points=settings.max_points,
         residual_alarm_mm=settings.residual_alarm_mm,
+        residual_p90_alarm_mm=settings.residual_p90_alarm_mm,
         reanchor_m=settings.reanchor_m,
         refine=dataclasses.replace(EngineConfig.refine, steps=settings.refine_steps),
     )

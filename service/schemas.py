@@ -91,7 +91,8 @@ class ObservationResidual(BaseModel):
     median_mm: float = Field(description="Median |SDF| (mm) over the newest frame's points in the domain.")
     p90_mm: float = Field(description="90th percentile of the same (mm).")
     fits: bool = Field(
-        description="median_mm is within the server's residual_alarm_mm (false: e.g. not a band)."
+        description="median_mm and p90_mm are within the server's residual alarms (false: e.g. a blob "
+        "of points, not a band)."
     )
     feedforward_median_mm: float | None = Field(
         None,
@@ -155,6 +156,10 @@ class ModelInfo(BaseModel):
     residual_alarm_mm: float = Field(
         description="Median observation residual (mm) above which a surface is flagged fits: false."
     )
+    residual_p90_alarm_mm: float = Field(
+        description="90th-percentile observation residual (mm) above which a surface is flagged too."
+    )
+    refine_steps: int = Field(description="Test-time refinement steps per window (0: feed-forward only).")
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."
     )

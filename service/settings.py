@@ -88,6 +88,12 @@ class Settings(BaseSettings):
         description="A surface whose median distance to the newest frame's points exceeds this (mm) is "
         "flagged Parco-Observation-Fit: false (e.g. a cloud that is not a band).",
     )
+    residual_p90_alarm_mm: float = Field(
+        8.0,
+        gt=0,
+        description="... and so is one whose 90th-percentile distance exceeds this (mm): a volume of points "
+        "(a blob) leaves many of them off any surface.",
+    )
     reanchor_m: float = Field(
         0.01,
         ge=0,

@@ -85,6 +85,9 @@ class EngineConfig:
     than this (m); the models are trained with the centre jittered by as much."""
     residual_alarm_mm: float = 5.0
     """A reconstruction whose median observation residual exceeds this is flagged ``fits: false``."""
+    residual_p90_alarm_mm: float = 8.0
+    """... and so is one whose 90th-percentile residual exceeds this: a cloud that fills a volume (a
+    blob of points) leaves many points off any surface even after refinement."""
     refine: RefineConfig = RefineConfig(steps=40, reference_points=512)
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``);
     ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
@@ -113,8 +116,9 @@ class Residual:
     p90_mm: float
     """90th percentile of the same."""
     fits: bool
-    """``median_mm`` is within the engine's ``residual_alarm_mm``: the surface passes through the
-    observations. False for a cloud that is not a band (or a band the model cannot explain)."""
+    """``median_mm`` and ``p90_mm`` are within the engine's alarms: the surface passes through the
+    observations. False for a volume of points (a blob: not a band) or a band the model cannot
+    explain. A surface-like cloud that is not a band (a plane, a rod) can still fit."""
     feedforward_median_mm: float | None = None
     """The same median before test-time refinement (None when the field was not refined)."""
 
@@ -391,11 +395,11 @@ class Engine:
     def residual(self, sdf_field: SDFField, frame: PreparedFrame) -> Residual:
         """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre)."""
         d = np.abs(sdf_field.sdf(frame.points)).astype(np.float64) * self.frame.scale * 1000.0
-        med = float(np.median(d))
+        med, p90 = float(np.median(d)), float(np.percentile(d, 90))
         return Residual(
             median_mm=med,
-            p90_mm=float(np.percentile(d, 90)),
-            fits=med <= self.cfg.residual_alarm_mm,
+            p90_mm=p90,
+            fits=med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm,
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
         )
 

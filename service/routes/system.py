@@ -33,6 +33,8 @@ async def get_model(service: ServiceDep, engine: EngineDep) -> dict:
         "domain_world": {"min": [c - h for c in f.center], "max": [c + h for c in f.center]},
         "anchor": engine.anchor_mode,
         "residual_alarm_mm": engine.cfg.residual_alarm_mm,
+        "residual_p90_alarm_mm": engine.cfg.residual_p90_alarm_mm,
+        "refine_steps": engine.cfg.refine.steps,
         "reanchor_m": engine.cfg.reanchor_m,
         "opset": m.opset,
         "created_at": m.created_at,

@@ -172,6 +172,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         replica.add_frame(cloud)
     expected = replica.residual()
     alarm = service_engine.cfg.residual_alarm_mm
+    p90_alarm = service_engine.cfg.residual_p90_alarm_mm
     with ParcoClient(server.url) as c, httpx.Client(base_url=server.url) as http:
         s = c.create_session()
         for cloud in clouds:
@@ -183,7 +184,8 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
         assert info.residual_p90_mm == pytest.approx(expected.p90_mm, abs=1e-3)
         assert info.residual_p90_mm >= info.residual_median_mm > 0
-        assert info.fits is (info.residual_median_mm <= alarm) and info.center == center
+        assert info.fits is (info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm)
+        assert info.center == center
 
         answers = [
             http.get(f"{path}/mesh", params={"resolution": 16, "format": "ply"}),
@@ -215,7 +217,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
         assert rec.center == list(service_engine.frame.center)  # a fixed-anchor model
         assert rec.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
-        assert rec.fits is (rec.residual_median_mm <= alarm)
+        assert rec.fits is (rec.residual_median_mm <= alarm and rec.residual_p90_mm <= p90_alarm)
         r = http.post("/v1/reconstruct", json=[cl.tolist() for cl in clouds], params={"resolution": 16})
         assert observed(r.headers)[0] == pytest.approx(expected.median_mm, abs=1e-3)
 
@@ -260,8 +262,13 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
 ):
     monkeypatch.setenv("PARCO_RESIDUAL_ALARM_MM", "2.5")
     monkeypatch.setenv("PARCO_REANCHOR_M", "0.03")
+    monkeypatch.setenv("PARCO_RESIDUAL_P90_ALARM_MM", "6")
+    monkeypatch.setenv("PARCO_REFINE_STEPS", "7")
     cfg = engine_config(Settings())
     assert (cfg.residual_alarm_mm, cfg.reanchor_m) == (2.5, 0.03)
+    assert (cfg.residual_p90_alarm_mm, cfg.refine.steps) == (6.0, 7)
+    monkeypatch.delenv("PARCO_RESIDUAL_P90_ALARM_MM")
+    monkeypatch.delenv("PARCO_REFINE_STEPS")
     with pytest.raises(ValueError, match="residual_alarm_mm"):
         Settings(residual_alarm_mm=0)
     monkeypatch.delenv("PARCO_RESIDUAL_ALARM_MM")
@@ -278,7 +285,10 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
             assert info.fits is False and info.residual_median_mm > 0
             r = httpx.post(f"{srv.url}/v1/sessions/{s.id}/sdf", json={"points": band_clouds[0][:3].tolist()})
             assert r.headers["parco-observation-fit"] == "false" and r.json()["residual"]["fits"] is False
-    lenient = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1, residual_alarm_mm=1e9))
+    lenient = Engine.load(
+        service_bundle,
+        EngineConfig(workers=1, encoder_threads=1, residual_alarm_mm=1e9, residual_p90_alarm_mm=1e9),
+    )
     try:
         with live_server(engine=lenient) as srv, ParcoClient(srv.url) as c, c.create_session() as s:
             s.push(band_clouds[0])

@@ -67,7 +67,11 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
         "straight_rod",
     }
     for v in summary["negatives"].values():
-        assert v["fits"] == (v["residual_median_mm"] <= backend.engine.cfg.residual_alarm_mm)
+        cfg = backend.engine.cfg
+        assert v["fits"] == (
+            v["residual_median_mm"] <= cfg.residual_alarm_mm
+            and v["residual_p90_mm"] <= cfg.residual_p90_alarm_mm
+        )
 
 
 def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):
