@@ -1,0 +1,78 @@
+"""Two bundles side by side in one process: mesh extraction at 128 and end-to-end latency.
+
+    python -m bench.compare_bundles OLD_BUNDLE NEW_BUNDLE --data data/suite_in --repeats 5
+
+The old bundle runs without refinement by default (as it was served), the new one with the
+engine's default refinement. Both engines get the same windows (the suite's depth-camera clouds),
+timed in alternation so that the machine's load hits both alike; the best of ``--repeats`` is kept
+per window. Reported per bundle: the median over windows of mesh extraction at 128 on its field
+(the same work whatever the weights) and of end to end (clouds in, GLB bytes out: encode,
+aggregate, modulate, refine, mesh), and the new / old ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from model.data.dataset import BandDataset
+from service.engine import Engine, EngineConfig
+from service.engine.refine import RefineConfig
+
+
+def _best(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def compare(old: str, new: str, data: str, windows: int, repeats: int, old_refine: int) -> dict:
+    old_cfg = EngineConfig(refine=RefineConfig(steps=old_refine, reference_points=512))
+    engines = {"old": Engine.load(old, old_cfg), "new": Engine.load(new, EngineConfig())}
+    seqs = BandDataset(data).split("val")[:windows]
+    times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
+    for s in seqs:
+        clouds = [c for c in (s.camera_points(f) for f in range(4)) if len(c) >= 16]
+        for name, e in engines.items():
+            field = e.window_field(clouds)
+            times[name]["mesh"].append(_best(lambda e=e, f=field: e.mesh(f, 128), repeats))
+            times[name]["end_to_end"].append(
+                _best(lambda e=e, c=clouds: e.reconstruct(c, resolution=128).to_bytes("glb"), repeats)
+            )
+    out = {
+        name: {k: float(np.median(v)) for k, v in t.items()}
+        | {"refine_steps": engines[name].cfg.refine.steps}
+        for name, t in times.items()
+    }
+    out["ratio_new_over_old"] = {k: out["new"][k] / out["old"][k] for k in ("mesh", "end_to_end")}
+    out["windows"], out["repeats"] = len(seqs), repeats
+    for e in engines.values():
+        e.close()
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("old")
+    p.add_argument("new")
+    p.add_argument("--data", default="data/suite_in")
+    p.add_argument("--windows", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--old-refine-steps", type=int, default=0, help="the old bundle as served before (0)")
+    p.add_argument("--out", default=None)
+    a = p.parse_args()
+    r = compare(a.old, a.new, a.data, a.windows, a.repeats, a.old_refine_steps)
+    print(json.dumps(r, indent=2))
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(r, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
