@@ -18,13 +18,18 @@ TORCH_FREE = [
     "model.data.observe",
     "model.data.dataset",
     "model.data.windows",
+    "model.data.scenes",
+    "model.scoring",
+    "model.served_eval",
     "export",
     "export.cli",
     "export.manifest",
     "service",
     "service.engine",
     "service.engine.engine",
+    "service.engine.refine",
     "bench.run",
+    "bench.compare_bundles",
 ]
 
 
