@@ -392,3 +392,50 @@ def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, An
         "feedforward_residual_median_mm": _median([r["feedforward_residual_mm"] for r in rows]),
         "by_tilt": by_tilt,
     }
+
+
+def comparison_chart(root: str | Path, out: str | Path) -> None:
+    """Bars of CD (blue) and TSR (red) per method, one panel per suite and observation kind, from
+    ``root/<method>/<suite>/summary.json`` (the layout of ``results/v2/compare_4000``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    root = Path(root)
+    methods = [m for m in ("parco", "parco_no_temporal", "inr_dom") if (root / m).is_dir()]
+    labels = {"parco": "ParCo-SDF", "parco_no_temporal": "ParCo-SDF$^{-T}$", "inr_dom": "INR-DOM (ours)"}
+    panels = [(s, k) for s in ("suite_in", "suite_shifted") for k in ("camera", "masking")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 3.6), dpi=100)
+    for ax, (suite, kind) in zip(axes, panels, strict=True):
+        rows = [
+            json.loads((root / m / suite / "summary.json").read_text())["observations"][kind] for m in methods
+        ]
+        x = np.arange(len(methods))
+        ax.bar(
+            x - 0.2,
+            [r["cd_mm_mean"] for r in rows],
+            0.4,
+            yerr=[r["cd_mm_std"] for r in rows],
+            color="tab:blue",
+            capsize=3,
+        )
+        ax.set_ylabel("Chamfer distance (mm)", color="tab:blue")
+        ax2 = ax.twinx()
+        ax2.bar(x + 0.2, [100 * r["tsr"] for r in rows], 0.4, color="tab:red")
+        ax2.set_ylim(0, 105)
+        ax2.set_ylabel("TSR (%)", color="tab:red")
+        ax.set_xticks(x, [labels[m] for m in methods], fontsize=7)
+        ax.set_title(f"{suite.replace('suite_', '')} suite, {kind} ({rows[0]['frames']} windows)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+
+
+if __name__ == "__main__":  # python -m model.served_eval chart ROOT OUT.png
+    import sys
+
+    if len(sys.argv) == 4 and sys.argv[1] == "chart":
+        comparison_chart(sys.argv[2], sys.argv[3])
+    else:
+        raise SystemExit("usage: python -m model.served_eval chart ROOT OUT.png")
