@@ -197,17 +197,13 @@ class SDFField:
         cfg = self.engine.cfg.refine
         if cfg.steps <= 0 or self.refined:
             return self
-        before = np.abs(self.sdf(frame.points)).astype(np.float64) * self.engine.frame.scale * 1000.0
-        self.feedforward_residual_mm = float(np.median(before))
+        self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
         p = refine(self.params, frame.points, self.engine.frame.half_extent, cfg)
         self.params = p
-        names = self.engine.manifest.siren.param_names
-        n = len(p.biases)
+        # The same biases for decoder.onnx (names as in SirenParams.from_onnx: b0 .. b{L-1}, b_out).
         for i, b in enumerate(p.biases):
-            self.onnx_params[names[2 * i + 1]] = b.reshape(self.onnx_params[names[2 * i + 1]].shape)
-        self.onnx_params[names[2 * n + 1]] = np.asarray(p.b_out, np.float32).reshape(
-            self.onnx_params[names[2 * n + 1]].shape
-        )
+            self.onnx_params[f"b{i}"] = b.reshape(self.onnx_params[f"b{i}"].shape)
+        self.onnx_params["b_out"] = np.asarray(p.b_out, np.float32).reshape(self.onnx_params["b_out"].shape)
         self.refined = True
         return self
 
@@ -426,11 +422,15 @@ class Engine:
         c = self.anchor(world[-1], center)
         return [self.prepare(p, c, validated=True) for p in world]
 
+    def encode_frames(self, frames: Sequence[PreparedFrame]) -> np.ndarray:
+        """Prepared frames, oldest first -> codes (T', d)."""
+        return np.stack([self.encode_prepared(f) for f in frames])
+
     def encode_window(
         self, clouds: Sequence[Any], center: Sequence[float] | np.ndarray | None = None
     ) -> np.ndarray:
         """A window of world-frame clouds, oldest first -> codes (T', d)."""
-        return np.stack([self.encode_prepared(f) for f in self.prepare_window(clouds, center)])
+        return self.encode_frames(self.prepare_window(clouds, center))
 
     def _check_window_length(self, n: int) -> None:
         if n < 1:
@@ -457,8 +457,7 @@ class Engine:
         """World-frame clouds, oldest first -> the window's feed-forward SDF around its anchor
         (``reconstruct`` and streams refine it; ``SDFField.refine_to`` does so here)."""
         frames = self.prepare_window(clouds, center)
-        z = self.aggregate(np.stack([self.encode_prepared(f) for f in frames]))
-        return self.field(z, frames[-1].center)
+        return self.field(self.aggregate(self.encode_frames(frames)), frames[-1].center)
 
     # ---- surfaces ----------------------------------------------------------------------------------
 
@@ -509,7 +508,7 @@ class Engine:
         -> the newest frame's surface, world meters, with its observation residual."""
         t0 = time.perf_counter()
         frames = self.prepare_window(clouds, center, sensor_pose)
-        codes = np.stack([self.encode_prepared(fr) for fr in frames])
+        codes = self.encode_frames(frames)
         t1 = time.perf_counter()
         z = self.aggregate(codes)
         t2 = time.perf_counter()
