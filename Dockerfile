@@ -14,17 +14,21 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PARCO_PORT=8000
 
 WORKDIR /app
-# The base install has no torch: training and export extras are not installed here.
-COPY pyproject.toml README.md ./
+# The base install has no torch: training and export extras are not installed here. A regular (not
+# editable) install: the bundled model is package data of parco.service, so /app is only the build.
+COPY pyproject.toml README.md LICENSE ./
+COPY parco/ parco/
+COPY core/ core/
 COPY model/ model/
 COPY export/ export/
 COPY service/ service/
 COPY clients/ clients/
 COPY bench/ bench/
-# Editable, so the code and the bundled model stay in /app (service/bundled/ is data, not a package).
-RUN pip install -e . \
-    && python -c "import service.app, clients; import sys; assert 'torch' not in sys.modules" \
+RUN pip install . \
+    && cd / && rm -rf /app \
+    && python -c "import parco.service.app, parco.clients, sys; assert 'torch' not in sys.modules" \
     && useradd --create-home --uid 10001 parco
+WORKDIR /home/parco
 USER parco
 
 EXPOSE 8000

@@ -1,1 +1,1 @@
-"""Benchmarks of the inference engine (``bench.run``: ``parco bench`` / ``make bench``)."""
+"""Benchmarks of the inference engine (``parco.bench.run``: ``parco bench`` / ``make bench``)."""

@@ -1,6 +1,6 @@
 """Two bundles side by side in one process: mesh extraction at 128 and end-to-end latency.
 
-    python -m bench.compare_bundles OLD_BUNDLE NEW_BUNDLE --data data/suite_in --repeats 5
+    python -m parco.bench.compare_bundles OLD_BUNDLE NEW_BUNDLE --data data/suite_in --repeats 5
 
 The old bundle runs without refinement by default (as it was served), the new one with the
 engine's default refinement. Both engines get the same windows (the suite's depth-camera clouds),
@@ -17,10 +17,9 @@ import json
 import time
 
 import numpy as np
-
-from model.data.dataset import BandDataset
-from service.engine import Engine, EngineConfig
-from service.engine.refine import RefineConfig
+from parco.model.data.dataset import BandDataset
+from parco.service.engine import Engine, EngineConfig
+from parco.service.engine.refine import RefineConfig
 
 
 def _best(fn, repeats: int) -> float:

@@ -28,9 +28,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from model.geometry.frames import ModelFrame
-from model.geometry.metrics import chamfer_distance
+from parco.core.frames import ModelFrame
+from parco.core.metrics import chamfer_distance
 
 DEFAULT_OUT = Path("bench/results.json")
 FALLBACK_DIR = Path("runs/bench-fallback")
@@ -42,8 +41,8 @@ FALLBACK_DIR = Path("runs/bench-fallback")
 
 def rest_band(frame: ModelFrame):
     """The band at rest as an exact tube, in model units."""
-    from model.data.band import DEFAULT_BAND
-    from model.geometry.tube import Tube
+    from parco.core.tube import Tube
+    from parco.model.data.band import DEFAULT_BAND
 
     nodes = DEFAULT_BAND.rest_nodes()
     tube = Tube.from_nodes(nodes, np.full(len(nodes), DEFAULT_BAND.tube_radius))
@@ -53,7 +52,7 @@ def rest_band(frame: ModelFrame):
 def band_clouds(frame: ModelFrame, T: int, seed: int = 0, n_surface: int = 4096) -> list[np.ndarray]:
     """T partial observations (world meters) of the band at rest: area-uniform samples of the tube,
     seen from a random side with the training's spherical masks (``mask_augment``)."""
-    from model.data.observe import mask_augment
+    from parco.model.data.observe import mask_augment
 
     rng = np.random.default_rng(seed)
     tube = rest_band(frame)  # model units: the masks are sized there
@@ -69,10 +68,9 @@ def fallback_bundle(out: Path, steps: int = 300) -> str:
     decoder (FiLM shifts 0) fitted to the rest band's exact SDF by L1 regression, so the field has the
     band's size and genus-1 shape and the meshing figures are representative."""
     import torch
-
-    from export.onnx_export import export_model
-    from model.config import cpu
-    from model.network import build_model
+    from parco.export.onnx_export import export_model
+    from parco.model.config import cpu
+    from parco.model.network import build_model
 
     frame = ModelFrame()
     cfg = cpu()
@@ -153,15 +151,16 @@ def bench_meshing(engine, field, resolutions: list[int], repeats: int) -> list[d
     return rows
 
 
-def bench_decoder(engine, field, cfg, n_queries: int, repeats: int) -> dict:
+def bench_decoder(engine, field, n_queries: int, repeats: int) -> dict:
     """(b) queries/s and GFLOP/s of each evaluator against the same-run sgemm peak."""
     import threading
 
     import torch
+    from parco.model.config import ParcoConfig
+    from parco.model.network import build_model
+    from parco.service.engine import Engine, EngineConfig
 
-    from model.network import build_model
-    from service.engine import Engine, EngineConfig
-
+    cfg = ParcoConfig.from_dict(engine.manifest.config)
     rng = np.random.default_rng(0)
     h = engine.frame.half_extent
     x = rng.uniform(-h, h, (n_queries, 3)).astype(np.float32)
@@ -310,7 +309,7 @@ def run_bench(
     out: str | Path | None = DEFAULT_OUT,
 ) -> dict:
     """Run every part on one engine and return (and write) the results."""
-    from service.engine import DEFAULT_MODEL_DIR, Engine
+    from parco.service.engine import DEFAULT_MODEL_DIR, Engine
 
     t_start = time.perf_counter()
     model_dir = Path(model_dir) if model_dir else DEFAULT_MODEL_DIR
@@ -338,7 +337,7 @@ def run_bench(
         },
     }
     parts = {
-        "decoder": lambda: bench_decoder(engine, field, engine.bundle.config, n_queries, repeats),
+        "decoder": lambda: bench_decoder(engine, field, n_queries, repeats),
         "streaming": lambda: bench_streaming(engine, clouds, repeats),
         "end_to_end": lambda: bench_end_to_end(engine, clouds, repeats),
         "meshing": lambda: bench_meshing(engine, field, list(resolutions), max(1, repeats - 1)),
@@ -460,9 +459,9 @@ def main(args: argparse.Namespace) -> None:
         print(f"wrote {args.out}")
 
 
-if __name__ == "__main__":  # python -m bench.run [options], the same as parco bench [options]
+if __name__ == "__main__":  # python -m parco.bench.run [options], the same as parco bench [options]
     import sys
 
-    ap = argparse.ArgumentParser(prog="python -m bench.run")
+    ap = argparse.ArgumentParser(prog="python -m parco.bench.run")
     add_parser(ap.add_subparsers(dest="command", required=True))
     main(ap.parse_args(["bench", *sys.argv[1:]]))

@@ -1,6 +1,6 @@
 """Training-step profile: fp32 against bf16 autocast (this CPU's AMX units), side by side in one run.
 
-    python -m bench.train_step --data data/broad --preset broad --steps 6 --rounds 2
+    python -m parco.bench.train_step --data data/broad --preset broad --steps 6 --rounds 2
 
 Both modes train the same freshly initialised network on the same pre-built batches; rounds
 alternate (fp32, bf16, fp32, bf16, ...) so drift in the machine's load hits both alike. Prints the
@@ -16,12 +16,11 @@ import time
 
 import numpy as np
 import torch
-
-from model.config import apply_overrides, get_preset
-from model.data.dataset import BandDataset
-from model.data.windows import WindowDataset
-from model.network import build_model
-from model.train import Batches, compute_losses, window_config
+from parco.model.config import apply_overrides, get_preset
+from parco.model.data.dataset import BandDataset
+from parco.model.data.windows import WindowDataset
+from parco.model.network import build_model
+from parco.model.train import Batches, compute_losses, window_config
 
 
 def profile(data: str, preset: str, steps: int, rounds: int, threads: int, overrides: list[str]) -> dict:

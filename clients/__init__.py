@@ -1,15 +1,8 @@
 """The thin Python client of the ParCo-SDF inference service (``ParcoClient``) and its CLI
 (``parco-client``). Depends on httpx and numpy only (trimesh for ``as_trimesh=True``)."""
 
-import importlib.metadata
-
-try:
-    __version__ = importlib.metadata.version("parco-sdf")
-except importlib.metadata.PackageNotFoundError:  # pragma: no cover - a bare checkout
-    __version__ = "0.0.0"
-
-from clients.client import FrameAck, MeshInfo, ParcoClient, Session, SessionInfo
-from clients.exceptions import (
+from parco.clients.client import FrameAck, MeshInfo, ParcoClient, Session, SessionInfo
+from parco.clients.exceptions import (
     APIConnectionError,
     APIStatusError,
     APITimeoutError,
@@ -23,6 +16,8 @@ from clients.exceptions import (
     ServerError,
     TooLargeError,
 )
+
+from parco import __version__
 
 __all__ = [
     "APIConnectionError",

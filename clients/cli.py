@@ -22,9 +22,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-
-from clients.client import ParcoClient
-from clients.exceptions import ParcoError
+from parco.clients.client import ParcoClient
+from parco.clients.exceptions import ParcoError
 
 META = ("center", "frame_idx", "sensor_pose")
 """Arrays of a recording .npz that are not clouds."""
@@ -36,7 +35,7 @@ def read_recording(
     """(frame indices, clouds (lazily), centre or None, frame count) of an .npz or a dataset folder."""
     path = Path(path)
     if path.is_dir():
-        from model.data.dataset import BandDataset
+        from parco.model.data.dataset import BandDataset
 
         seq = BandDataset(path).sequences[sequence]
         if not seq.has_camera:

@@ -1,6 +1,6 @@
 """The thin Python client of the ParCo-SDF service: numpy in, numpy / bytes out, .npy bodies on the wire.
 
-    from clients import ParcoClient
+    from parco.clients import ParcoClient
 
     with ParcoClient("http://127.0.0.1:8000") as client, client.create_session() as session:
         for cloud in clouds:                    # (N, 3) world meters, oldest first
@@ -14,7 +14,7 @@ Clouds in a sensor's frame travel with its pose, a 4x4 world-from-sensor rigid t
 and where the model domain was (``center``).
 
 Every response passes one choke point, ``_raise_for_status``, which turns problem details into the typed
-exceptions of ``clients.exceptions``. Only idempotent calls are retried (GET, DELETE, a push with an
+exceptions of ``parco.clients.exceptions``. Only idempotent calls are retried (GET, DELETE, a push with an
 explicit ``frame_idx``, and the pure POSTs ``query`` and ``reconstruct``): on connection errors and on
 429 / 503, honouring ``Retry-After``, at most ``max_retries`` times.
 """
@@ -34,8 +34,13 @@ from typing import Any
 
 import httpx
 import numpy as np
-
-from clients.exceptions import APIConnectionError, APIStatusError, APITimeoutError, GoneError, error_class
+from parco.clients.exceptions import (
+    APIConnectionError,
+    APIStatusError,
+    APITimeoutError,
+    GoneError,
+    error_class,
+)
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 DEFAULT_TIMEOUT = 120.0
@@ -46,7 +51,7 @@ NPY, NPZ = "application/x-npy", "application/x-npz"
 
 
 def _version() -> str:
-    from clients import __version__
+    from parco.clients import __version__
 
     return __version__
 

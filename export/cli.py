@@ -7,7 +7,7 @@ import argparse
 import json
 import time
 
-DEFAULT_OPSET = 17
+from parco.core.manifest import DEFAULT_OPSET
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -41,7 +41,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def main(args: argparse.Namespace) -> None:
-    from export.onnx_export import ExportError, export_checkpoint
+    from parco.export.onnx_export import ExportError, export_checkpoint
 
     t0 = time.perf_counter()
     try:

@@ -12,9 +12,9 @@ network is cut where the data rate changes:
 The modulator emits every weight and bias of the window's sine MLP (FiLM shifts already added, omega
 already folded in), so the decoder graphs hold no weights and are the same function for every method:
 ParCo-SDF's shifted SIREN and INR-DOM's hypernetwork SIREN both export through them. The decoder graphs
-call ``model.decoder.siren_sdf`` / ``siren_sdf_and_grad``, the same code training runs.
+call ``parco.model.decoder.siren_sdf`` / ``siren_sdf_and_grad``, the same code training runs.
 
-``manifest.json`` (``export.manifest``) records the config, window, point count, world->model frame,
+``manifest.json`` (``parco.core.manifest``) records the config, window, point count, world->model frame,
 domain, versions, the checkpoint's metrics and a sha256 per file. Every export is checked: onnx.checker
 on each graph, then onnxruntime against torch on a random window (max abs SDF difference <= 1e-4).
 """
@@ -31,12 +31,12 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn as nn
-
-from export.cli import DEFAULT_OPSET  # one definition, shared with the CLI
-from export.manifest import (
+from parco.core.frames import ModelFrame
+from parco.core.manifest import (
     AGGREGATOR,
     DECODER,
     DECODER_GRAD,
+    DEFAULT_OPSET,
     ENCODER,
     MODULATOR,
     FileEntry,
@@ -44,9 +44,8 @@ from export.manifest import (
     SirenLayout,
     sha256_file,
 )
-from model.config import ParcoConfig
-from model.decoder import siren_sdf, siren_sdf_and_grad
-from model.geometry.frames import ModelFrame
+from parco.model.config import ParcoConfig
+from parco.model.decoder import siren_sdf, siren_sdf_and_grad
 
 PARITY_TOL = 1e-4
 """Max abs SDF difference (model units) allowed between onnxruntime and torch at export."""
@@ -328,6 +327,7 @@ def export_model(
         window=T,
         points_per_frame=N,
         code_dim=d,
+        neighbours=cfg.encoder.k,
         frame=frame.to_dict(),
         domain={"half_extent": h, "min": [-h] * 3, "max": [h] * 3, "units": "model"},
         siren=layout,
@@ -361,7 +361,7 @@ def export_checkpoint(
     for the method is recorded in the manifest's metrics under ``"evaluation"``. ``served``:
     summaries of ``parco evaluate --bundle/--url`` runs on a bundle of this very checkpoint, recorded
     under ``"served_evaluation"`` by dataset (the figures users get, shown by ``GET /v1/model``)."""
-    from model.checkpoint import load_model
+    from parco.model.checkpoint import load_model
 
     checkpoint = Path(checkpoint)
     model, cfg, blob = load_model(checkpoint)

@@ -14,10 +14,9 @@ from typing import Any
 
 import torch
 import torch.nn as nn
-
-from model.config import ParcoConfig
-from model.geometry.frames import ModelFrame
-from model.network import build_model
+from parco.core.frames import ModelFrame
+from parco.model.config import ParcoConfig
+from parco.model.network import build_model
 
 FORMAT = "parco-checkpoint"
 VERSION = 1

@@ -1,15 +1,14 @@
-"""The ``parco`` command line. Subcommands import their heavy modules lazily, so ``parco serve``
-runs on the torch-free runtime install."""
+"""``parco data`` and ``parco train``: the command line of the data engine and of training. Torch-free
+to import; each command imports what it runs when it runs."""
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def _data_generate(args: argparse.Namespace) -> None:
-    from model.data.dataset import GenerateConfig, generate
+    from parco.model.data.dataset import GenerateConfig, generate
 
     cfg = GenerateConfig(
         sequences=args.sequences,
@@ -31,7 +30,7 @@ def _data_generate(args: argparse.Namespace) -> None:
 
 
 def _data_preview(args: argparse.Namespace) -> None:
-    from model.data.preview import write_preview
+    from parco.model.data.preview import write_preview
 
     write_preview(
         args.data,
@@ -45,7 +44,7 @@ def _data_preview(args: argparse.Namespace) -> None:
 
 
 def _data_stats(args: argparse.Namespace) -> None:
-    from model.data.stats import dataset_stats
+    from parco.model.data.stats import dataset_stats
 
     stats = dataset_stats(args.data, resolution=args.resolution, every=args.every, workers=args.workers)
     text = json.dumps(stats, indent=2)
@@ -56,8 +55,8 @@ def _data_stats(args: argparse.Namespace) -> None:
 
 
 def _train(args: argparse.Namespace) -> None:
-    from model.config import apply_overrides, get_preset
-    from model.train import train
+    from parco.model.config import apply_overrides, get_preset
+    from parco.model.train import train
 
     cfg = get_preset(args.preset, args.method)
     overrides = list(args.set or [])
@@ -75,46 +74,8 @@ def _train(args: argparse.Namespace) -> None:
     print(json.dumps({"out": out, **metrics}, indent=2))
 
 
-def _evaluate(args: argparse.Namespace) -> None:
-    if args.bundle or args.url:
-        from model.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
-
-        backend = EngineBackend(args.bundle, args.refine_steps) if args.bundle else HttpBackend(args.url)
-        kinds = tuple(args.observations or ("camera", "masking"))
-        cfg = ServedEvalConfig(
-            resolution=args.resolution,
-            stride=args.stride or 4,
-            observations=kinds,
-            split=args.split,
-            max_windows=args.max_windows,
-            plots=args.plots,
-        )
-        summary = evaluate_served(backend, args.data, args.out, cfg, progress=not args.quiet)
-        print(json.dumps(summary, indent=2))
-        return
-    from model.evaluate import EvalConfig, evaluate
-
-    cfg = EvalConfig(
-        resolution=args.resolution,
-        stride=args.stride or 20,
-        observations=tuple(args.observations or ("masking", "camera")),
-    )
-    summary = evaluate(
-        args.checkpoint,
-        args.data,
-        args.out,
-        cfg,
-        device=args.device,
-        charts=not args.no_charts,
-        progress=not args.quiet,
-    )
-    print(json.dumps(summary, indent=2))
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="parco", description="ParCo-SDF: data, training, export and serving.")
-    sub = p.add_subparsers(dest="command", required=True)
-
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``parco data`` and ``parco train`` on a ``parco`` subparsers object."""
     data = sub.add_parser("data", help="generate, inspect and preview the simulated rubber-band data")
     dsub = data.add_subparsers(dest="data_command", required=True)
     g = dsub.add_parser("generate", help="simulate sequences and write a dataset folder")
@@ -189,63 +150,3 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-minutes", type=float, default=None, help="stop (validate, checkpoint) after this")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
-
-    e = sub.add_parser(
-        "evaluate",
-        help="TSR, Chamfer and F-score on held-out data: of torch checkpoints, or through the served path",
-    )
-    what = e.add_mutually_exclusive_group(required=True)
-    what.add_argument("--checkpoint", nargs="+", help="one or more torch checkpoints (.pt)")
-    what.add_argument("--bundle", help="an exported bundle folder, run in the service's engine in-process")
-    what.add_argument("--url", help="a running service (e.g. http://127.0.0.1:8000), through the client")
-    e.add_argument("--data", default="data/default", help="dataset folder")
-    e.add_argument("--out", default="runs/eval", help="output folder")
-    e.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution")
-    e.add_argument(
-        "--stride", type=int, default=None, help="every n-th window (default 20 checkpoints, 4 served)"
-    )
-    e.add_argument("--split", default="val", help="served path: the dataset split scored (default val)")
-    e.add_argument(
-        "--max-windows", type=int, default=0, help="served path: at most this many windows per kind"
-    )
-    e.add_argument("--plots", type=int, default=0, help="served path: pictures of this many windows per kind")
-    e.add_argument(
-        "--refine-steps",
-        type=int,
-        default=None,
-        help="--bundle: test-time refinement steps (default: the engine's)",
-    )
-    e.add_argument(
-        "--observations",
-        nargs="+",
-        choices=["masking", "camera"],
-        default=None,
-        help="observation kinds (default: masking camera)",
-    )
-    e.add_argument("--device", default="cpu", help="torch device")
-    e.add_argument("--no-charts", action="store_true", help="skip the chart and the coloured meshes")
-    e.add_argument("--quiet", action="store_true", help="no progress bar")
-    e.set_defaults(func=_evaluate)
-
-    # Registered by their own packages; each imports its heavy modules only when run.
-    from bench.run import add_parser as add_bench
-    from export.cli import add_parser as add_export
-
-    add_export(sub)
-    add_bench(sub)
-    from service.cli import add_parser as add_serve
-
-    add_serve(sub)
-    return p
-
-
-def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
-    try:
-        args.func(args)
-    except (ValueError, FileNotFoundError) as e:  # bad input: a one-line message, not a traceback
-        raise SystemExit(f"parco {args.command}: error: {e}") from e
-
-
-if __name__ == "__main__":
-    main(sys.argv[1:])

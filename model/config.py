@@ -282,7 +282,7 @@ def paper() -> ParcoConfig:
 
 def cpu() -> ParcoConfig:
     """Trains a useful model in about 1-2 h on 2 CPU cores: ~0.5 s per step of 8 windows on a quiet
-    machine (measured with ``python -m model.network --preset cpu``), 4000 steps. The decoder stays at
+    machine (measured with ``python -m parco.model.network --preset cpu``), 4000 steps. The decoder stays at
     the paper's size and the paper's loss terms and weights are kept; the window (T=4), points per frame
     (256), queries (512 + 512 per sample) and the DGCNN (k=10, widths 32-32-64-128) shrink. Two
     additions of ours, both to make the short CPU budget count: the decoder starts from the sphere fit

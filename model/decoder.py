@@ -13,8 +13,7 @@ import math
 
 import torch
 import torch.nn as nn
-
-from model.config import DecoderConfig
+from parco.model.config import DecoderConfig
 
 
 def siren_sdf(

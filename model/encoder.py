@@ -17,8 +17,7 @@ from itertools import pairwise
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-from model.config import AggregatorConfig, EncoderConfig
+from parco.model.config import AggregatorConfig, EncoderConfig
 
 
 class FourierFeatures(nn.Module):

@@ -1,7 +1,7 @@
 """Evaluation on the held-out sequence: ``parco evaluate --checkpoint A.pt [B.pt ...] --out DIR``.
 
 For held-out windows under each observation kind (the paper's masking, the fixed depth camera), the
-method's SDF is meshed by the same code the service uses (``model.geometry.meshing.mesh_sdf``,
+method's SDF is meshed by the same code the service uses (``parco.core.meshing.mesh_sdf``,
 sparse, at ``--resolution``, default 128, over the model domain), then per frame:
 
 - genus of the predicted mesh (Euler characteristic, marching-cubes vertices are shared) and whether
@@ -29,19 +29,18 @@ from typing import Any
 
 import numpy as np
 import torch
+from parco.core.frames import ModelFrame
+from parco.core.mesh import Mesh
+from parco.core.meshing import MeshingStats, mesh_sdf
+from parco.core.metrics import nearest_distances
+from parco.model.checkpoint import load_model
+from parco.model.config import ParcoConfig
+from parco.model.data.actions import ActionKind
+from parco.model.data.dataset import BandDataset
+from parco.model.data.windows import WindowDataset
+from parco.model.scoring import item_truth, scene_tilt_deg, score_mesh, summarise
+from parco.model.train import window_config
 from tqdm import tqdm
-
-from model.checkpoint import load_model
-from model.config import ParcoConfig
-from model.data.actions import ActionKind
-from model.data.dataset import BandDataset
-from model.data.windows import WindowDataset
-from model.geometry.frames import ModelFrame
-from model.geometry.mesh import Mesh
-from model.geometry.meshing import MeshingStats, mesh_sdf
-from model.geometry.metrics import nearest_distances
-from model.scoring import item_truth, scene_tilt_deg, score_mesh, summarise
-from model.train import window_config
 
 OBSERVATIONS = ("masking", "camera")
 METHOD_LABELS = {"parco": "ParCo-SDF", "parco_no_temporal": "ParCo-SDF$^{-T}$", "inr_dom": "INR-DOM (ours)"}

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
-
-from model.config import ParcoConfig
-from model.decoder import FiLMSiren, fit_sphere_
-from model.encoder import FrameEncoder, TemporalAggregator
+from parco.model.config import ParcoConfig
+from parco.model.decoder import FiLMSiren, fit_sphere_
+from parco.model.encoder import FrameEncoder, TemporalAggregator
 
 
 class ParcoSDF(nn.Module):
@@ -71,7 +70,7 @@ def build_model(cfg: ParcoConfig, fit_init: bool = True) -> nn.Module:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.train.seed)
         if cfg.method == "inr_dom":
-            from model.baselines.inr_dom import InrDom
+            from parco.model.baselines.inr_dom import InrDom
 
             model: nn.Module = InrDom(cfg)
             field: nn.Module = model.hyper
@@ -126,7 +125,7 @@ def benchmark_step(cfg: ParcoConfig, steps: int = 10, warmup: int = 2) -> dict[s
     synthetic batches of ``cfg``'s sizes, on the current device setting of torch (CPU here)."""
     import time
 
-    from model.losses import sample_offsurface, sdf_losses
+    from parco.model.losses import sample_offsurface, sdf_losses
 
     if cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
@@ -173,7 +172,7 @@ def benchmark_step(cfg: ParcoConfig, steps: int = 10, warmup: int = 2) -> dict[s
 if __name__ == "__main__":
     import argparse
 
-    from model.config import apply_overrides, get_preset
+    from parco.model.config import apply_overrides, get_preset
 
     ap = argparse.ArgumentParser(description="Time a full training step on synthetic data.")
     ap.add_argument("--preset", default="cpu")

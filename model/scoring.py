@@ -20,12 +20,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from model.data.dataset import Sequence, ground_truth_mesh
-from model.geometry.frames import ModelFrame
-from model.geometry.mesh import Mesh
-from model.geometry.metrics import chamfer_distance, fscore
-from model.geometry.tube import Tube
+from parco.core.frames import ModelFrame
+from parco.core.mesh import Mesh
+from parco.core.metrics import chamfer_distance, fscore
+from parco.core.tube import Tube
+from parco.model.data.dataset import Sequence, ground_truth_mesh
 
 FSCORE_MM = 5.0
 

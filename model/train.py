@@ -23,16 +23,15 @@ from typing import Any
 
 import numpy as np
 import torch
+from parco.core.frames import ModelFrame
+from parco.core.tube import Tube
+from parco.model.checkpoint import read_checkpoint, save_checkpoint
+from parco.model.config import ParcoConfig
+from parco.model.data.dataset import BandDataset
+from parco.model.data.windows import WindowConfig, WindowDataset
+from parco.model.losses import sample_chords, sample_offsurface, sdf_losses
+from parco.model.network import build_model, count_parameters
 from tqdm import tqdm
-
-from model.checkpoint import read_checkpoint, save_checkpoint
-from model.config import ParcoConfig
-from model.data.dataset import BandDataset
-from model.data.windows import WindowConfig, WindowDataset
-from model.geometry.frames import ModelFrame
-from model.geometry.tube import Tube
-from model.losses import sample_chords, sample_offsurface, sdf_losses
-from model.network import build_model, count_parameters
 
 # Settings a resumed run may change: how long it runs, how often it reports, where it runs.
 RESUMABLE = ("steps", "val_interval", "ckpt_interval", "log_interval", "device", "num_threads")
@@ -165,8 +164,8 @@ class Validator:
         self.mesh_idx = self.loss_idx[:: max(1, self.n_loss // self.n_mesh)][: self.n_mesh]
 
     def __call__(self, model: torch.nn.Module, device: torch.device) -> dict[str, float]:
-        from model.evaluate import reconstruct_window
-        from model.scoring import item_truth, score_mesh
+        from parco.model.evaluate import reconstruct_window
+        from parco.model.scoring import item_truth, score_mesh
 
         model.eval()
         self.ds.epoch = 0

@@ -1,1 +1,1 @@
-"""The inference side: the torch-free engine (``service.engine``) and the HTTP service around it."""
+"""The inference side: the torch-free engine (``parco.service.engine``) and the HTTP service around it."""

@@ -12,7 +12,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import importlib.metadata
 import logging
 import time
 import uuid
@@ -21,13 +20,14 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
+from parco.service.engine import Engine, EngineConfig
+from parco.service.errors import install_handlers, problem_response
+from parco.service.routes import ROUTERS
+from parco.service.sessions import Clock, Service
+from parco.service.settings import Settings
 from starlette.requests import ClientDisconnect
 
-from service.engine import Engine, EngineConfig
-from service.errors import install_handlers, problem_response
-from service.routes import ROUTERS
-from service.sessions import Clock, Service
-from service.settings import Settings
+from parco import __version__
 
 log = logging.getLogger("parco.service")
 API_DESCRIPTION = """\
@@ -49,14 +49,6 @@ coordinate-wise median); `Parco-Domain-Center` says where it was. Surfaces and d
 Errors are RFC 9457 problem details (`application/problem+json`) whose `detail` names the problem; every
 response carries `X-Request-ID`. 429 / 503 come with `Retry-After`.
 """
-
-
-def version() -> str:
-    """The installed package's version (also the client's User-Agent version)."""
-    try:
-        return importlib.metadata.version("parco-sdf")
-    except importlib.metadata.PackageNotFoundError:  # pragma: no cover - running from a bare checkout
-        return "0.0.0"
 
 
 def engine_config(settings: Settings) -> EngineConfig:
@@ -195,7 +187,10 @@ def create_app(
                 service.engine.close()
 
     app = FastAPI(
-        title="ParCo-SDF inference service", version=version(), description=API_DESCRIPTION, lifespan=lifespan
+        title="ParCo-SDF inference service",
+        version=__version__,
+        description=API_DESCRIPTION,
+        lifespan=lifespan,
     )
     app.state.service = service
     install_handlers(app)

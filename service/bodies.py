@@ -37,8 +37,7 @@ from typing import Any
 
 import numpy as np
 from fastapi import Request
-
-from service.errors import bad_request, too_large, unprocessable, unsupported_media_type
+from parco.service.errors import bad_request, too_large, unprocessable, unsupported_media_type
 
 NPY = "application/x-npy"
 NPZ = "application/x-npz"

@@ -15,10 +15,9 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from parco.service.engine import BACKENDS
+from parco.service.settings import Settings
 from pydantic import ValidationError
-
-from service.engine import BACKENDS
-from service.settings import Settings
 
 
 def _flag_type(annotation: Any) -> tuple[Any, list[str] | None]:
@@ -72,9 +71,8 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 def main(args: argparse.Namespace) -> None:
     """Validate the settings and the bundle, then serve until interrupted."""
     import uvicorn
-
-    from service.app import create_app
-    from service.engine import BundleError, load_bundle
+    from parco.service.app import create_app
+    from parco.service.engine import BundleError, load_bundle
 
     try:
         settings = settings_from_args(args)
@@ -98,8 +96,8 @@ def main(args: argparse.Namespace) -> None:
 
 
 def _standalone(argv: list[str] | None = None) -> None:
-    """``python -m service.cli serve ...`` (what ``parco serve`` runs, without the other subcommands)."""
-    parser = argparse.ArgumentParser(prog="python -m service.cli")
+    """``python -m parco.service.cli serve ...`` (what ``parco serve`` runs, without the others)."""
+    parser = argparse.ArgumentParser(prog="python -m parco.service.cli")
     add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
     args.func(args)

@@ -4,7 +4,7 @@ Routes raise ``Problem`` (or one of the engine's typed errors, mapped here to a 
 installed by ``install_handlers`` turn them, FastAPI's validation errors and unknown routes into one
 JSON shape: ``type``, ``title``, ``status``, ``detail`` (names the problem and how to fix it),
 ``instance`` (the request path) and ``request_id``, plus extensions such as ``reason`` on 410.
-Anything unexpected is logged with its traceback by the ASGI middleware in ``service.app`` and
+Anything unexpected is logged with its traceback by the ASGI middleware in ``parco.service.app`` and
 answered with a generic 500.
 """
 
@@ -16,10 +16,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field
-from starlette.exceptions import HTTPException as StarletteHTTPException
-
-from service.engine.errors import (
+from parco.service.engine.errors import (
     InvalidCenterError,
     InvalidInputError,
     InvalidMeshRequestError,
@@ -29,6 +26,8 @@ from service.engine.errors import (
     TooFewPointsError,
     TooManyPointsError,
 )
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 PROBLEM_JSON = "application/problem+json"
 TYPE_PREFIX = "urn:parco:problem:"

@@ -1,6 +1,6 @@
 """Request and response schemas of the HTTP API, one pydantic model per resource representation.
 
-Binary bodies (point clouds, meshes, grids) are not modelled here: ``service.bodies`` parses them and
+Binary bodies (point clouds, meshes, grids) are not modelled here: ``parco.service.bodies`` parses them and
 the routes describe them in OpenAPI with ``openapi_extra`` / ``responses=``.
 """
 

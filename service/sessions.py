@@ -28,11 +28,10 @@ from datetime import UTC, datetime
 from typing import Any, TypeVar
 
 import numpy as np
-
-from service.engine import Engine, FrameStream, Reconstruction, Residual
-from service.errors import Problem, overloaded
-from service.metrics import Metrics
-from service.settings import Settings
+from parco.service.engine import Engine, FrameStream, Reconstruction, Residual
+from parco.service.errors import Problem, overloaded
+from parco.service.metrics import Metrics
+from parco.service.settings import Settings
 
 Clock = Callable[[], float]
 T = TypeVar("T")

@@ -9,11 +9,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from parco.service.engine import BACKENDS, MAX_POINTS, MAX_RESOLUTION, MIN_POINTS, MIN_RESOLUTION
+from parco.service.engine.bundle import DEFAULT_MODEL_DIR
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
-
-from service.engine import BACKENDS, MAX_POINTS, MAX_RESOLUTION, MIN_POINTS, MIN_RESOLUTION
-from service.engine.bundle import DEFAULT_MODEL_DIR
 
 
 class Settings(BaseSettings):

@@ -14,10 +14,9 @@ from itertools import pairwise
 
 import torch
 import torch.nn as nn
-
-from model.config import InrDomConfig, ParcoConfig
-from model.decoder import siren_sdf, siren_sdf_and_grad
-from model.encoder import FrameEncoder
+from parco.model.config import InrDomConfig, ParcoConfig
+from parco.model.decoder import siren_sdf, siren_sdf_and_grad
+from parco.model.encoder import FrameEncoder
 
 
 class PointNetEncoder(nn.Module):

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from model.data.simulator import BandSim
+    from parco.model.data.simulator import BandSim
 
 
 class ActionKind(IntEnum):

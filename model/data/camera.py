@@ -17,8 +17,8 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import numpy as np
 
-from model.data.gripper import DEFAULT_GRIPPER, GripperSpec, grippers_sdf
-from model.geometry.tube import Tube
+from parco.model.data.gripper import DEFAULT_GRIPPER, GripperSpec, grippers_sdf
+from parco.core.tube import Tube
 
 _HIT, _MISS, _UNRESOLVED = 1, 2, 0
 

@@ -19,7 +19,7 @@ Layout of a dataset folder (all arrays little-endian numpy files)::
                             point-count cap and the stray-point fraction
     seq_000/done.json       (v2) written last: the sequence is complete (generation resumes after it)
 
-Format v2 (this writer) adds ``scene.json`` and per-dataset ``scene`` ranges (``model.data.scenes``)
+Format v2 (this writer) adds ``scene.json`` and per-dataset ``scene`` ranges (``parco.model.data.scenes``)
 to v1, whose readers it still serves: a v1 folder reads as the ``fixed`` scene. The last
 ``val_sequences`` sequences are held out for validation; the others are for training. Everything is a
 pure function of the generation settings and the seed.
@@ -38,12 +38,12 @@ import numpy as np
 from numpy.lib.format import open_memmap
 from tqdm import tqdm
 
-from model.data.actions import ActionConfig
-from model.data.band import DEFAULT_BAND, BandSpec
-from model.data.camera import DepthCamera
-from model.data.gripper import GripperSpec
-from model.data.scenes import SCENES, Scene, SceneRanges, add_strays, draw_camera, draw_scene
-from model.data.simulator import (
+from parco.model.data.actions import ActionConfig
+from parco.model.data.band import DEFAULT_BAND, BandSpec
+from parco.model.data.camera import DepthCamera
+from parco.model.data.gripper import GripperSpec
+from parco.model.data.scenes import SCENES, Scene, SceneRanges, add_strays, draw_camera, draw_scene
+from parco.model.data.simulator import (
     SequenceState,
     SimConfig,
     count_contacts,
@@ -51,10 +51,10 @@ from model.data.simulator import (
     non_neighbour_pairs,
     simulate_sequence,
 )
-from model.geometry.frames import DEFAULT_FRAME, ModelFrame
-from model.geometry.mesh import Mesh
-from model.geometry.meshing import mesh_sdf
-from model.geometry.tube import Tube
+from parco.core.frames import DEFAULT_FRAME, ModelFrame
+from parco.core.mesh import Mesh
+from parco.core.meshing import mesh_sdf
+from parco.core.tube import Tube
 
 FORMAT = "parco-band"
 VERSION = 2
@@ -81,7 +81,7 @@ class GenerateConfig:
     chunk: int = 50
     """Frames per work item."""
     scene: str = "fixed"
-    """Scene ranges of each episode (``model.data.scenes``): 'fixed', 'broad' or 'shifted'."""
+    """Scene ranges of each episode (``parco.model.data.scenes``): 'fixed', 'broad' or 'shifted'."""
     val_sequences: int = 1
     """How many of the last sequences are held out."""
     store_points: int = 0

@@ -24,8 +24,8 @@ from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 
-from model.data.actions import ActionConfig, rotvec_matrix
-from model.data.camera import DepthCamera
+from parco.model.data.actions import ActionConfig, rotvec_matrix
+from parco.model.data.camera import DepthCamera
 
 Range = tuple[float, float] | tuple[tuple[float, float], ...]
 """A uniform range (lo, hi), or a union of such ranges (one is picked at random, by its length)."""

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from model.data.actions import (
+from parco.model.data.actions import (
     ActionConfig,
     ActionKind,
     GripperTargets,
@@ -26,8 +26,8 @@ from model.data.actions import (
     park_poses,
     rotvec_matrix,
 )
-from model.data.band import DEFAULT_BAND, BandSpec, thinned_radius
-from model.geometry.frames import DEFAULT_FRAME
+from parco.model.data.band import DEFAULT_BAND, BandSpec, thinned_radius
+from parco.core.frames import DEFAULT_FRAME
 
 __all__ = [
     "ActionKind",

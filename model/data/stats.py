@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from model.data.dataset import BandDataset
-from model.data.observe import MaskingConfig, mask_augment
-from model.data.simulator import ActionKind, projected_crossings
+from parco.model.data.dataset import BandDataset
+from parco.model.data.observe import MaskingConfig, mask_augment
+from parco.model.data.simulator import ActionKind, projected_crossings
 
 STRETCH_ELONGATED = 1.10
 

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.data.dataset import BandDataset, Sequence
-from model.data.observe import MaskingConfig, mask_augment
-from model.geometry.frames import observation_anchor
-from model.geometry.sampling import fixed_count
+from parco.model.data.dataset import BandDataset, Sequence
+from parco.model.data.observe import MaskingConfig, mask_augment
+from parco.core.frames import observation_anchor
+from parco.core.sampling import fixed_count
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,8 @@ numpy (``engine``, ``siren``), with typed errors the HTTP service maps to status
     glb = rec.to_bytes("glb")
 """
 
-from service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
-from service.engine.engine import (
+from parco.service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
+from parco.service.engine.engine import (
     BACKENDS,
     MAX_POINTS,
     MAX_RESOLUTION,
@@ -22,7 +22,7 @@ from service.engine.engine import (
     Residual,
     SDFField,
 )
-from service.engine.errors import (
+from parco.service.engine.errors import (
     BundleError,
     BundleIntegrityError,
     EngineError,

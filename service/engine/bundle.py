@@ -13,11 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import onnxruntime as ort
-
-from export.manifest import GRAPHS, MANIFEST_NAME, Manifest
-from model.config import ParcoConfig
-from model.geometry.frames import ModelFrame
-from service.engine.errors import BundleError, BundleIntegrityError
+from parco.core.frames import ModelFrame
+from parco.core.manifest import GRAPHS, MANIFEST_NAME, Manifest
+from parco.service.engine.errors import BundleError, BundleIntegrityError
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "bundled"
 """The bundled default model (``service/bundled/``): what the service loads when given no model."""
@@ -40,14 +38,12 @@ def session_options(threads: int) -> ort.SessionOptions:
 
 @dataclass
 class Bundle:
-    """A verified bundle in memory: its manifest, config, frame and the bytes of each graph."""
+    """A verified bundle in memory: its manifest, frame and the bytes of each graph."""
 
     directory: Path
     """Where it was loaded from."""
     manifest: Manifest
     """The parsed manifest."""
-    config: ParcoConfig
-    """The model config the manifest carries."""
     frame: ModelFrame
     """World (m) <-> model units."""
     graphs: dict[str, bytes]
@@ -83,7 +79,6 @@ def load_bundle(directory: str | Path = DEFAULT_MODEL_DIR) -> Bundle:
         )
     try:
         manifest = Manifest.from_dict(json.loads(path.read_text()))
-        config = ParcoConfig.from_dict(manifest.config)
         frame = ModelFrame.from_dict(manifest.frame)
     except (ValueError, KeyError, TypeError) as e:
         raise BundleError(f"{path}: {e}") from e
@@ -107,4 +102,4 @@ def load_bundle(directory: str | Path = DEFAULT_MODEL_DIR) -> Bundle:
                 f"{entry.sha256} (the file changed after export; re-export it)"
             )
         graphs[role] = data
-    return Bundle(directory=directory, manifest=manifest, config=config, frame=frame, graphs=graphs)
+    return Bundle(directory=directory, manifest=manifest, frame=frame, graphs=graphs)

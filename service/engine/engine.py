@@ -8,11 +8,11 @@ wins), crops it to the model domain and brings it to the trained point count wit
 and a fixed seed (the training windows use the same function with a random generator), then
 ``encoder.onnx`` turns it into a code. A window of cached codes goes through ``aggregator.onnx`` to z
 and ``modulator.onnx`` to the window's sine-MLP parameters: an ``SDFField``. Meshing is
-``model.geometry.meshing.mesh_sdf`` (sparse narrow band by default, dense as the reference) on the
+``parco.core.meshing.mesh_sdf`` (sparse narrow band by default, dense as the reference) on the
 field, with normals from the exact SDF gradient; the mesh comes back in the caller's world frame
 (meters), with the observation residual of the window's newest frame (``Residual``).
 
-The field's SDF runs in numpy on a thread pool (``service.engine.siren``, the fast path) or through
+The field's SDF runs in numpy on a thread pool (``parco.service.engine.siren``, the fast path) or through
 ``decoder.onnx`` in onnxruntime (the reference; ``EngineConfig.backend``). Both compute the exported
 function; the tests hold them to 1e-4 model units of each other and of torch.
 """
@@ -28,16 +28,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from export.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
-from model.geometry.frames import ModelFrame, observation_anchor
-from model.geometry.mesh import FORMATS, Mesh
-from model.geometry.meshing import MeshingStats, mesh_sdf
-from model.geometry.sampling import fixed_count
-from model.geometry.topology import TopologyFacts
-from service.engine import siren
-from service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
-from service.engine.errors import (
+from parco.core.frames import ModelFrame, observation_anchor
+from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
+from parco.core.mesh import FORMATS, Mesh
+from parco.core.meshing import MeshingStats, mesh_sdf
+from parco.core.sampling import fixed_count
+from parco.core.topology import TopologyFacts
+from parco.service.engine import siren
+from parco.service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
+from parco.service.engine.errors import (
     InvalidCenterError,
     InvalidMeshRequestError,
     InvalidPointsError,
@@ -46,7 +45,7 @@ from service.engine.errors import (
     TooFewPointsError,
     TooManyPointsError,
 )
-from service.engine.refine import RefineConfig, refine
+from parco.service.engine.refine import RefineConfig, refine
 
 MIN_POINTS = 16
 """Fewest points a frame may have (inside the domain); raised to the encoder's k-NN size if larger."""
@@ -267,7 +266,7 @@ class Engine:
         self.code_dim = int(self.manifest.code_dim)
         self.anchor_mode = str(getattr(self.manifest, "anchor", "fixed"))
         """"observed_median": windows are centred on their newest cloud (``observation_anchor``)."""
-        self.min_points = max(int(cfg.min_points), int(bundle.config.encoder.k))
+        self.min_points = max(int(cfg.min_points), int(self.manifest.neighbours))
         self.max_points = int(cfg.max_points)
         self.pool = siren.BlockPool(cfg.workers or None)
         self.sessions = {

@@ -19,8 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-
-from service.engine.siren import SirenParams
+from parco.service.engine.siren import SirenParams
 
 
 @dataclass(frozen=True)

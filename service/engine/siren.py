@@ -5,7 +5,7 @@ evaluates the same function from the parameters ``modulator.onnx`` returns. Why 
 ``Sin`` is single-threaded and ~3x slower than numpy's SIMD ``sin`` (0.5 vs 1.6 G elements/s here), and a
 session cannot overlap it with the next matmul. Here each pool thread runs a whole block (matmul, bias,
 sin, five times) with its own single BLAS thread and its own buffers, so both cores stay in sgemm or
-sin all the time (``service.engine.blas``). Blocks of ~1024 rows keep a layer's (1024, 256) activations
+sin all the time (``parco.service.engine.blas``). Blocks of ~1024 rows keep a layer's (1024, 256) activations
 in L2. The bench (``bench/run.py``) measures this against the same-run sgemm peak.
 """
 
@@ -18,8 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-
-from service.engine import blas
+from parco.service.engine import blas
 
 DEFAULT_BLOCK = 1024
 """Query rows per pool task (L2-sized activations; measured best of 512/1024/2048/4096 on this machine)."""
@@ -91,7 +90,7 @@ def sdf_block(x: np.ndarray, p: SirenParams) -> np.ndarray:
 
 
 def sdf_grad_block(x: np.ndarray, p: SirenParams) -> tuple[np.ndarray, np.ndarray]:
-    """x (C, 3) -> f (C,), grad_x f (C, 3): the closed-form reverse pass of ``model.decoder``'s
+    """x (C, 3) -> f (C,), grad_x f (C, 3): the closed-form reverse pass of ``parco.model.decoder``'s
     ``siren_sdf_and_grad`` (df/da_l = cos(a_l) df/dh_l, df/dh_{l-1} = W_l df/da_l)."""
     L = len(p.weights)
     bufs = _buffers(max(len(x), DEFAULT_BLOCK), p.hidden, L + 2)

@@ -10,10 +10,9 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import Depends, Query, Request
-
-from service.engine import Engine, InvalidSensorPoseError
-from service.errors import Problem, unprocessable
-from service.sessions import Service, Session
+from parco.service.engine import Engine, InvalidSensorPoseError
+from parco.service.errors import Problem, unprocessable
+from parco.service.sessions import Service, Session
 
 MESH_TYPES = {"glb": "model/gltf-binary", "ply": "application/ply", "obj": "model/obj"}
 MeshFormat = Literal["glb", "ply", "obj"]

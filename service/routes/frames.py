@@ -17,19 +17,18 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
-
-from service.bodies import openapi_points_body, read_points
-from service.engine import InvalidInputError
-from service.errors import Problem, problem_responses, unprocessable
-from service.routes.deps import (
+from parco.service.bodies import openapi_points_body, read_points
+from parco.service.engine import InvalidInputError
+from parco.service.errors import Problem, problem_responses, unprocessable
+from parco.service.routes.deps import (
     SensorPoseQuery,
     ServiceDep,
     SessionDep,
     require_api_key,
     resolve_sensor_pose,
 )
-from service.schemas import FrameAck
-from service.sessions import Service, Session
+from parco.service.schemas import FrameAck
+from parco.service.sessions import Service, Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Depends(require_api_key)])
 

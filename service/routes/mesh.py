@@ -16,10 +16,9 @@ from collections.abc import Sequence
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response
-
-from service.engine import Reconstruction, Residual
-from service.errors import Problem, problem_responses
-from service.routes.deps import (
+from parco.service.engine import Reconstruction, Residual
+from parco.service.errors import Problem, problem_responses
+from parco.service.routes.deps import (
     MESH_TYPES,
     MeshFormat,
     MeshResolution,
@@ -28,7 +27,7 @@ from service.routes.deps import (
     SessionDep,
     require_api_key,
 )
-from service.sessions import Service, Session
+from parco.service.sessions import Service, Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["mesh"], dependencies=[Depends(require_api_key)])
 

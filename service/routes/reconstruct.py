@@ -11,9 +11,8 @@ import time
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-
-from service.bodies import openapi_window_body, read_window
-from service.routes.deps import (
+from parco.service.bodies import openapi_window_body, read_window
+from parco.service.routes.deps import (
     EngineDep,
     MeshFormat,
     MeshResolution,
@@ -23,7 +22,7 @@ from service.routes.deps import (
     require_api_key,
     resolve_sensor_pose,
 )
-from service.routes.mesh import mesh_openapi, mesh_response
+from parco.service.routes.mesh import mesh_openapi, mesh_response
 
 router = APIRouter(prefix="/v1", tags=["reconstruct"], dependencies=[Depends(require_api_key)])
 

@@ -17,14 +17,13 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
-
-from model.geometry.meshing import dense_grid
-from service.bodies import openapi_points_body, read_points
-from service.errors import problem_responses
-from service.routes.deps import SdfResolution, ServiceDep, SessionDep, require_api_key
-from service.routes.mesh import OBSERVATION_HEADERS, header_docs, no_frames, observation_headers
-from service.schemas import SdfGrid, SdfQuery
-from service.sessions import Service, Session
+from parco.core.meshing import dense_grid
+from parco.service.bodies import openapi_points_body, read_points
+from parco.service.errors import problem_responses
+from parco.service.routes.deps import SdfResolution, ServiceDep, SessionDep, require_api_key
+from parco.service.routes.mesh import OBSERVATION_HEADERS, header_docs, no_frames, observation_headers
+from parco.service.schemas import SdfGrid, SdfQuery
+from parco.service.sessions import Service, Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["sdf"], dependencies=[Depends(require_api_key)])
 NPY = "application/x-npy"

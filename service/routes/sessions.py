@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Response
-
-from service.errors import problem_responses, unprocessable
-from service.routes.deps import EngineDep, ServiceDep, SessionDep, require_api_key, validate_sensor_pose
-from service.schemas import SessionCreate, SessionInfo
+from parco.service.errors import problem_responses, unprocessable
+from parco.service.routes.deps import EngineDep, ServiceDep, SessionDep, require_api_key, validate_sensor_pose
+from parco.service.schemas import SessionCreate, SessionInfo
 
 router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_api_key)])
 

@@ -4,11 +4,10 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Response
-
-from service.errors import Problem, problem_responses
-from service.metrics import CONTENT_TYPE
-from service.routes.deps import EngineDep, ServiceDep, require_api_key
-from service.schemas import Health, ModelInfo, Ready
+from parco.service.errors import Problem, problem_responses
+from parco.service.metrics import CONTENT_TYPE
+from parco.service.routes.deps import EngineDep, ServiceDep, require_api_key
+from parco.service.schemas import Health, ModelInfo, Ready
 
 router = APIRouter(tags=["service"])
 

@@ -9,8 +9,7 @@ import json
 import httpx
 import numpy as np
 import pytest
-
-from clients import (
+from parco.clients import (
     APIConnectionError,
     APIStatusError,
     APITimeoutError,
@@ -26,8 +25,8 @@ from clients import (
     TooLargeError,
     __version__,
 )
-from clients.cli import parse_pose, read_poses, read_recording
-from clients.client import MeshInfo, pose_param
+from parco.clients.cli import parse_pose, read_poses, read_recording
+from parco.clients.client import MeshInfo, pose_param
 
 INFO = {
     "id": "abc",

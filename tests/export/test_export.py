@@ -9,16 +9,16 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from parco.core.frames import ModelFrame
+from parco.core.manifest import GRAPHS, Manifest, sha256_file
+from parco.export.cli import add_parser
+from parco.export.onnx_export import ExportError, export_checkpoint, export_model
+from parco.model.checkpoint import save_checkpoint
+from parco.model.config import apply_overrides, cpu
+from parco.model.data.dataset import BandDataset, GenerateConfig, generate
+from parco.model.data.windows import WindowConfig, WindowDataset
+from parco.model.network import build_model
 
-from export.cli import add_parser
-from export.manifest import GRAPHS, Manifest, sha256_file
-from export.onnx_export import ExportError, export_checkpoint, export_model
-from model.checkpoint import save_checkpoint
-from model.config import apply_overrides, cpu
-from model.data.dataset import BandDataset, GenerateConfig, generate
-from model.data.windows import WindowConfig, WindowDataset
-from model.geometry.frames import ModelFrame
-from model.network import build_model
 from tests.support import SMALL_MODEL
 
 TOL = 1e-4  # model units

@@ -2,7 +2,7 @@
 
 import pytest
 
-from model.cli import main
+from parco.cli import main
 
 
 def test_unknown_config_key_is_a_one_line_error(tmp_path):

@@ -3,10 +3,9 @@
 import dataclasses
 
 import torch
-
-from model.config import DecoderConfig, LossConfig
-from model.decoder import FiLMSiren, fit_sphere_
-from model.losses import autograd_field, sample_offsurface, sdf_losses
+from parco.model.config import DecoderConfig, LossConfig
+from parco.model.decoder import FiLMSiren, fit_sphere_
+from parco.model.losses import autograd_field, sample_offsurface, sdf_losses
 
 
 def domain_points(n: int, seed: int = 0) -> torch.Tensor:

@@ -6,8 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-
-from model.config import (
+from parco.model.config import (
     AggregatorConfig,
     EncoderConfig,
     ParcoConfig,
@@ -18,8 +17,8 @@ from model.config import (
     paper,
     to_dict,
 )
-from model.encoder import FourierFeatures, FrameEncoder, TemporalAggregator, gather_max, knn
-from model.network import ParcoSDF, build_model, count_parameters
+from parco.model.encoder import FourierFeatures, FrameEncoder, TemporalAggregator, gather_max, knn
+from parco.model.network import ParcoSDF, build_model, count_parameters
 
 SMALL_ENC = EncoderConfig(k=8, edge_widths=(16, 16, 32), emb_dim=64, head_hidden=64, code_dim=32)
 

@@ -4,11 +4,10 @@ import math
 
 import pytest
 import torch
-
-from model.baselines.inr_dom import HyperSiren, InrDom
-from model.config import InrDomConfig, LossConfig, apply_overrides, get_preset
-from model.losses import autograd_field, sdf_losses
-from model.network import build_model
+from parco.model.baselines.inr_dom import HyperSiren, InrDom
+from parco.model.config import InrDomConfig, LossConfig, apply_overrides, get_preset
+from parco.model.losses import autograd_field, sdf_losses
+from parco.model.network import build_model
 
 
 def tiny(encoder: str = "dgcnn"):

@@ -4,10 +4,9 @@ import math
 
 import pytest
 import torch
-
-from model.config import LossConfig, apply_overrides, get_preset
-from model.losses import autograd_field, focal, sample_offsurface, sdf_losses, skeleton_loss
-from model.network import build_model
+from parco.model.config import LossConfig, apply_overrides, get_preset
+from parco.model.losses import autograd_field, focal, sample_offsurface, sdf_losses, skeleton_loss
+from parco.model.network import build_model
 
 C, SLOPE = 0.3, 2.0
 
@@ -203,7 +202,7 @@ def test_few_training_steps_lower_the_loss(method):
 def test_chord_queries_cross_the_ring_hole():
     import math
 
-    from model.losses import sample_chords
+    from parco.model.losses import sample_chords
 
     # A ring of radius 1 in the xy plane: chords between its points fill the disc (the hole).
     phi = torch.linspace(0, 2 * math.pi, 193)[:-1]
@@ -220,8 +219,8 @@ def test_chord_queries_cross_the_ring_hole():
 
 
 def test_training_queries_include_chords_with_exact_sdf():
-    from model.config import apply_overrides, get_preset
-    from model.train import add_queries
+    from parco.model.config import apply_overrides, get_preset
+    from parco.model.train import add_queries
 
     cfg = apply_overrides(get_preset("broad"), ["data.offsurface_points=64"])
     phi = torch.linspace(0, 2 * 3.14159, 97)[:-1]

@@ -5,12 +5,11 @@ import json
 
 import pytest
 import torch
-
-from model.checkpoint import load_model, read_checkpoint
-from model.config import apply_overrides, get_preset
-from model.data.dataset import GenerateConfig, generate
-from model.evaluate import EvalConfig, evaluate
-from model.train import train
+from parco.model.checkpoint import load_model, read_checkpoint
+from parco.model.config import apply_overrides, get_preset
+from parco.model.data.dataset import GenerateConfig, generate
+from parco.model.evaluate import EvalConfig, evaluate
+from parco.model.train import train
 
 TINY = [
     "encoder.edge_widths=16,16",

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import uvicorn
+from parco.service.app import create_app
+from parco.service.engine import Engine, EngineConfig
+from parco.service.settings import Settings
 
-from service.app import create_app
-from service.engine import Engine, EngineConfig
-from service.settings import Settings
 from tests.support import SMALL_MODEL
 
 # A small random-init model whose field has a surface (sphere init) and depends visibly on its frames
@@ -37,11 +37,10 @@ SMALL = [
 def service_bundle(tmp_path_factory) -> Path:
     """An exported bundle of the small model (window T = 4)."""
     import torch
-
-    from export.onnx_export import export_model
-    from model.config import apply_overrides, cpu
-    from model.geometry.frames import ModelFrame
-    from model.network import build_model
+    from parco.core.frames import ModelFrame
+    from parco.export.onnx_export import export_model
+    from parco.model.config import apply_overrides, cpu
+    from parco.model.network import build_model
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small matrices: a second thread only adds contention on this machine
@@ -66,7 +65,7 @@ def service_engine(service_bundle) -> Iterator[Engine]:
 @pytest.fixture(scope="session")
 def band_clouds(tmp_path_factory) -> list[np.ndarray]:
     """The depth camera's partial clouds (world meters) of a tiny simulated sequence, 8 frames."""
-    from model.data.dataset import BandDataset, GenerateConfig, generate
+    from parco.model.data.dataset import BandDataset, GenerateConfig, generate
 
     root = tmp_path_factory.mktemp("band_data")
     generate(

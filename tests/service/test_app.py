@@ -14,21 +14,21 @@ import time
 import httpx
 import numpy as np
 import pytest
+from parco.clients import ParcoClient
+from parco.service.cli import add_parser, settings_from_args
+from parco.service.settings import Settings
 from pydantic import ValidationError
 
-from clients import ParcoClient
-from service.cli import add_parser, settings_from_args
-from service.settings import Settings
 from tests.support import BLOCK_TORCH, run_without_torch
 
 
 def test_service_and_client_import_without_torch():
     out = run_without_torch("""
         import importlib
-        for name in ["service.app", "service.cli", "service.routes", "service.bodies", "service.sessions",
-                     "clients", "clients.cli", "clients.client"]:
+        for name in ["parco.service.app", "parco.service.cli", "parco.service.routes", "parco.service.bodies",
+                     "parco.service.sessions", "parco.clients", "parco.clients.cli", "parco.clients.client"]:
             importlib.import_module(name)
-        from service.app import create_app
+        from parco.service.app import create_app
         create_app()
         assert "torch" not in sys.modules
         print("ok")
@@ -62,7 +62,7 @@ def test_parco_serve_runs_torch_free_end_to_end(service_bundle, band_clouds):
     ]
     code = (
         BLOCK_TORCH
-        + f"import runpy; sys.argv = {argv!r}; runpy.run_module('service.cli', run_name='__main__')"
+        + f"import runpy; sys.argv = {argv!r}; runpy.run_module('parco.service.cli', run_name='__main__')"
     )
     env = {**os.environ, "PARCO_MAX_SESSIONS": "3"}
     proc = subprocess.Popen(
@@ -91,7 +91,7 @@ def test_parco_serve_runs_torch_free_end_to_end(service_bundle, band_clouds):
 
 
 def test_parco_serve_refuses_a_missing_bundle_and_bad_settings(tmp_path):
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--model-dir", str(tmp_path)]
+    cmd = [sys.executable, "-m", "parco.service.cli", "serve", "--model-dir", str(tmp_path)]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode != 0 and "no model bundle" in out.stderr and "Traceback" not in out.stderr
     out = subprocess.run([*cmd, "--max-resolution", "64"], capture_output=True, text=True, timeout=60)

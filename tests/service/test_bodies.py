@@ -8,9 +8,8 @@ import io
 
 import numpy as np
 import pytest
-
-from service.bodies import NpyHeaderGuard, read_body, read_points
-from service.errors import Problem
+from parco.service.bodies import NpyHeaderGuard, read_body, read_points
+from parco.service.errors import Problem
 
 
 class FakeRequest:

@@ -3,14 +3,13 @@ checked, reconstructs the band from partial views, and sparse meshing equals den
 
 import numpy as np
 import pytest
-
-from model.data.band import DEFAULT_BAND
-from model.data.observe import mask_augment
-from model.geometry.frames import DEFAULT_FRAME as FRAME
-from model.geometry.frames import ModelFrame
-from model.geometry.metrics import chamfer_distance
-from model.geometry.tube import Tube
-from service.engine import DEFAULT_MODEL_DIR, Engine, EngineConfig
+from parco.core.frames import DEFAULT_FRAME as FRAME
+from parco.core.frames import ModelFrame
+from parco.core.metrics import chamfer_distance
+from parco.core.tube import Tube
+from parco.model.data.band import DEFAULT_BAND
+from parco.model.data.observe import mask_augment
+from parco.service.engine import DEFAULT_MODEL_DIR, Engine, EngineConfig
 
 
 @pytest.fixture(scope="module")

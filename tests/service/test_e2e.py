@@ -11,12 +11,11 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
-
-from clients import GoneError, ParcoClient
-from clients.cli import main as client_main
-from clients.cli import read_recording
-from model.geometry.frames import ModelFrame
-from service.engine import Engine, load_bundle
+from parco.clients import GoneError, ParcoClient
+from parco.clients.cli import main as client_main
+from parco.clients.cli import read_recording
+from parco.core.frames import ModelFrame
+from parco.service.engine import Engine, load_bundle
 
 FRAME = ModelFrame()
 CENTER = np.array(FRAME.center)

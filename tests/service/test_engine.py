@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-
-from export.onnx_export import export_model
-from model.config import apply_overrides, cpu
-from model.geometry.frames import ModelFrame
-from model.geometry.mesh import Mesh
-from model.geometry.metrics import chamfer_distance
-from model.network import build_model
-from service.engine import (
+from parco.core.frames import ModelFrame
+from parco.core.mesh import Mesh
+from parco.core.metrics import chamfer_distance
+from parco.export.onnx_export import export_model
+from parco.model.config import apply_overrides, cpu
+from parco.model.network import build_model
+from parco.service.engine import (
     DEFAULT_MODEL_DIR,
     BundleError,
     BundleIntegrityError,
@@ -31,6 +30,7 @@ from service.engine import (
     TooManyPointsError,
     load_bundle,
 )
+
 from tests.support import SMALL_MODEL, run_without_torch
 
 FRAME = ModelFrame()
@@ -294,7 +294,7 @@ def test_tampered_or_broken_bundle_is_refused(bundle, tmp_path):
 def test_engine_runs_with_torch_blocked(bundle):
     out = run_without_torch(f"""
         import numpy as np
-        from service.engine import Engine
+        from parco.service.engine import Engine
         eng = Engine.load({str(bundle[1])!r})
         rng = np.random.default_rng(0)
         u, v = rng.uniform(0, 2 * np.pi, (2, 2000))
@@ -302,7 +302,7 @@ def test_engine_runs_with_torch_blocked(bundle):
         p = np.stack([p[:, 0] * np.cos(u), p[:, 0] * np.sin(u), p[:, 2]], -1)
         rec = eng.reconstruct([p, p[::2]], resolution=40)
         glb = rec.to_bytes("glb")
-        assert "torch" not in sys.modules and "export.onnx_export" not in sys.modules
+        assert "torch" not in sys.modules and "parco.export.onnx_export" not in sys.modules
         print(rec.topology.genus, len(glb) > 1000)
     """)
     assert out.stdout.split() == ["1", "True"]

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from model.geometry.frames import observation_anchor
-from service.engine import Engine, EngineConfig, InvalidSensorPoseError
+from parco.core.frames import observation_anchor
+from parco.service.engine import Engine, EngineConfig, InvalidSensorPoseError
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +18,7 @@ def canonical(service_bundle):
 
 
 def rotation(axis, deg):
-    from model.data.actions import rotvec_matrix
+    from parco.model.data.actions import rotvec_matrix
 
     a = np.asarray(axis, np.float64)
     return rotvec_matrix(a / np.linalg.norm(a) * np.deg2rad(deg))

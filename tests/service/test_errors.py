@@ -10,9 +10,8 @@ import logging
 import httpx
 import numpy as np
 import pytest
-
-from clients import InvalidRequestError, ParcoClient, ServerError, TooLargeError
-from service.engine import Engine, load_bundle
+from parco.clients import InvalidRequestError, ParcoClient, ServerError, TooLargeError
+from parco.service.engine import Engine, load_bundle
 
 MAX_POINTS, MAX_BODY = 4000, 1 << 20
 

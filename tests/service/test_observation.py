@@ -10,11 +10,10 @@ import io
 import httpx
 import numpy as np
 import pytest
-
-from clients import InvalidRequestError, MeshInfo, ParcoClient
-from service.app import engine_config
-from service.engine import Engine, EngineConfig
-from service.settings import Settings
+from parco.clients import InvalidRequestError, MeshInfo, ParcoClient
+from parco.service.app import engine_config
+from parco.service.engine import Engine, EngineConfig
+from parco.service.settings import Settings
 
 OBS = ("parco-observation-residual-mm", "parco-observation-residual-p90-mm", "parco-observation-fit")
 
@@ -223,7 +222,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
 
 
 def test_the_residual_is_computed_once_per_window(server, band_clouds, monkeypatch):
-    from service.engine import FrameStream
+    from parco.service.engine import FrameStream
 
     calls = []
     original = FrameStream.residual

@@ -6,9 +6,8 @@ import dataclasses
 
 import numpy as np
 import pytest
-
-from service.engine import Engine, EngineConfig
-from service.engine.refine import RefineConfig, _bias_grads, _forward, refine
+from parco.service.engine import Engine, EngineConfig
+from parco.service.engine.refine import RefineConfig, _bias_grads, _forward, refine
 
 
 @pytest.fixture(scope="module")

@@ -7,13 +7,12 @@ import json
 
 import numpy as np
 import pytest
-
-from model.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served, tilt_bin
+from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served, tilt_bin
 
 
 @pytest.fixture(scope="module")
 def suite(tmp_path_factory):
-    from model.data.dataset import GenerateConfig, generate
+    from parco.model.data.dataset import GenerateConfig, generate
 
     out = tmp_path_factory.mktemp("suite") / "broad"
     cfg = GenerateConfig(
@@ -89,7 +88,7 @@ def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):
 
 
 def test_a_window_the_service_cannot_take_is_a_counted_failure(backend, suite, tmp_path, monkeypatch):
-    from model.served_eval import Refused
+    from parco.bench.served_eval import Refused
 
     def refuse(clouds, resolution):
         raise Refused("422: too few points")

@@ -11,9 +11,8 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 import pytest
-
-from clients import ConflictError, GoneError, NotFoundError, OverloadedError, ParcoClient
-from service.engine import Engine, load_bundle
+from parco.clients import ConflictError, GoneError, NotFoundError, OverloadedError, ParcoClient
+from parco.service.engine import Engine, load_bundle
 
 
 def metric(url: str, line_start: str) -> float:
@@ -233,7 +232,7 @@ def test_readiness_before_and_after_loading(live_server, tmp_path):
 
 
 def test_api_key(live_server):
-    from clients import AuthenticationError
+    from parco.clients import AuthenticationError
 
     with live_server(api_key="s3cret") as srv:
         with ParcoClient(srv.url, api_key="wrong") as c, pytest.raises(AuthenticationError) as e:

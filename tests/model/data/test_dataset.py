@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from model.data.dataset import BandDataset, GenerateConfig, generate
-from model.data.windows import WindowConfig, WindowDataset
+from parco.model.data.dataset import BandDataset, GenerateConfig, generate
+from parco.model.data.windows import WindowConfig, WindowDataset
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_camera_windows_need_camera_data(tiny):
 
 
 def test_symmetry_augmentation_moves_the_whole_window_consistently(tiny):
-    from model.geometry.tube import Tube
+    from parco.core.tube import Tube
 
     base = WindowConfig(window=3, obs_points=128, surface_points=256)
     plain = WindowDataset(BandDataset(tiny), "train", base, seed=3)
@@ -114,8 +114,8 @@ def test_symmetry_augmentation_moves_the_whole_window_consistently(tiny):
 
 
 def test_training_augments_and_validation_does_not():
-    from model.config import apply_overrides, get_preset
-    from model.train import window_config
+    from parco.model.config import apply_overrides, get_preset
+    from parco.model.train import window_config
 
     cfg = apply_overrides(get_preset("cpu"), ["data.augment_rotate=true", "data.augment_mirror=true"])
     assert window_config(cfg, augment=True).rotate and window_config(cfg, augment=True).mirror
@@ -135,8 +135,8 @@ def broad(tmp_path_factory):
 
 
 def test_broad_episodes_vary_size_pose_and_camera(broad):
-    from model.data.camera import DepthCamera
-    from model.data.scenes import BROAD
+    from parco.model.data.camera import DepthCamera
+    from parco.model.data.scenes import BROAD
 
     out, _ = broad
     ds = BandDataset(out)
@@ -185,8 +185,8 @@ def test_generation_resumes_and_refuses_other_settings(broad, tmp_path):
 
 
 def test_canonical_windows_are_centred_rotated_and_exact(broad):
-    from model.geometry.frames import observation_anchor
-    from model.geometry.tube import Tube
+    from parco.core.frames import observation_anchor
+    from parco.core.tube import Tube
 
     out, _ = broad
     ds = BandDataset(out)

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from model.data.band import DEFAULT_BAND as BAND
-from model.data.dataset import ground_truth_mesh
-from model.geometry.frames import DEFAULT_FRAME as FRAME
-from model.geometry.tube import Tube
+from parco.model.data.band import DEFAULT_BAND as BAND
+from parco.model.data.dataset import ground_truth_mesh
+from parco.core.frames import DEFAULT_FRAME as FRAME
+from parco.core.tube import Tube
 
 
 def figure_eight(separation: float, n: int = 96) -> np.ndarray:

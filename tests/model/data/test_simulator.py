@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from model.data import actions as A
-from model.data.actions import ActionConfig, ActionKind
-from model.data.band import DEFAULT_BAND, thinned_radius
-from model.data.simulator import (
+from parco.model.data import actions as A
+from parco.model.data.actions import ActionConfig, ActionKind
+from parco.model.data.band import DEFAULT_BAND, thinned_radius
+from parco.model.data.simulator import (
     BandSim,
     SimConfig,
     count_contacts,
@@ -13,7 +13,7 @@ from model.data.simulator import (
     run_actions,
     simulate_sequence,
 )
-from model.geometry.frames import DEFAULT_FRAME
+from parco.core.frames import DEFAULT_FRAME
 
 SIM = SimConfig()
 

@@ -1,10 +1,9 @@
 import numpy as np
 import pytest
 import trimesh
-
-from model.geometry.frames import ModelFrame
-from model.geometry.meshing import dense_grid, extract_mesh
-from model.geometry.topology import (
+from parco.core.frames import ModelFrame
+from parco.core.meshing import dense_grid, extract_mesh
+from parco.core.topology import (
     components,
     euler_characteristic,
     genus,

@@ -1,6 +1,6 @@
 """The triangle mesh that leaves the system: vertices, faces, optional normals and colours, and exporters.
 
-Marching cubes produces it (``model.geometry.meshing``), evaluation measures it, and the service returns
+Marching cubes produces it (``parco.core.meshing``), evaluation measures it, and the service returns
 it as GLB/PLY/OBJ bytes. Coordinates carry whatever units the producer used (model units from marching
 cubes; ``transformed`` maps them to world meters). Exporters write coordinates as they are: no axis swap.
 """
@@ -12,8 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
-
-from model.geometry.topology import TopologyFacts, topology_facts
+from parco.core.topology import TopologyFacts, topology_facts
 
 FORMATS = ("glb", "ply", "obj")
 

@@ -5,7 +5,7 @@ service runs (its crop, anchor, subsampling, ONNX graphs and numpy SIREN); ``--u
 same windows to a running service over HTTP with the Python client. Either way a window is T raw
 clouds in world meters, oldest first, exactly what a user would send (the suite's depth-camera clouds
 with their strays, or the paper's masking made into world clouds), and the mesh that comes back (world
-meters) is scored with ``model.scoring`` in the frame it was meshed in (the domain around the
+meters) is scored with ``parco.model.scoring`` in the frame it was meshed in (the domain around the
 response's centre). Also recorded per frame: the observation residual the service reports.
 
 Frames a client could not send (fewer points than the service accepts) are left out of a window; a
@@ -22,14 +22,13 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from parco.core.frames import ModelFrame
+from parco.core.mesh import Mesh
+from parco.model.data.actions import ActionKind
+from parco.model.data.dataset import BandDataset, Sequence
+from parco.model.data.observe import mask_augment
+from parco.model.scoring import scene_tilt_deg, score_mesh, summarise, world_truth
 from tqdm import tqdm
-
-from model.data.actions import ActionKind
-from model.data.dataset import BandDataset, Sequence
-from model.data.observe import mask_augment
-from model.geometry.frames import ModelFrame
-from model.geometry.mesh import Mesh
-from model.scoring import scene_tilt_deg, score_mesh, summarise, world_truth
 
 TILT_BINS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
 
@@ -92,7 +91,7 @@ class EngineBackend:
     def __init__(self, bundle_dir: str | Path, refine_steps: int | None = None):
         import dataclasses
 
-        from service.engine import Engine, EngineConfig
+        from parco.service.engine import Engine, EngineConfig
 
         cfg = EngineConfig()
         if refine_steps is not None:
@@ -105,7 +104,7 @@ class EngineBackend:
         self.window = self.engine.window
 
     def reconstruct(self, clouds: list[np.ndarray], resolution: int) -> Served:
-        from service.engine import EngineError, TooFewPointsError
+        from parco.service.engine import EngineError, TooFewPointsError
 
         while True:
             try:
@@ -133,7 +132,7 @@ class HttpBackend:
     """A running service, through the Python client (PLY meshes, facts from the headers)."""
 
     def __init__(self, url: str, api_key: str | None = None):
-        from clients import ParcoClient
+        from parco.clients import ParcoClient
 
         self.client = ParcoClient(url, api_key=api_key)
         info = self.client.model()
@@ -145,8 +144,7 @@ class HttpBackend:
 
     def reconstruct(self, clouds: list[np.ndarray], resolution: int) -> Served:
         import trimesh
-
-        from clients import InvalidRequestError
+        from parco.clients import InvalidRequestError
 
         while True:
             try:
@@ -432,10 +430,10 @@ def comparison_chart(root: str | Path, out: str | Path) -> None:
     plt.close(fig)
 
 
-if __name__ == "__main__":  # python -m model.served_eval chart ROOT OUT.png
+if __name__ == "__main__":  # python -m parco.bench.served_eval chart ROOT OUT.png
     import sys
 
     if len(sys.argv) == 4 and sys.argv[1] == "chart":
         comparison_chart(sys.argv[2], sys.argv[3])
     else:
-        raise SystemExit("usage: python -m model.served_eval chart ROOT OUT.png")
+        raise SystemExit("usage: python -m parco.bench.served_eval chart ROOT OUT.png")

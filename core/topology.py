@@ -4,7 +4,7 @@ The band's ground truth is one closed surface of genus 1; these facts are how tr
 benchmarks and the service check that a reconstruction has the right shape, not just a small error.
 Everything is computed from the face array as given (vertex indices, not positions), vectorised with
 numpy/scipy. Meshes whose coincident vertices are not shared (e.g. loaded from STL) should go through
-``merge_duplicate_vertices`` first; ``model.geometry.meshing.extract_mesh`` already shares them.
+``merge_duplicate_vertices`` first; ``parco.core.meshing.extract_mesh`` already shares them.
 """
 
 from __future__ import annotations

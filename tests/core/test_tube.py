@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
-
-from model.data.band import DEFAULT_BAND as BAND
-from model.geometry.tube import Tube, round_cone_sdf
+from parco.core.tube import Tube, round_cone_sdf
+from parco.model.data.band import DEFAULT_BAND as BAND
 
 R, r = BAND.centerline_radius, BAND.tube_radius
 

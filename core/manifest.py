@@ -16,6 +16,8 @@ from typing import Any
 FORMAT = "parco-onnx-bundle"
 VERSION = 1
 MANIFEST_NAME = "manifest.json"
+DEFAULT_OPSET = 17
+"""ONNX opset the exporter writes unless told otherwise (17 is the oldest it supports)."""
 
 # The bundle's graphs, by role. "decoder" and "decoder_grad" take the SIREN parameters that "modulator"
 # computes from z once per window, so querying a window's surface never re-runs the modulator MLPs.
@@ -79,13 +81,16 @@ class Manifest:
     method: str
     """Model family ("parco", "parco_no_temporal", "inr_dom")."""
     config: dict[str, Any]
-    """The full ParcoConfig (``ParcoConfig.to_dict``) the checkpoint was built from."""
+    """The full training config (``ParcoConfig.to_dict``) the checkpoint was built from: provenance only;
+    everything the runtime needs has a field of its own."""
     window: int
     """Window length T the model was trained on; the aggregator accepts 1 <= T' <= T codes."""
     points_per_frame: int
     """Points per frame the encoder was trained on; the engine brings every cloud to this count."""
     code_dim: int
     """Width d of a frame code and of z."""
+    neighbours: int
+    """k of the encoder's kNN graph: a frame needs at least this many points."""
     frame: dict[str, Any]
     """The world (m) -> model transform and domain (``ModelFrame.to_dict``)."""
     domain: dict[str, Any]
@@ -105,7 +110,7 @@ class Manifest:
     export_check: dict[str, Any] = field(default_factory=dict)
     """onnxruntime vs torch on a random window at export time (max abs differences)."""
     anchor: str = "fixed"
-    """Where a window's model frame sits (``model.geometry.frames.ANCHORS``): "fixed" at
+    """Where a window's model frame sits (``parco.core.frames.ANCHORS``): "fixed" at
     ``frame.center`` (format v1 models) or "observed_median", the canonical frame centred on the
     coordinate-wise median of the window's newest cloud, as the model was trained."""
     created_at: str = ""
@@ -132,6 +137,8 @@ class Manifest:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"manifest has unknown keys {sorted(unknown)}")
+        if "neighbours" not in d:  # written before the field existed: the encoder config holds it
+            d = {**d, "neighbours": d.get("config", {}).get("encoder", {}).get("k")}
         try:
             files = {role: FileEntry(**e) for role, e in d["files"].items()}
             kwargs = {**d, "files": files, "siren": SirenLayout(**d["siren"])}
@@ -154,6 +161,7 @@ __all__ = [
     "AGGREGATOR",
     "DECODER",
     "DECODER_GRAD",
+    "DEFAULT_OPSET",
     "ENCODER",
     "FORMAT",
     "GRAPHS",

@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
-
-from model.geometry.frames import DEFAULT_FRAME, ModelFrame
-from model.geometry.sampling import fixed_count
+from parco.core.frames import DEFAULT_FRAME, ModelFrame
+from parco.core.sampling import fixed_count
 
 
 def test_model_frame_round_trip_and_domain():

@@ -15,10 +15,9 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from parco.core.frames import ModelFrame
+from parco.core.mesh import Mesh
 from skimage.measure import marching_cubes
-
-from model.geometry.frames import ModelFrame
-from model.geometry.mesh import Mesh
 
 SDFFn = Callable[[np.ndarray], np.ndarray]
 NormalsFn = Callable[[np.ndarray], np.ndarray]

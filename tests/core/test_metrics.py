@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
-
-from model.geometry.metrics import ChamferParts, FScore, chamfer_distance, fscore
+from parco.core.metrics import ChamferParts, FScore, chamfer_distance, fscore
 
 
 def lattice(n=5, spacing=1.0):

@@ -1,0 +1,84 @@
+"""``parco evaluate``: TSR, Chamfer and F-score of torch checkpoints (``parco.model.evaluate``) or
+through the served path (``parco.bench.served_eval``: the service's engine in-process, or a live
+service over HTTP). Torch-free to import."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def _evaluate(args: argparse.Namespace) -> None:
+    if args.bundle or args.url:
+        from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
+
+        backend = EngineBackend(args.bundle, args.refine_steps) if args.bundle else HttpBackend(args.url)
+        kinds = tuple(args.observations or ("camera", "masking"))
+        cfg = ServedEvalConfig(
+            resolution=args.resolution,
+            stride=args.stride or 4,
+            observations=kinds,
+            split=args.split,
+            max_windows=args.max_windows,
+            plots=args.plots,
+        )
+        summary = evaluate_served(backend, args.data, args.out, cfg, progress=not args.quiet)
+        print(json.dumps(summary, indent=2))
+        return
+    from parco.model.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig(
+        resolution=args.resolution,
+        stride=args.stride or 20,
+        observations=tuple(args.observations or ("masking", "camera")),
+    )
+    summary = evaluate(
+        args.checkpoint,
+        args.data,
+        args.out,
+        cfg,
+        device=args.device,
+        charts=not args.no_charts,
+        progress=not args.quiet,
+    )
+    print(json.dumps(summary, indent=2))
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``parco evaluate`` on a ``parco`` subparsers object."""
+    e = sub.add_parser(
+        "evaluate",
+        help="TSR, Chamfer and F-score on held-out data: of torch checkpoints, or through the served path",
+    )
+    what = e.add_mutually_exclusive_group(required=True)
+    what.add_argument("--checkpoint", nargs="+", help="one or more torch checkpoints (.pt)")
+    what.add_argument("--bundle", help="an exported bundle folder, run in the service's engine in-process")
+    what.add_argument("--url", help="a running service (e.g. http://127.0.0.1:8000), through the client")
+    e.add_argument("--data", default="data/default", help="dataset folder")
+    e.add_argument("--out", default="runs/eval", help="output folder")
+    e.add_argument("--resolution", type=int, default=128, help="marching-cubes resolution")
+    e.add_argument(
+        "--stride", type=int, default=None, help="every n-th window (default 20 checkpoints, 4 served)"
+    )
+    e.add_argument("--split", default="val", help="served path: the dataset split scored (default val)")
+    e.add_argument(
+        "--max-windows", type=int, default=0, help="served path: at most this many windows per kind"
+    )
+    e.add_argument("--plots", type=int, default=0, help="served path: pictures of this many windows per kind")
+    e.add_argument(
+        "--refine-steps",
+        type=int,
+        default=None,
+        help="--bundle: test-time refinement steps (default: the engine's)",
+    )
+    e.add_argument(
+        "--observations",
+        nargs="+",
+        choices=["masking", "camera"],
+        default=None,
+        help="observation kinds (default: masking camera)",
+    )
+    e.add_argument("--device", default="cpu", help="torch device")
+    e.add_argument("--no-charts", action="store_true", help="skip the chart and the coloured meshes")
+    e.add_argument("--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=_evaluate)
