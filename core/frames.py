@@ -54,6 +54,20 @@ class ModelFrame:
         """Boolean mask of model-space points inside the domain shrunk by ``margin``."""
         return np.all(np.abs(points_model) <= self.half_extent - margin, axis=-1)
 
+    @property
+    def world_half_extent(self) -> float:
+        """Half side of the domain in meters."""
+        return self.half_extent * self.scale
+
+    def world_bounds(self, center: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(min, max) corners of the domain in meters, around the frame's or the given ``center``."""
+        c = np.asarray(self.center if center is None else center, dtype=np.float64)
+        return c - self.world_half_extent, c + self.world_half_extent
+
+    def world_voxel_size(self, resolution: int) -> float:
+        """Grid spacing of a ``resolution``^3 lattice in meters."""
+        return self.voxel_size(resolution) * self.scale
+
     def to_dict(self) -> dict:
         return {"center": list(self.center), "scale": self.scale, "half_extent": self.half_extent}
 

@@ -21,7 +21,7 @@ router = APIRouter(tags=["service"])
 async def get_model(service: ServiceDep, engine: EngineDep) -> dict:
     """The loaded model's manifest summary and the service's limits."""
     m, f, s = engine.manifest, engine.frame, service.settings
-    h = f.half_extent * f.scale
+    lo, hi = f.world_bounds()
     return {
         "model_id": service.model_id,
         "method": m.method,
@@ -29,7 +29,7 @@ async def get_model(service: ServiceDep, engine: EngineDep) -> dict:
         "points_per_frame": m.points_per_frame,
         "code_dim": m.code_dim,
         "frame": f.to_dict(),
-        "domain_world": {"min": [c - h for c in f.center], "max": [c + h for c in f.center]},
+        "domain_world": {"min": lo.tolist(), "max": hi.tolist()},
         "anchor": engine.anchor_mode,
         "residual_alarm_mm": engine.cfg.residual_alarm_mm,
         "residual_p90_alarm_mm": engine.cfg.residual_p90_alarm_mm,
