@@ -16,6 +16,7 @@ from parco.clients.exceptions import (
     ServerError,
     TooLargeError,
 )
+from parco.clients.recording import read_recording, write_recording
 
 from parco import __version__
 
@@ -38,4 +39,6 @@ __all__ = [
     "SessionInfo",
     "TooLargeError",
     "__version__",
+    "read_recording",
+    "write_recording",
 ]

@@ -1,0 +1,29 @@
+"""The README's Python client example runs as written against a live service."""
+
+from pathlib import Path
+
+import numpy as np
+from parco.clients import write_recording
+
+README = Path(__file__).resolve().parents[2] / "README.md"
+
+
+def readme_python_example() -> str:
+    section = README.read_text().split("### Python client", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_readme_python_example_runs(live_server, band_clouds, tmp_path, monkeypatch):
+    code = readme_python_example()
+    assert "http://127.0.0.1:8000" in code
+    monkeypatch.chdir(tmp_path)
+    write_recording("recording.npz", band_clouds)
+    ns: dict = {}
+    with live_server(max_resolution=128, max_sdf_resolution=64) as server:  # the example's resolutions
+        exec(compile(code.replace("http://127.0.0.1:8000", server.url), str(README), "exec"), ns)
+    assert ns["n"] == len(band_clouds) and len(ns["clouds"]) == len(band_clouds)
+    np.testing.assert_array_equal(ns["clouds"][-1], band_clouds[-1])
+    assert ns["ack"].frame_idx == len(band_clouds) - 1
+    assert ns["glb"][:4] == b"glTF" and ns["data"].startswith(b"ply")
+    assert ns["info"].frame_idx == len(band_clouds) - 1 and ns["info"].genus >= 0
+    assert ns["grid"].shape == (64, 64, 64) and ns["d"].shape == (1,)
