@@ -2,8 +2,10 @@
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
-HOST   ?= 127.0.0.1
-PORT   ?= 8000
+# `make serve HOST=0.0.0.0 PORT=9000` passes flags; otherwise PARCO_HOST / PARCO_PORT or the defaults
+# (127.0.0.1:8000) apply.
+HOST   ?=
+PORT   ?=
 
 .PHONY: serve test lint format data data-broad preview bench clean
 
@@ -22,7 +24,7 @@ $(VENV)/.dev-stamp: pyproject.toml | $(BIN)/python
 	touch $@ $(VENV)/.serve-stamp
 
 serve: $(VENV)/.serve-stamp
-	$(BIN)/parco serve --host $(HOST) --port $(PORT)
+	$(BIN)/parco serve $(if $(HOST),--host $(HOST)) $(if $(PORT),--port $(PORT))
 
 test: $(VENV)/.dev-stamp
 	$(BIN)/ruff check .
