@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 HOST   ?=
 PORT   ?=
 
-.PHONY: serve test lint format data data-broad preview bench clean
+.PHONY: serve test lint format data data-broad preview bench loadtest clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -56,6 +56,10 @@ preview: $(VENV)/.dev-stamp
 
 bench: $(VENV)/.dev-stamp
 	$(BIN)/parco bench --out bench/results.json
+
+# 16 sessions x 10 fps for 60 s against a fresh `parco serve` on loopback (bench/loadtest.py).
+loadtest: $(VENV)/.serve-stamp
+	$(BIN)/python -m parco.bench.loadtest --sessions 16 --fps 10 --duration 60 --out bench/loadtest.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

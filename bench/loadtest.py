@@ -1,0 +1,293 @@
+"""``make loadtest``: many sessions streaming at a fixed rate into one service, on loopback.
+
+Each of ``--sessions`` threads creates a session and pushes a simulated depth-camera cloud every
+``1 / --fps`` seconds for ``--duration`` seconds (at most ``--max-requests`` requests in all), asking
+for a GLB mesh every ``--mesh-every`` frames. Requests go out raw (no retries), so every status the
+service answers is counted. The report: p50 / p95 / p99 latency of pushes and meshes, how many
+requests fell behind schedule, errors by status, and the server's resident memory (RSS) at the start
+and the end (when this command started the server, or was given its ``--pid``).
+
+    python -m parco.bench.loadtest --sessions 16 --fps 10 --duration 60 --out bench/loadtest.json
+
+Without ``--url`` it starts ``parco serve`` on a free loopback port with the bundled model and stops
+it afterwards. It only ever talks to 127.0.0.1 / localhost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import httpx
+import numpy as np
+
+
+@dataclass
+class LoadConfig:
+    """One load test."""
+
+    sessions: int = 16
+    """Concurrent sessions (one thread each)."""
+    fps: float = 10.0
+    """Frames per second each session pushes."""
+    duration_s: float = 60.0
+    """How long the sessions stream, seconds."""
+    mesh_every: int = 10
+    """A GLB mesh request after every this many frames (0: never)."""
+    resolution: int = 64
+    """Meshing resolution of those requests."""
+    max_requests: int = 20_000
+    """Hard cap on requests in all (the test stops early when reached)."""
+    timeout_s: float = 30.0
+    """Per-request timeout, seconds."""
+
+
+@dataclass
+class Tally:
+    """What the threads record, under one lock."""
+
+    latency: dict[str, list[float]] = field(default_factory=lambda: {"push": [], "mesh": []})
+    status: Counter = field(default_factory=Counter)
+    late: int = 0
+    requests: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add(self, kind: str, seconds: float, status: int | str) -> None:
+        with self.lock:
+            self.requests += 1
+            self.status[f"{kind} {status}"] += 1
+            if status == 200:
+                self.latency[kind].append(seconds)
+
+
+def band_clouds(frames: int = 24, seed: int = 7) -> list[np.ndarray]:
+    """Depth-camera clouds of a short simulated sequence (world meters), from the data engine."""
+    from parco.model.data.dataset import BandDataset, GenerateConfig, generate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        generate(
+            tmp,
+            GenerateConfig(sequences=2, frames=frames, seed=seed, surface_points=256, workers=1),
+            progress=False,
+        )
+        seq = BandDataset(tmp).split("val")[0]
+        return [seq.camera_points(f).astype(np.float32) for f in range(len(seq))]
+
+
+def npy(a: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, a, allow_pickle=False)
+    return buf.getvalue()
+
+
+def rss_mb(pid: int | None) -> float | None:
+    """Resident memory of a process, MB (Linux /proc), or None."""
+    if pid is None:
+        return None
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def _session(url: str, cfg: LoadConfig, bodies: list[bytes], tally: Tally, stop_at: float, k: int) -> None:
+    with httpx.Client(base_url=url, timeout=cfg.timeout_s) as http:
+        try:
+            r = http.post("/v1/sessions", json={})
+        except httpx.HTTPError as e:
+            tally.add("create", 0.0, type(e).__name__)
+            return
+        tally.add("create", r.elapsed.total_seconds(), r.status_code)
+        if r.status_code != 201:
+            return
+        sid = r.json()["id"]
+        period = 1.0 / cfg.fps
+        next_at = time.monotonic() + period * (k / max(1, cfg.sessions))  # spread the sessions' phases
+        f = 0
+        while time.monotonic() < stop_at and tally.requests < cfg.max_requests:
+            now = time.monotonic()
+            if now < next_at:
+                time.sleep(next_at - now)
+            elif now - next_at > period:
+                with tally.lock:
+                    tally.late += 1
+            next_at += period
+            body = bodies[f % len(bodies)]
+            t0 = time.perf_counter()
+            try:
+                r = http.post(
+                    f"/v1/sessions/{sid}/frames",
+                    params={"frame_idx": f},
+                    content=body,
+                    headers={"Content-Type": "application/x-npy"},
+                )
+                tally.add("push", time.perf_counter() - t0, r.status_code)
+            except httpx.HTTPError as e:
+                tally.add("push", time.perf_counter() - t0, type(e).__name__)
+            f += 1
+            if cfg.mesh_every and f % cfg.mesh_every == 0:
+                t0 = time.perf_counter()
+                try:
+                    r = http.get(
+                        f"/v1/sessions/{sid}/mesh", params={"format": "glb", "resolution": cfg.resolution}
+                    )
+                    tally.add("mesh", time.perf_counter() - t0, r.status_code)
+                except httpx.HTTPError as e:
+                    tally.add("mesh", time.perf_counter() - t0, type(e).__name__)
+        http.delete(f"/v1/sessions/{sid}")
+
+
+def _percentiles(xs: list[float]) -> dict[str, float | int | None]:
+    if not xs:
+        return {"n": 0, "p50_ms": None, "p95_ms": None, "p99_ms": None, "max_ms": None}
+    a = np.asarray(xs) * 1e3
+    p50, p95, p99 = np.percentile(a, [50, 95, 99])
+    return {"n": len(xs), "p50_ms": p50, "p95_ms": p95, "p99_ms": p99, "max_ms": float(a.max())}
+
+
+def run_load(url: str, cfg: LoadConfig, pid: int | None = None) -> dict[str, Any]:
+    """Run the load against ``url`` (loopback only) and return the report."""
+    host = urlparse(url).hostname
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        raise ValueError(f"the load test only runs against loopback, not {host!r}")
+    bodies = [npy(c) for c in band_clouds()]
+    tally = Tally()
+    rss0 = rss_mb(pid)
+    t0 = time.monotonic()
+    stop_at = t0 + cfg.duration_s
+    threads = [
+        threading.Thread(target=_session, args=(url, cfg, bodies, tally, stop_at, k), daemon=True)
+        for k in range(cfg.sessions)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(cfg.duration_s + 10 * cfg.timeout_s)
+    wall = time.monotonic() - t0
+    errors = {k: v for k, v in tally.status.items() if not k.endswith((" 200", " 201"))}
+    return {
+        "config": asdict(cfg),
+        "url": url,
+        "wall_s": wall,
+        "requests": tally.requests,
+        "push": _percentiles(tally.latency["push"]),
+        "mesh": _percentiles(tally.latency["mesh"]),
+        "pushes_per_s": len(tally.latency["push"]) / wall,
+        "late_frames": tally.late,
+        "status": dict(sorted(tally.status.items())),
+        "errors": dict(sorted(errors.items())),
+        "rss_mb": {"start": rss0, "end": rss_mb(pid)},
+        "cpus": os.cpu_count(),
+    }
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(extra_env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
+    """``parco serve`` on a free loopback port; returns (process, base URL) once it is ready."""
+    port = _free_port()
+    env = {**os.environ, "PARCO_HOST": "127.0.0.1", "PARCO_PORT": str(port), "PARCO_LOG_LEVEL": "warning"}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "parco.cli", "serve"],
+        env={**env, **(extra_env or {})},
+        stdout=subprocess.DEVNULL,
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"parco serve exited with status {proc.returncode}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    proc.terminate()
+    raise RuntimeError("parco serve did not become ready in 120 s")
+
+
+def format_report(r: dict[str, Any]) -> str:
+    c = r["config"]
+
+    def row(name: str, p: dict) -> str:
+        if not p["n"]:
+            return f"  {name:5s} none succeeded"
+        return (
+            f"  {name:5s} n={p['n']:6d}  p50 {p['p50_ms']:7.1f} ms  p95 {p['p95_ms']:7.1f} ms  "
+            f"p99 {p['p99_ms']:7.1f} ms  max {p['max_ms']:7.1f} ms"
+        )
+
+    rss = r["rss_mb"]
+    lines = [
+        f"{c['sessions']} sessions x {c['fps']:g} fps for {c['duration_s']:g} s (mesh every {c['mesh_every']} "
+        f"frames at {c['resolution']}^3), {r['requests']} requests in {r['wall_s']:.1f} s on {r['cpus']} CPUs",
+        row("push", r["push"]),
+        row("mesh", r["mesh"]),
+        f"  pushes/s {r['pushes_per_s']:.1f}, frames behind schedule {r['late_frames']}",
+        f"  errors: {r['errors'] or 'none'}",
+    ]
+    if rss["start"] is not None:
+        lines.append(f"  server RSS {rss['start']:.0f} MB -> {rss['end']:.0f} MB")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m parco.bench.loadtest", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--url", default=None, help="a running service on loopback (default: start one)")
+    ap.add_argument("--pid", type=int, default=None, help="with --url: the server's pid, for its RSS")
+    ap.add_argument("--sessions", type=int, default=16)
+    ap.add_argument("--fps", type=float, default=10.0)
+    ap.add_argument("--duration", type=float, default=60.0, help="seconds")
+    ap.add_argument("--mesh-every", type=int, default=10)
+    ap.add_argument("--resolution", type=int, default=64)
+    ap.add_argument("--max-requests", type=int, default=20_000)
+    ap.add_argument("--out", default=None, help="also write the JSON report here")
+    args = ap.parse_args(argv)
+    cfg = LoadConfig(
+        sessions=args.sessions,
+        fps=args.fps,
+        duration_s=args.duration,
+        mesh_every=args.mesh_every,
+        resolution=args.resolution,
+        max_requests=args.max_requests,
+    )
+    proc = None
+    url, pid = args.url, args.pid
+    if url is None:
+        proc, url = start_server()
+        pid = proc.pid
+    try:
+        report = run_load(url, cfg, pid)
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=30)
+    print(format_report(report))
+    if args.out:
+        Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

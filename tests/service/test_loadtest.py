@@ -1,0 +1,21 @@
+"""``make loadtest`` against a live service: it counts every request and refuses anything but loopback."""
+
+import pytest
+from parco.bench.loadtest import LoadConfig, format_report, run_load
+
+
+def test_loadtest_counts_every_request_and_reports_percentiles(server):
+    cfg = LoadConfig(sessions=2, fps=4, duration_s=2.0, mesh_every=3, resolution=32, max_requests=200)
+    r = run_load(server.url, cfg)
+    assert r["status"].get("create 201") == 2 and not r["errors"]
+    pushes = r["status"]["push 200"]
+    assert pushes == r["push"]["n"] >= 4
+    assert r["mesh"]["n"] == r["status"].get("mesh 200", 0) >= 1
+    assert r["requests"] == sum(r["status"].values())
+    assert r["push"]["p50_ms"] <= r["push"]["p95_ms"] <= r["push"]["p99_ms"] <= r["push"]["max_ms"]
+    assert "push" in format_report(r)
+
+
+def test_loadtest_refuses_a_remote_service():
+    with pytest.raises(ValueError, match="only runs against loopback"):
+        run_load("http://example.com:8000", LoadConfig(duration_s=0.1))
