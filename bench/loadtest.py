@@ -240,8 +240,9 @@ def format_report(r: dict[str, Any]) -> str:
 
     rss = r["rss_mb"]
     lines = [
-        f"{c['sessions']} sessions x {c['fps']:g} fps for {c['duration_s']:g} s (mesh every {c['mesh_every']} "
-        f"frames at {c['resolution']}^3), {r['requests']} requests in {r['wall_s']:.1f} s on {r['cpus']} CPUs",
+        f"{c['sessions']} sessions x {c['fps']:g} fps for {c['duration_s']:g} s "
+        f"(mesh every {c['mesh_every']} frames at {c['resolution']}^3), "
+        f"{r['requests']} requests in {r['wall_s']:.1f} s on {r['cpus']} CPUs",
         row("push", r["push"]),
         row("mesh", r["mesh"]),
         f"  pushes/s {r['pushes_per_s']:.1f}, frames behind schedule {r['late_frames']}",
