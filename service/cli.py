@@ -1,8 +1,10 @@
 """``parco serve``: run the inference service with uvicorn on the bundled (or a given) model.
 
-Every ``Settings`` field is a flag (``max_sessions`` -> ``--max-sessions``); flags beat ``PARCO_*``
-environment variables, which beat the defaults. The service is one process: sessions live in its memory,
-and ``--workers`` sets its inference threads.
+Every ``Settings`` field is a flag (``max_sessions`` -> ``--max-sessions``), made by pydantic-settings'
+CLI source on the ``serve`` subparser; flags beat ``PARCO_*`` environment variables, which beat the
+defaults. A value of the wrong type or out of range is refused as "invalid settings" when ``Settings``
+is built, before anything starts. The service is one process: sessions live in its memory, and
+``--workers`` sets its inference threads.
 """
 
 from __future__ import annotations
@@ -10,26 +12,27 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import types
 import typing
-from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from parco.service.engine import BACKENDS
 from parco.service.settings import Settings
 from pydantic import ValidationError
+from pydantic_settings import CliSettingsSource
 
 
-def _flag_type(annotation: Any) -> tuple[Any, list[str] | None]:
-    """argparse type and choices for a settings field's annotation."""
-    args = [a for a in typing.get_args(annotation) if a is not type(None)]
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and len(args) == 1:
-        annotation = args[0]
-    if typing.get_origin(annotation) is typing.Literal:
-        return str, [str(a) for a in typing.get_args(annotation)]
-    if annotation in (int, float, Path):
-        return annotation, None
-    return str, None
+def _add_argument(parser: argparse.ArgumentParser, *names: str, **kwargs: Any) -> argparse.Action:
+    """``add_argument`` with argparse's own check of a closed set of values: pydantic-settings lists a
+    ``Literal``'s values in the metavar but checks them only when ``Settings`` is built, and ``backend`` is
+    a ``str`` checked against ``BACKENDS``; so ``--log-level loud`` stays a usage error at parse time."""
+    dest = kwargs.get("dest", "")
+    annotation = getattr(Settings.model_fields.get(dest), "annotation", None)
+    if typing.get_origin(annotation) is Literal:
+        kwargs["choices"] = typing.get_args(annotation)
+    elif dest == "backend":
+        kwargs["choices"] = BACKENDS
+        kwargs["metavar"] = "{" + ",".join(BACKENDS) + "}"
+    return parser.add_argument(*names, **kwargs)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -41,31 +44,23 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "--model-dir. Flags beat PARCO_* environment variables, which beat the defaults. The API is "
         "documented at /docs on the running server.",
         epilog="Each flag also reads from the environment variable shown, e.g. PARCO_PORT=9000.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    for name, field in Settings.model_fields.items():
-        kind, choices = _flag_type(field.annotation)
-        if name == "backend":
-            choices = list(BACKENDS)
-        default = field.default
-        if name == "api_key":
-            default = None
-        p.add_argument(
-            "--" + name.replace("_", "-"),
-            dest=name,
-            type=kind,
-            choices=choices,
-            default=argparse.SUPPRESS,
-            help=f"{field.description} [PARCO_{name.upper()}; default: {default}]",
-        )
-    p.set_defaults(func=main)
+    source = CliSettingsSource(
+        Settings,
+        root_parser=p,
+        add_argument_method=_add_argument,
+        cli_kebab_case=True,
+        cli_show_env_vars=True,
+        cli_hide_none_type=True,
+    )
+    p.set_defaults(func=main, settings_source=source)
     return p
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
     """Settings from the environment, overridden by the flags given on the command line."""
     given = {k: v for k, v in vars(args).items() if k in Settings.model_fields}
-    return Settings(**given)
+    return Settings(_cli_settings_source=args.settings_source(parsed_args=given))
 
 
 def main(args: argparse.Namespace) -> None:

@@ -1,5 +1,5 @@
-"""Prometheus metrics in the text exposition format (0.0.4), written by hand: a few counters, gauges
-and histograms are all the service needs, and they are cheaper than a dependency.
+"""Prometheus metrics of one service process, kept by prometheus-client in a registry of the app's own
+(tests build many apps in one process) and written in the text exposition format 0.0.4.
 
     parco_requests_total{route, method, status}    requests answered
     parco_request_seconds{route, method}           wall time per request (histogram)
@@ -12,112 +12,73 @@ and histograms are all the service needs, and they are cheaper than a dependency
     parco_requests_in_flight                       admitted requests (gauge)
     parco_rejected_total{reason}                   busy (503), session_busy (429)
     parco_model_loaded                             1 once the model is loaded (gauge)
+
+Every label takes a bounded set of values: ``route`` is the matched route's template (``/v1/sessions/
+{session_id}/frames``, or ``unmatched``), never the raw path; ``method`` is one of ``METHODS`` or
+``other``; the rest are fixed words and HTTP status codes.
 """
 
 from __future__ import annotations
 
-import bisect
-import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+
+import prometheus_client
+from prometheus_client import CollectorRegistry
+from prometheus_client.metrics import MetricWrapperBase
+from prometheus_client.metrics_core import Metric
+from prometheus_client.registry import Collector
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
-Labels = tuple[tuple[str, str], ...]
+"""Histogram bucket upper bounds, seconds (+Inf is added)."""
+METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+"""HTTP methods counted by name; any other becomes ``method="other"``, so a client cannot grow the series."""
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+"""The media type of what ``generate_latest`` writes (prometheus-client 0.22+ calls it
+``CONTENT_TYPE_PLAIN_0_0_4``; its ``CONTENT_TYPE_LATEST`` has moved on to 1.0.0)."""
 
 
-def _fmt_labels(labels: Labels, extra: tuple[tuple[str, str], ...] = ()) -> str:
-    items = labels + extra
-    if not items:
-        return ""
-    esc = [(k, v.replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')) for k, v in items]
-    return "{" + ",".join(f'{k}="{v}"' for k, v in esc) + "}"
+def _bounded(labels: dict[str, object]) -> dict[str, str]:
+    out = {k: str(v) for k, v in labels.items()}
+    if "method" in out and out["method"] not in METHODS:
+        out["method"] = "other"
+    return out
 
 
-def _fmt_value(v: float) -> str:
-    if v == float("inf"):
-        return "+Inf"
-    return repr(float(v)) if not float(v).is_integer() else str(int(v))
+class _Labelled:
+    """A prometheus-client counter or histogram called with its labels as keywords:
+    ``rejected.inc(reason="busy")``, ``stage_seconds.observe(0.02, stage="mesh")``."""
+
+    def __init__(self, metric: MetricWrapperBase, registry: CollectorRegistry, sample: str):
+        self.metric, self.registry, self.sample = metric, registry, sample
+
+    def _child(self, labels: dict[str, object]) -> MetricWrapperBase:
+        return self.metric.labels(**_bounded(labels)) if labels else self.metric
+
+    def inc(self, amount: float = 1.0, **labels: object) -> None:
+        self._child(labels).inc(amount)
+
+    def observe(self, value: float, **labels: object) -> None:
+        self._child(labels).observe(value)
+
+    def value(self, **labels: object) -> float:
+        """The counter's value (a histogram's count) for these labels; 0 if never touched."""
+        return self.registry.get_sample_value(self.sample, _bounded(labels)) or 0.0
+
+    def count(self, **labels: object) -> int:
+        return int(self.value(**labels))
 
 
-class _Metric:
-    kind = ""
+class _WithoutCreated(Collector):
+    """The registry less its ``*_created`` samples: OpenMetrics start times the text format did not carry
+    here before (prometheus-client's switch for them, ``disable_created_metrics``, is process-wide)."""
 
-    def __init__(self, name: str, help: str):
-        self.name, self.help = name, help
-        self._lock = threading.Lock()
+    def __init__(self, registry: CollectorRegistry):
+        self.registry = registry
 
-    def header(self) -> list[str]:
-        return [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} {self.kind}"]
-
-
-class Counter(_Metric):
-    kind = "counter"
-
-    def __init__(self, name: str, help: str):
-        super().__init__(name, help)
-        self._values: dict[Labels, float] = {}
-
-    def inc(self, amount: float = 1.0, **labels: str) -> None:
-        key = tuple(sorted((k, str(v)) for k, v in labels.items()))
-        with self._lock:
-            self._values[key] = self._values.get(key, 0.0) + amount
-
-    def value(self, **labels: str) -> float:
-        return self._values.get(tuple(sorted((k, str(v)) for k, v in labels.items())), 0.0)
-
-    def render(self) -> list[str]:
-        with self._lock:
-            items = sorted(self._values.items())
-        return self.header() + [f"{self.name}{_fmt_labels(k)} {_fmt_value(v)}" for k, v in items]
-
-
-class Gauge(_Metric):
-    """A value read at scrape time from a callable (sessions, in-flight requests, readiness)."""
-
-    kind = "gauge"
-
-    def __init__(self, name: str, help: str, read: Callable[[], float]):
-        super().__init__(name, help)
-        self.read = read
-
-    def render(self) -> list[str]:
-        return [*self.header(), f"{self.name} {_fmt_value(self.read())}"]
-
-
-class Histogram(_Metric):
-    kind = "histogram"
-
-    def __init__(self, name: str, help: str, buckets: tuple[float, ...] = LATENCY_BUCKETS):
-        super().__init__(name, help)
-        self.buckets = tuple(buckets)
-        self._series: dict[Labels, list] = {}  # labels -> [bucket counts..., sum, count]
-
-    def observe(self, value: float, **labels: str) -> None:
-        key = tuple(sorted((k, str(v)) for k, v in labels.items()))
-        i = bisect.bisect_left(self.buckets, value)
-        with self._lock:
-            s = self._series.setdefault(key, [0] * len(self.buckets) + [0.0, 0])
-            if i < len(self.buckets):
-                s[i] += 1
-            s[-2] += value
-            s[-1] += 1
-
-    def count(self, **labels: str) -> int:
-        s = self._series.get(tuple(sorted((k, str(v)) for k, v in labels.items())))
-        return 0 if s is None else int(s[-1])
-
-    def render(self) -> list[str]:
-        with self._lock:
-            items = sorted((k, list(v)) for k, v in self._series.items())
-        lines = self.header()
-        for labels, s in items:
-            cum = 0
-            for b, c in zip(self.buckets, s[: len(self.buckets)], strict=True):
-                cum += c
-                lines.append(f"{self.name}_bucket{_fmt_labels(labels, (('le', _fmt_value(b)),))} {cum}")
-            lines.append(f"{self.name}_bucket{_fmt_labels(labels, (('le', '+Inf'),))} {s[-1]}")
-            lines.append(f"{self.name}_sum{_fmt_labels(labels)} {_fmt_value(s[-2])}")
-            lines.append(f"{self.name}_count{_fmt_labels(labels)} {s[-1]}")
-        return lines
+    def collect(self) -> Iterator[Metric]:
+        for family in self.registry.collect():
+            family.samples = [s for s in family.samples if s.name != family.name + "_created"]
+            yield family
 
 
 class Metrics:
@@ -129,39 +90,47 @@ class Metrics:
         in_flight: Callable[[], float] = lambda: 0,
         model_loaded: Callable[[], float] = lambda: 0,
     ):
-        self.requests = Counter(
-            "parco_requests_total", "HTTP requests answered, by route, method and status."
+        self.registry = reg = CollectorRegistry()
+
+        def counter(name: str, help: str, *labels: str) -> _Labelled:
+            return _Labelled(prometheus_client.Counter(name, help, labels, registry=reg), reg, name)
+
+        def histogram(name: str, help: str, *labels: str) -> _Labelled:
+            metric = prometheus_client.Histogram(name, help, labels, registry=reg, buckets=LATENCY_BUCKETS)
+            return _Labelled(metric, reg, name + "_count")
+
+        def gauge(name: str, help: str, read: Callable[[], float]) -> None:
+            prometheus_client.Gauge(name, help, registry=reg).set_function(read)
+
+        self.requests = counter(
+            "parco_requests_total",
+            "HTTP requests answered, by route, method and status.",
+            *("route", "method", "status"),
         )
-        self.request_seconds = Histogram("parco_request_seconds", "Wall time per HTTP request, seconds.")
-        self.stage_seconds = Histogram("parco_stage_seconds", "Time per processing stage, seconds.")
-        self.frames = Counter(
-            "parco_frames_total", "Frames pushed, by result (accepted, replayed, stale, rejected)."
+        self.request_seconds = histogram(
+            "parco_request_seconds", "Wall time per HTTP request, seconds.", "route", "method"
         )
-        self.sessions_created = Counter("parco_sessions_created_total", "Sessions created.")
-        self.sessions_ended = Counter(
+        self.stage_seconds = histogram("parco_stage_seconds", "Time per processing stage, seconds.", "stage")
+        self.frames = counter(
+            "parco_frames_total", "Frames pushed, by result (accepted, replayed, stale, rejected).", "result"
+        )
+        gauge("parco_sessions_active", "Live sessions.", sessions_active)
+        self.sessions_created = counter("parco_sessions_created_total", "Sessions created.")
+        self.sessions_ended = counter(
             "parco_sessions_ended_total",
             "Sessions ended, by reason (idle_timeout, max_lifetime, evicted, deleted).",
+            "reason",
         )
-        self.rejected = Counter(
-            "parco_rejected_total", "Requests refused for load: busy (503), session_busy (429)."
+        gauge("parco_requests_in_flight", "Requests admitted and not yet answered.", in_flight)
+        self.rejected = counter(
+            "parco_rejected_total", "Requests refused for load: busy (503), session_busy (429).", "reason"
         )
-        self._all: list[_Metric] = [
-            self.requests,
-            self.request_seconds,
-            self.stage_seconds,
-            self.frames,
-            Gauge("parco_sessions_active", "Live sessions.", sessions_active),
-            self.sessions_created,
-            self.sessions_ended,
-            Gauge("parco_requests_in_flight", "Requests admitted and not yet answered.", in_flight),
-            self.rejected,
-            Gauge("parco_model_loaded", "1 once the model is loaded and the service is ready.", model_loaded),
-        ]
+        gauge("parco_model_loaded", "1 once the model is loaded and the service is ready.", model_loaded)
+        self._exposed = _WithoutCreated(reg)
 
     def render(self) -> str:
-        return "\n".join(line for m in self._all for line in m.render()) + "\n"
+        """The exposition text (format 0.0.4) of every metric."""
+        return prometheus_client.generate_latest(self._exposed).decode("utf-8")
 
 
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
-
-__all__ = ["CONTENT_TYPE", "LATENCY_BUCKETS", "Counter", "Gauge", "Histogram", "Metrics"]
+__all__ = ["CONTENT_TYPE", "LATENCY_BUCKETS", "METHODS", "Metrics"]

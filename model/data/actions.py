@@ -19,6 +19,7 @@ from enum import IntEnum
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 if TYPE_CHECKING:
     from parco.model.data.simulator import BandSim
@@ -127,38 +128,13 @@ def min_jerk(s: float) -> float:
 
 
 def rotvec_matrix(w: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation by the rotation vector ``w`` (Rodrigues)."""
-    theta = float(np.linalg.norm(w))
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if theta < 1e-12:
-        return np.eye(3) + k
-    k = k / theta
-    return np.eye(3) + np.sin(theta) * k + (1.0 - np.cos(theta)) * (k @ k)
+    """(3, 3) rotation by the rotation vector ``w`` (axis * angle, radians)."""
+    return Rotation.from_rotvec(w).as_matrix()
 
 
 def matrix_rotvec(r: np.ndarray) -> np.ndarray:
-    """Rotation vector (axis * angle, angle in [0, pi]) of the rotation matrix ``r``, via its quaternion
-    (Shepperd's branch choice keeps it accurate up to a half turn)."""
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
-    if tr > max(r[0, 0], r[1, 1], r[2, 2]):
-        s = 2.0 * np.sqrt(1.0 + tr)
-        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
-    else:
-        i = int(np.argmax([r[0, 0], r[1, 1], r[2, 2]]))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * np.sqrt(max(1.0 + r[i, i] - r[j, j] - r[k, k], 1e-300))
-        q = np.zeros(4)
-        q[0] = (r[k, j] - r[j, k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (r[j, i] + r[i, j]) / s
-        q[1 + k] = (r[k, i] + r[i, k]) / s
-    if q[0] < 0.0:
-        q = -q
-    v = q[1:]
-    sin_half = float(np.linalg.norm(v))
-    if sin_half < 1e-12:
-        return 2.0 * v
-    return v / sin_half * (2.0 * np.arctan2(sin_half, q[0]))
+    """Rotation vector (axis * angle, angle in [0, pi] radians) of the rotation matrix ``r``."""
+    return Rotation.from_matrix(r).as_rotvec()
 
 
 def up(z: float) -> np.ndarray:

@@ -17,6 +17,7 @@ import pytest
 from parco.clients import ParcoClient
 from parco.service.cli import add_parser, settings_from_args
 from parco.service.settings import Settings
+from prometheus_client.parser import text_string_to_metric_families
 from pydantic import ValidationError
 
 from tests.support import BLOCK_TORCH, run_without_torch
@@ -172,20 +173,30 @@ def test_metrics_exposition(server, band_clouds):
     with ParcoClient(server.url) as c, c.create_session() as s:
         s.push(band_clouds[0])
         s.mesh(resolution=16)
+    assert httpx.request("BREW", f"{server.url}/v1/sessions").status_code == 405
     text = httpx.get(f"{server.url}/metrics")
     assert text.headers["content-type"].startswith("text/plain; version=0.0.4")
     body = text.text
+    # label order inside the braces is free in the format: compare samples as (name, labels) -> value
+    samples = {
+        (x.name, tuple(sorted(x.labels.items()))): x.value
+        for family in text_string_to_metric_families(body)
+        for x in family.samples
+    }
+
+    def sample(name: str, **labels: str) -> float | None:
+        return samples.get((name, tuple(sorted(labels.items()))))
+
     for stage in ("parse", "encode", "aggregate", "mesh", "serialize"):
-        assert re.search(rf'parco_stage_seconds_count\{{stage="{stage}"\}} [1-9]', body), stage
-    assert re.search(
-        r'parco_requests_total\{method="POST",route="/v1/sessions/\{session_id\}/frames",'
-        r'status="200"\} [1-9]',
-        body,
-    )
-    assert 'parco_stage_seconds_bucket{stage="encode",le="+Inf"}' in body
-    assert (
-        re.search(r"^parco_sessions_active \d+$", body, re.M) and "# TYPE parco_sessions_active gauge" in body
-    )
+        assert sample("parco_stage_seconds_count", stage=stage) >= 1, stage
+    frames = "/v1/sessions/{session_id}/frames"
+    assert sample("parco_requests_total", method="POST", route=frames, status="200") >= 1
+    assert sample("parco_stage_seconds_bucket", stage="encode", le="+Inf") is not None
+    active = sample("parco_sessions_active")
+    assert active is not None and active == int(active) and "# TYPE parco_sessions_active gauge" in body
+    # an unknown method is counted as "other" (label values stay a bounded set), the route as its template
+    assert sample("parco_requests_total", method="other", route="/v1/sessions", status="405") == 1
+    assert "BREW" not in body and "/v1/sessions/" + s.id not in body
     # every sample line parses as name{labels} value
     for line in body.splitlines():
         if line and not line.startswith("#"):

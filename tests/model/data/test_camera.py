@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
+from parco.core.tube import Tube
 from parco.model.data.band import DEFAULT_BAND
 from parco.model.data.camera import DepthCamera
 from parco.model.data.gripper import DEFAULT_GRIPPER, gripper_sdf, grippers_sdf, local_gripper_sdf
-from parco.core.tube import Tube
 
 CAM = DepthCamera()
 CLEAN = CAM.noiseless()

@@ -3,7 +3,6 @@ import json
 
 import numpy as np
 import pytest
-
 from parco.model.data.dataset import BandDataset, GenerateConfig, generate
 from parco.model.data.windows import WindowConfig, WindowDataset
 

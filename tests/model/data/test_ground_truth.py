@@ -2,11 +2,10 @@
 
 import numpy as np
 import pytest
-
-from parco.model.data.band import DEFAULT_BAND as BAND
-from parco.model.data.dataset import ground_truth_mesh
 from parco.core.frames import DEFAULT_FRAME as FRAME
 from parco.core.tube import Tube
+from parco.model.data.band import DEFAULT_BAND as BAND
+from parco.model.data.dataset import ground_truth_mesh
 
 
 def figure_eight(separation: float, n: int = 96) -> np.ndarray:

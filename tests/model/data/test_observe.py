@@ -1,9 +1,8 @@
 import numpy as np
-
-from parco.model.data.band import DEFAULT_BAND as BAND
-from parco.model.data.observe import MaskingConfig, mask_augment
 from parco.core.frames import DEFAULT_FRAME
 from parco.core.tube import Tube
+from parco.model.data.band import DEFAULT_BAND as BAND
+from parco.model.data.observe import MaskingConfig, mask_augment
 
 
 def complete_cloud(n=8192, seed=0):

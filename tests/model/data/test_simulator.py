@@ -1,6 +1,6 @@
 import numpy as np
 import pytest
-
+from parco.core.frames import DEFAULT_FRAME
 from parco.model.data import actions as A
 from parco.model.data.actions import ActionConfig, ActionKind
 from parco.model.data.band import DEFAULT_BAND, thinned_radius
@@ -13,7 +13,6 @@ from parco.model.data.simulator import (
     run_actions,
     simulate_sequence,
 )
-from parco.core.frames import DEFAULT_FRAME
 
 SIM = SimConfig()
 
@@ -210,3 +209,20 @@ def test_contact_and_crossing_helpers():
     two = squashed.copy()
     two[[10, 11, 12, 13, 14], 1] += 0.02  # lift one side apart in the middle: two separate patches
     assert count_contacts(two, r, pi, pj) == 2
+
+
+def test_rotation_vector_helpers_round_trip():
+    """rotvec_matrix / matrix_rotvec (scipy's Rotation): orthonormal, right-handed, inverse of each other for
+    angles up to a half turn, and the identity for a zero (or vanishing) vector."""
+    rng = np.random.default_rng(0)
+    for scale in (1e-9, 1e-3, 1.0, 3.0):
+        w = rng.normal(size=3)
+        w *= scale / np.linalg.norm(w)
+        r = A.rotvec_matrix(w)
+        assert np.allclose(r @ r.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(r), 1.0)
+        assert np.allclose(A.matrix_rotvec(r), w, rtol=1e-9, atol=1e-15)
+    assert np.array_equal(A.rotvec_matrix(np.zeros(3)), np.eye(3))
+    half = A.matrix_rotvec(A.rotvec_matrix(np.array([0.0, 0.0, np.pi])))
+    assert np.isclose(np.linalg.norm(half), np.pi) and np.allclose(np.abs(half), [0.0, 0.0, np.pi])
+    quarter = A.rotvec_matrix(np.array([0.0, 0.0, np.pi / 2]))
+    assert np.allclose(quarter @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
