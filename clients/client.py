@@ -193,14 +193,11 @@ def load_npy(data: bytes) -> np.ndarray:
 
 
 def load_trimesh(data: bytes, format: str) -> Any:
-    """Mesh bytes -> one ``trimesh.Trimesh`` (a GLB scene is flattened; an empty file gives an empty mesh)."""
-    import trimesh
+    """Mesh bytes -> one ``trimesh.Trimesh`` (a GLB scene is flattened; an empty file gives an empty mesh):
+    ``parco.core.mesh.load_trimesh``, imported only when asked for (it needs trimesh)."""
+    from parco.core.mesh import load_trimesh
 
-    loaded = trimesh.load(io.BytesIO(data), file_type=format, process=False)
-    if isinstance(loaded, trimesh.Scene):
-        geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if loaded.geometry else []
-        return trimesh.util.concatenate(geoms) if geoms else trimesh.Trimesh()
-    return loaded if isinstance(loaded, trimesh.Trimesh) else trimesh.Trimesh(vertices=loaded.vertices)
+    return load_trimesh(data, format)
 
 
 def _retry_after(r: httpx.Response) -> float | None:

@@ -160,37 +160,10 @@ class Mesh:
     def to_glb(self) -> bytes:
         return self.to_bytes("glb")
 
-    def to_ply(self) -> bytes:
-        return self.to_bytes("ply")
-
-    def to_obj(self) -> bytes:
-        return self.to_bytes("obj")
-
     @classmethod
     def from_bytes(cls, data: bytes, format: str) -> Mesh:
         """Load bytes written by ``to_bytes`` (or any single-mesh file trimesh reads) without processing."""
-        fmt = format.lower().lstrip(".")
-        if fmt not in FORMATS:
-            raise ValueError(f"unknown mesh format {format!r}; expected one of {FORMATS}")
-        loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, maintain_order=True)
-        if isinstance(loaded, trimesh.Scene):
-            # Scene.dump() would drop the normals read from the file, so place each geometry ourselves.
-            geoms = []
-            for node in loaded.graph.nodes_geometry:
-                transform, name = loaded.graph[node]
-                g = loaded.geometry[name]
-                if not isinstance(g, trimesh.Trimesh):
-                    continue
-                if not np.allclose(transform, np.eye(4)):
-                    g = g.copy()
-                    g.apply_transform(transform)
-                geoms.append(g)
-            if not geoms:
-                return cls.empty()
-            loaded = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
-        if not isinstance(loaded, trimesh.Trimesh):  # a point cloud: vertices without faces
-            points = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3)))).reshape(-1, 3)
-            return cls(points, np.zeros((0, 3), dtype=np.int64))
+        loaded = load_trimesh(data, format)
         if len(loaded.vertices) == 0:
             return cls.empty()
         # Only normals that came from the file: asking trimesh for vertex_normals would compute them.
@@ -199,3 +172,33 @@ class Mesh:
         if loaded.visual is not None and loaded.visual.kind == "vertex":
             colors = np.asarray(loaded.visual.vertex_colors)
         return cls(np.asarray(loaded.vertices), np.asarray(loaded.faces), normals, colors)
+
+
+def load_trimesh(data: bytes, format: str) -> trimesh.Trimesh:
+    """GLB / PLY / OBJ bytes -> one ``trimesh.Trimesh``, unprocessed (vertex order and the file's normals
+    kept): a scene's meshes are placed by their node transforms and concatenated, an empty file gives an
+    empty mesh and a point cloud a mesh without faces. The one reader of mesh files (``Mesh.from_bytes``,
+    the client's ``as_trimesh``)."""
+    fmt = format.lower().lstrip(".")
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown mesh format {format!r}; expected one of {FORMATS}")
+    loaded = trimesh.load(io.BytesIO(data), file_type=fmt, process=False, maintain_order=True)
+    if isinstance(loaded, trimesh.Scene):
+        # Scene.dump() would drop the normals read from the file, so place each geometry ourselves.
+        geoms = []
+        for node in loaded.graph.nodes_geometry:
+            transform, name = loaded.graph[node]
+            g = loaded.geometry[name]
+            if not isinstance(g, trimesh.Trimesh):
+                continue
+            if not np.allclose(transform, np.eye(4)):
+                g = g.copy()
+                g.apply_transform(transform)
+            geoms.append(g)
+        if not geoms:
+            return trimesh.Trimesh()
+        loaded = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
+    if not isinstance(loaded, trimesh.Trimesh):  # a point cloud: vertices without faces
+        points = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3)))).reshape(-1, 3)
+        return trimesh.Trimesh(vertices=points, process=False)
+    return loaded

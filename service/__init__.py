@@ -1,1 +1,7 @@
-"""The inference side: the torch-free engine (``parco.service.engine``) and the HTTP service around it."""
+"""The inference side: the torch-free engine (``parco.service.engine``) and the HTTP service around it.
+
+A request enters through ``app`` (the app factory) and a route in ``routes/``; the route parses its body
+(``bodies``), then hands the work to ``work.Work``, which admits it (``workers``), queues and locks its
+``session.Session`` (kept by ``store``) and runs it on a worker thread; ``state.Service`` holds what
+every request reaches, ``errors`` turns what went wrong into problem details.
+"""

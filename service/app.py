@@ -23,8 +23,9 @@ from fastapi.routing import APIRoute
 from parco.service.engine import Engine, EngineConfig
 from parco.service.errors import install_handlers, problem_response
 from parco.service.routes import ROUTERS
-from parco.service.sessions import Clock, Service
 from parco.service.settings import Settings
+from parco.service.state import Service
+from parco.service.store import Clock
 from starlette.requests import ClientDisconnect
 
 from parco import __version__

@@ -2,9 +2,11 @@
 
 The body is read as a stream with its limits enforced on the way in: ``Content-Length`` first (413
 before a byte is read), then the running size, and for ``.npy`` the array header (shape and dtype
-checked, 413 on too many rows, before the data arrives). Parsing turns every defect into a ``Problem``
-whose message names it: 400 for a body that is not the format it claims, 422 for the wrong shape,
-non-finite values or no points, 413 for too many points, 415 for an unknown content type.
+checked, 413 on too many rows, before the data arrives). Parsing turns every defect of the transport
+into a ``Problem`` whose message names it: 400 for a body that is not the format it claims, 422 for a
+JSON document of the wrong structure, 413 for too large a body, 415 for an unknown content type. What
+the arrays hold (their shape, NaN / Inf, the point counts) is the engine's to check, once, where it
+uses them (``Engine.validate_points``).
 
 Body formats of one cloud (N x 3, world meters)::
 
@@ -154,23 +156,6 @@ async def read_body(
     return bytes(buf)
 
 
-def check_points(p: np.ndarray, max_points: int, what: str = "points") -> np.ndarray:
-    """Shape (N, 3), 1 <= N <= max_points, finite: the checks every cloud passes whatever its format."""
-    if p.ndim != 2 or p.shape[1] != 3:
-        raise unprocessable("invalid-shape", f"{what} must have shape (N, 3), got {tuple(p.shape)}")
-    if len(p) == 0:
-        raise unprocessable("no-points", f"the body holds no {what} (shape (0, 3))")
-    if len(p) > max_points:
-        raise too_large(_too_many(what), f"{len(p)} {what}; at most {max_points} are accepted")
-    bad = ~np.isfinite(p).all(axis=1)
-    if bad.any():
-        raise unprocessable(
-            "non-finite-points",
-            f"{int(bad.sum())} of {len(p)} {what} have non-finite coordinates (NaN or Inf)",
-        )
-    return p
-
-
 def _as_points(value: Any, what: str) -> np.ndarray:
     if isinstance(value, list) and not value:
         return np.zeros((0, 3))
@@ -231,7 +216,8 @@ class PointsBody:
     """One parsed cloud."""
 
     points: np.ndarray
-    """(N, 3) float32 or float64 meters, finite, 1 <= N <= the limit."""
+    """float32 or float64 meters as parsed (the engine checks that they are a finite (N, 3), within the
+    limits)."""
     frame_idx: int | None
     """From a JSON body's "frame_idx" (binary bodies carry it in the query string)."""
     media_type: str
@@ -248,7 +234,8 @@ async def read_points(
     json_fields: tuple[str, ...] = ("points",),
     run: Runner | None = None,
 ) -> PointsBody:
-    """Read one cloud in any of ``POINT_TYPES`` and check it; ``run`` parses it off the event loop."""
+    """Read one cloud in any of ``POINT_TYPES`` (a .npy or raw body of more than ``max_points`` is refused
+    before it is read); ``run`` parses it off the event loop."""
     mt = require_media_type(request, POINT_TYPES)
     if mt == NPY:
         body = await read_body(request, max_body_bytes, guard=NpyHeaderGuard(max_points, what))
@@ -263,13 +250,13 @@ async def read_points(
 def parse_points(
     mt: str, body: bytes, max_points: int, what: str = "points", json_fields: tuple[str, ...] = ("points",)
 ) -> PointsBody:
-    """A whole body of media type ``mt`` -> a checked cloud."""
+    """A whole body of media type ``mt`` -> its cloud."""
     if mt == NPY:
-        return PointsBody(check_points(parse_npy(body, max_points, what), max_points, what), None, mt)
+        return PointsBody(parse_npy(body, max_points, what), None, mt)
     if mt == RAW:
-        return PointsBody(check_points(parse_raw(body), max_points, what), None, mt)
+        return PointsBody(parse_raw(body), None, mt)
     if mt in PLY:
-        return PointsBody(check_points(parse_ply(body), max_points, what), None, mt)
+        return PointsBody(parse_ply(body), None, mt)
     doc = _json(body)
     if not isinstance(doc, dict) or "points" not in doc:
         raise unprocessable(
@@ -282,8 +269,7 @@ def parse_points(
     idx = doc.get("frame_idx")
     if idx is not None and (isinstance(idx, bool) or not isinstance(idx, int) or idx < 0):
         raise unprocessable("invalid-frame-idx", f"frame_idx must be a non-negative integer, got {idx!r}")
-    points = check_points(_as_points(doc["points"], what), max_points, what)
-    return PointsBody(points, idx, mt, doc.get("sensor_pose"))
+    return PointsBody(_as_points(doc["points"], what), idx, mt, doc.get("sensor_pose"))
 
 
 @dataclass
@@ -291,7 +277,7 @@ class WindowBody:
     """A parsed window of clouds."""
 
     clouds: list[np.ndarray]
-    """Oldest first, each (N_i, 3) meters."""
+    """Oldest first, each as parsed (meters; the engine checks them)."""
     center: list[float] | None
     """Optional centre (meters)."""
     sensor_pose: Any = None
@@ -301,7 +287,7 @@ class WindowBody:
 async def read_window(
     request: Request, max_clouds: int, max_points: int, max_body_bytes: int, run: Runner | None = None
 ) -> WindowBody:
-    """Read a window of 1..max_clouds clouds in any of ``WINDOW_TYPES`` and check it (parsed by ``run``)."""
+    """Read a window of 1..max_clouds clouds in any of ``WINDOW_TYPES`` (parsed by ``run``)."""
     mt = require_media_type(request, WINDOW_TYPES)
     body = await read_body(request, max_body_bytes)
     parse = functools.partial(parse_window, mt, body, max_clouds, max_points)
@@ -309,7 +295,7 @@ async def read_window(
 
 
 def parse_window(mt: str, body: bytes, max_clouds: int, max_points: int) -> WindowBody:
-    """A whole body of media type ``mt`` -> a checked window."""
+    """A whole body of media type ``mt`` -> a window of 1..max_clouds clouds."""
     center = pose = None
     if mt == NPZ:
         clouds = []
@@ -359,7 +345,6 @@ def parse_window(mt: str, body: bytes, max_clouds: int, max_points: int) -> Wind
         raise unprocessable(
             "invalid-window", f"{len(clouds)} clouds in one window; the model takes at most T = {max_clouds}"
         )
-    clouds = [check_points(c, max_points, "points") for c in clouds]
     return WindowBody(clouds, center, pose)
 
 
@@ -479,7 +464,6 @@ __all__ = [
     "NpyHeaderGuard",
     "PointsBody",
     "WindowBody",
-    "check_points",
     "media_type",
     "openapi_points_body",
     "read_body",

@@ -23,6 +23,9 @@ from parco.service.engine.errors import (
     InvalidPointsError,
     InvalidSensorPoseError,
     InvalidWindowError,
+    NonFinitePointsError,
+    NoPointsError,
+    PointsShapeError,
     TooFewPointsError,
     TooManyPointsError,
 )
@@ -89,9 +92,18 @@ def overloaded(status: int, slug: str, detail: str, retry_after_s: int) -> Probl
 
 
 def from_engine(e: InvalidInputError) -> Problem:
-    """The engine's typed input errors -> HTTP status and slug (its message already names the problem)."""
+    """The engine's typed input errors -> HTTP status and slug (its message already names the problem).
+
+    The one mapping: ``parco.service.work.Work`` applies it to everything it runs, and the handler
+    installed by ``install_handlers`` to the engine calls made on the event loop (a session's centre)."""
     if isinstance(e, TooManyPointsError):
-        return too_large("too-many-points", str(e))
+        return too_large("too-many-" + e.what.replace(" ", "-"), str(e))
+    if isinstance(e, NoPointsError):
+        return unprocessable("no-points", str(e))
+    if isinstance(e, PointsShapeError):
+        return unprocessable("invalid-shape", str(e))
+    if isinstance(e, NonFinitePointsError):
+        return unprocessable("non-finite-points", str(e))
     if isinstance(e, TooFewPointsError):
         return unprocessable("too-few-points", str(e))
     if isinstance(e, InvalidPointsError):

@@ -1,5 +1,6 @@
 """The torch-free inference engine: an exported bundle (``bundle``) evaluated with onnxruntime and
-numpy (``engine``, ``siren``), with typed errors the HTTP service maps to status codes (``errors``).
+numpy (``engine``, ``siren``), with typed errors the HTTP service maps to status codes (``errors``)
+and one timing record per call (``timing``).
 
     engine = Engine.load()                       # service/bundled/, sha256-checked
     rec = engine.reconstruct(clouds_in_meters)   # window (oldest first) -> world-frame mesh
@@ -17,10 +18,12 @@ from parco.service.engine.engine import (
     Engine,
     EngineConfig,
     FrameStream,
+    Grid,
     PreparedFrame,
     Reconstruction,
     Residual,
     SDFField,
+    SdfValues,
 )
 from parco.service.engine.errors import (
     BundleError,
@@ -32,9 +35,13 @@ from parco.service.engine.errors import (
     InvalidPointsError,
     InvalidSensorPoseError,
     InvalidWindowError,
+    NonFinitePointsError,
+    NoPointsError,
+    PointsShapeError,
     TooFewPointsError,
     TooManyPointsError,
 )
+from parco.service.engine.timing import Timings
 
 __all__ = [
     "BACKENDS",
@@ -51,16 +58,22 @@ __all__ = [
     "EngineConfig",
     "EngineError",
     "FrameStream",
+    "Grid",
     "InvalidCenterError",
     "InvalidInputError",
     "InvalidMeshRequestError",
     "InvalidPointsError",
     "InvalidSensorPoseError",
     "InvalidWindowError",
+    "NoPointsError",
+    "NonFinitePointsError",
+    "PointsShapeError",
     "PreparedFrame",
     "Reconstruction",
     "Residual",
     "SDFField",
+    "SdfValues",
+    "Timings",
     "TooFewPointsError",
     "TooManyPointsError",
     "load_bundle",

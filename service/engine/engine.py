@@ -1,16 +1,19 @@
 """The torch-free inference engine: world-frame point clouds in, a window's SDF and its mesh out.
 
-One frame's path: ``prepare`` validates the cloud (finite (N, 3) meters; a ``sensor_pose`` first maps
-it from the sensor's frame to the world), maps it to model units with the manifest's ``ModelFrame``
-around the window's anchor (the canonical frame: ``observation_anchor`` of the window's newest cloud,
-for models trained that way; the manifest's fixed centre for older ones; a caller's ``center`` always
-wins), crops it to the model domain and brings it to the trained point count with ``fixed_count``
-and a fixed seed (the training windows use the same function with a random generator), then
-``encoder.onnx`` turns it into a code. A window of cached codes goes through ``aggregator.onnx`` to z
-and ``modulator.onnx`` to the window's sine-MLP parameters: an ``SDFField``. Meshing is
-``parco.core.meshing.mesh_sdf`` (sparse narrow band by default, dense as the reference) on the
-field, with normals from the exact SDF gradient; the mesh comes back in the caller's world frame
-(meters), with the observation residual of the window's newest frame (``Residual``).
+One frame's path: ``validate_points`` checks the cloud (a finite (N, 3) array of meters within the
+point-count limits: the one validation every cloud and query passes; a ``sensor_pose`` then maps it
+from the sensor's frame to the world), ``prepare`` maps it to model units with the manifest's
+``ModelFrame`` around the window's anchor (the canonical frame: ``observation_anchor`` of the
+window's newest cloud, for models trained that way; the manifest's fixed centre for older ones; a
+caller's ``center`` always wins), crops it to the model domain and brings it to the trained point
+count with ``fixed_count`` and a fixed seed (the training windows use the same function with a random
+generator), then ``encoder.onnx`` turns it into a code. A window of cached codes goes through
+``aggregator.onnx`` to z and ``modulator.onnx`` to the window's sine-MLP parameters: an ``SDFField``.
+Meshing is ``parco.core.meshing.mesh_sdf`` (sparse narrow band by default, dense as the reference) on
+the field, with normals from the exact SDF gradient; the mesh comes back in the caller's world frame
+(meters), with the observation residual of the window's newest frame (``Residual``). A ``FrameStream``
+keeps what it derives from its window (the field, the residual, the last mesh) until a frame arrives;
+every stage is written into the caller's ``Timings``.
 
 The field's SDF runs in numpy on a thread pool (``parco.service.engine.siren``, the fast path) or through
 ``decoder.onnx`` in onnxruntime (the reference; ``EngineConfig.backend``). Both compute the exported
@@ -21,7 +24,6 @@ from __future__ import annotations
 
 import collections
 import threading
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +33,7 @@ import numpy as np
 from parco.core.frames import ModelFrame, observation_anchor
 from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
 from parco.core.mesh import FORMATS, Mesh
-from parco.core.meshing import MeshingStats, mesh_sdf
+from parco.core.meshing import MeshingStats, dense_grid, mesh_sdf
 from parco.core.sampling import fixed_count
 from parco.core.topology import TopologyFacts
 from parco.service.engine import siren
@@ -42,10 +44,14 @@ from parco.service.engine.errors import (
     InvalidPointsError,
     InvalidSensorPoseError,
     InvalidWindowError,
+    NonFinitePointsError,
+    NoPointsError,
+    PointsShapeError,
     TooFewPointsError,
     TooManyPointsError,
 )
 from parco.service.engine.refine import RefineConfig, refine
+from parco.service.engine.timing import Timings
 
 MIN_POINTS = 16
 """Fewest points a frame may have (inside the domain); raised to the encoder's k-NN size if larger."""
@@ -55,6 +61,20 @@ MIN_RESOLUTION, MAX_RESOLUTION = 8, 512
 """Lattice points per axis accepted by ``mesh``."""
 METHODS = ("sparse", "dense")
 BACKENDS = ("numpy", "onnxruntime")
+
+
+def _check_resolution(resolution: Any) -> None:
+    if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer):
+        raise InvalidMeshRequestError(f"resolution must be an integer, got {resolution!r}")
+    if not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION:
+        raise InvalidMeshRequestError(
+            f"resolution must be in [{MIN_RESOLUTION}, {MAX_RESOLUTION}], got {resolution}"
+        )
+
+
+def _point(c: Any) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in c)
+    return x, y, z
 
 
 @dataclass(frozen=True)
@@ -135,13 +155,15 @@ class Reconstruction:
     mesh: Mesh
     """World-frame mesh (meters) with unit outward vertex normals from the SDF gradient."""
     stats: MeshingStats
-    """Resolution, method, SDF evaluations and meshing times."""
-    timings: dict[str, float] = field(default_factory=dict)
-    """Seconds per stage (encode, aggregate, modulate, mesh, total) where this call ran them."""
+    """Resolution, method, SDF evaluations and meshing times (the mesher's own report)."""
+    timings: Timings = field(default_factory=Timings)
+    """Seconds per stage of the call that made it (``reconstruct``: encode, aggregate, modulate, refine,
+    mesh; and ``total``): the caller's timing record when it passed one."""
     center: tuple[float, float, float] | None = None
     """World point (m) at the centre of the meshed domain (the window's anchor)."""
     residual: Residual | None = None
     """Observation residual of the window's newest frame, where the caller had it."""
+    _files: dict[str, bytes] = field(default_factory=dict, init=False, repr=False)
 
     @property
     def is_empty(self) -> bool:
@@ -153,22 +175,49 @@ class Reconstruction:
         return self.mesh.topology
 
     def to_bytes(self, format: str = "glb") -> bytes:
-        """GLB (``model/gltf-binary``), PLY or OBJ bytes of the world-frame mesh."""
+        """GLB (``model/gltf-binary``), PLY or OBJ bytes of the world-frame mesh (written once per format:
+        a reconstruction is not changed after it is made)."""
         fmt = str(format).lower().lstrip(".")
         if fmt not in FORMATS:
             raise InvalidMeshRequestError(f"unknown mesh format {format!r}; expected one of {list(FORMATS)}")
-        return self.mesh.to_bytes(fmt)
+        if fmt not in self._files:
+            self._files[fmt] = self.mesh.to_bytes(fmt)
+        return self._files[fmt]
 
-    def summary(self) -> dict[str, Any]:
-        """JSON-ready facts: emptiness, topology, sizes, cost."""
-        return {
-            "empty": self.is_empty,
-            "topology": self.topology.to_dict(),
-            "stats": self.stats.to_dict(),
-            "timings": dict(self.timings),
-            "center": None if self.center is None else list(self.center),
-            "residual": None if self.residual is None else self.residual.to_dict(),
-        }
+    def file(self, format: str, timings: Timings) -> bytes:
+        """``to_bytes(format)`` with the topology computed as well, on the calling thread: what a caller
+        sending the file with its facts needs (stages ``serialize`` and ``topology``)."""
+        with timings.stage("serialize"):
+            data = self.to_bytes(format)
+        with timings.stage("topology"):
+            self.topology  # noqa: B018 - computed (and kept by the mesh) here, not where it is read
+        return data
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A field sampled on the model domain's lattice, in world meters."""
+
+    sdf: np.ndarray
+    """(R, R, R) float32 signed distance, meters, indexed [ix, iy, iz]."""
+    origin: np.ndarray
+    """(3,) world position (m) of ``sdf[0, 0, 0]``: the domain's lower corner."""
+    voxel_size: float
+    """Lattice spacing, meters: ``sdf[i, j, k]`` is at ``origin + voxel_size * (i, j, k)``."""
+    center: tuple[float, float, float]
+    """World point (m) at the centre of the domain."""
+
+
+@dataclass(frozen=True)
+class SdfValues:
+    """A field's signed distances at world points."""
+
+    sdf: np.ndarray
+    """(Q,) float32 meters, negative inside."""
+    outside: int
+    """Points outside the model domain (their values are extrapolated by the network, not reconstructed)."""
+    center: tuple[float, float, float]
+    """World point (m) at the centre of the domain."""
 
 
 class SDFField:
@@ -240,12 +289,29 @@ class SDFField:
         g = self.sdf_and_grad(points)[1].astype(np.float64)
         return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
 
-    def sdf_world(self, points_world: np.ndarray, center: np.ndarray | None = None) -> np.ndarray:
-        """(Q, 3) meters -> (Q,) signed distance in meters."""
+    def query(self, points_world: Any, max_points: int | None = None) -> SdfValues:
+        """(Q, 3) world meters, validated (finite, 1 <= Q <= ``max_points``) -> signed distances in
+        meters and how many points lie outside the domain."""
+        e = self.engine
+        x = e.frame.to_model(e.validate_points(points_world, "query points", max_points), self.center)
+        outside = int((~e.frame.contains(x)).sum())
+        return SdfValues(self.sdf(x) * np.float32(e.frame.scale), outside, _point(self.center))
+
+    def sdf_world(self, points_world: Any, center: np.ndarray | None = None) -> np.ndarray:
+        """(Q, 3) meters -> (Q,) signed distance in meters (``center``: another model origin, m)."""
         e = self.engine
         c = self.center if center is None else e.center(center)
-        x = e.frame.to_model(e._points(points_world, check_count=False), c)
+        x = e.frame.to_model(e.validate_points(points_world, "query points"), c)
         return self.sdf(x) * np.float32(e.frame.scale)
+
+    def grid(self, resolution: int) -> Grid:
+        """The field on the ``resolution``^3 lattice over its domain (``ModelFrame.grid_axis``), meters."""
+        e = self.engine
+        _check_resolution(resolution)
+        f = e.frame
+        grid = dense_grid(self.sdf, f, int(resolution), chunk=e.cfg.chunk) * np.float32(f.scale)  # (R, R, R)
+        lo, _ = f.world_bounds(self.center)
+        return Grid(grid, lo, f.world_voxel_size(int(resolution)), _point(self.center))
 
 
 class Engine:
@@ -326,9 +392,40 @@ class Engine:
             raise InvalidSensorPoseError("sensor_pose's translation is beyond 10 km; are the units meters?")
         return t
 
-    def to_world(self, points: Any, sensor_pose: Any = None) -> np.ndarray:
-        """Validate a cloud (M, 3) and map it from the sensor's frame to the world (m), float64."""
-        p = self._points(points)
+    def validate_points(
+        self, points: Any, what: str = "points", max_points: int | None = None, min_points: int = 1
+    ) -> np.ndarray:
+        """The one validation of a cloud or of query points: a finite (N, 3) array (meters) with
+        ``min_points`` <= N <= ``max_points`` (None: no upper bound) -> float64. Each error names
+        ``what`` and the problem."""
+        try:
+            p = np.asarray(points, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InvalidPointsError(f"{what} must be a numeric array of shape (N, 3), meters") from None
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise PointsShapeError(f"{what} must have shape (N, 3), got {p.shape}")
+        if len(p) == 0:
+            raise NoPointsError(f"the array holds no {what} (shape (0, 3))")
+        if max_points is not None and len(p) > max_points:
+            raise TooManyPointsError(f"{len(p)} {what}; at most {max_points} are accepted", what)
+        bad = ~np.isfinite(p).all(axis=1)
+        if bad.any():
+            raise NonFinitePointsError(
+                f"{int(bad.sum())} of {len(p)} {what} have non-finite coordinates (NaN or Inf)"
+            )
+        if len(p) < min_points:
+            raise TooFewPointsError(f"{len(p)} {what} in one frame; at least {min_points} are needed")
+        return p
+
+    def _frame_points(self, points: Any, max_points: int | None = None) -> np.ndarray:
+        """``validate_points`` with a frame's limits: the engine's, or a caller's smaller ``max_points``."""
+        limit = self.max_points if max_points is None else min(self.max_points, int(max_points))
+        return self.validate_points(points, "points", limit, self.min_points)
+
+    def to_world(self, points: Any, sensor_pose: Any = None, max_points: int | None = None) -> np.ndarray:
+        """Validate a cloud (M, 3) (at most ``max_points`` as well as the engine's limit) and map it from
+        the sensor's frame to the world (m), float64."""
+        p = self._frame_points(points, max_points)
         t = self.sensor_pose(sensor_pose)
         return p if t is None else p @ t[:3, :3].T + t[:3, 3]
 
@@ -342,37 +439,19 @@ class Engine:
             return observation_anchor(points_world)
         return self.center(None)
 
-    def _points(self, points: Any, check_count: bool = True) -> np.ndarray:
-        try:
-            p = np.asarray(points, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise InvalidPointsError("points must be a numeric array of shape (N, 3), meters") from None
-        if p.ndim != 2 or p.shape[1] != 3:
-            raise InvalidPointsError(f"points must have shape (N, 3), got {p.shape}")
-        if check_count and len(p) > self.max_points:
-            raise TooManyPointsError(f"{len(p)} points in one frame; at most {self.max_points} are accepted")
-        bad = ~np.isfinite(p).all(axis=1)
-        if bad.any():
-            raise InvalidPointsError(
-                f"{int(bad.sum())} of {len(p)} points have non-finite coordinates (NaN or inf)"
-            )
-        if check_count and len(p) < self.min_points:
-            raise TooFewPointsError(f"{len(p)} points in one frame; at least {self.min_points} are needed")
-        return p
-
     def prepare(
         self, points: Any, center: Sequence[float] | np.ndarray | None = None, validated: bool = False
     ) -> PreparedFrame:
         """Validate a world-frame cloud (M, 3) meters and bring it to the model's input (N_trained, 3)
         around ``center`` (None: this cloud's own anchor). ``validated``: ``points`` already went
         through ``to_world``."""
-        p = np.asarray(points, np.float64) if validated else self._points(points)
+        p = np.asarray(points, np.float64) if validated else self._frame_points(points)
         c = self.anchor(p, center)
         x = self.frame.to_model(p, c)  # (M, 3) float32
         inside = self.frame.contains(x)
         n_inside = int(inside.sum())
         if n_inside < self.min_points:
-            h = self.frame.half_extent * self.frame.scale
+            h = self.frame.world_half_extent
             raise TooFewPointsError(
                 f"only {n_inside} of {len(p)} points lie inside the model domain (a cube of half side "
                 f"{h:.3f} m around {np.round(c, 4).tolist()} m); at least {self.min_points} are needed. "
@@ -413,11 +492,12 @@ class Engine:
         clouds: Sequence[Any],
         center: Sequence[float] | np.ndarray | None = None,
         sensor_pose: Any = None,
+        max_points: int | None = None,
     ) -> list[PreparedFrame]:
         """A window of clouds, oldest first, prepared around one centre: ``center`` if given, else
-        the newest cloud's anchor. Every cloud is validated before any work."""
+        the newest cloud's anchor. Every cloud is validated (``to_world``) before any work."""
         self._check_window_length(len(clouds))
-        world = [self.to_world(c, sensor_pose) for c in clouds]
+        world = [self.to_world(c, sensor_pose, max_points) for c in clouds]
         c = self.anchor(world[-1], center)
         return [self.prepare(p, c, validated=True) for p in world]
 
@@ -468,32 +548,23 @@ class Engine:
         center: Sequence[float] | np.ndarray | None = None,
     ) -> Reconstruction:
         """Marching cubes of a field over the model domain, returned in world meters around ``center``
-        (default: the field's own centre)."""
+        (default: the field's own centre); its ``timings`` hold the ``mesh`` stage."""
         if method not in METHODS:
             raise InvalidMeshRequestError(f"method must be one of {list(METHODS)}, got {method!r}")
-        if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer):
-            raise InvalidMeshRequestError(f"resolution must be an integer, got {resolution!r}")
-        if not MIN_RESOLUTION <= resolution <= MAX_RESOLUTION:
-            raise InvalidMeshRequestError(
-                f"resolution must be in [{MIN_RESOLUTION}, {MAX_RESOLUTION}], got {resolution}"
-            )
+        _check_resolution(resolution)
         c = sdf_field.center if center is None else self.center(center)
-        t0 = time.perf_counter()
-        mesh, stats = mesh_sdf(
-            sdf_field.sdf,
-            self.frame,
-            int(resolution),
-            method=method,
-            normals_fn=sdf_field.normals,
-            chunk=self.cfg.chunk,
-        )
-        world = mesh.transformed(self.frame.scale, c)  # normals are unchanged by a similarity transform
-        return Reconstruction(
-            mesh=world,
-            stats=stats,
-            timings={"mesh": time.perf_counter() - t0},
-            center=tuple(float(v) for v in c),
-        )
+        timings = Timings()
+        with timings.stage("mesh"):
+            mesh, stats = mesh_sdf(
+                sdf_field.sdf,
+                self.frame,
+                int(resolution),
+                method=method,
+                normals_fn=sdf_field.normals,
+                chunk=self.cfg.chunk,
+            )
+            world = mesh.transformed(self.frame.scale, c)  # normals are unchanged by a similarity transform
+        return Reconstruction(mesh=world, stats=stats, timings=timings, center=_point(c))
 
     def reconstruct(
         self,
@@ -502,29 +573,27 @@ class Engine:
         resolution: int = 128,
         method: str = "sparse",
         sensor_pose: Any = None,
+        max_points: int | None = None,
+        timings: Timings | None = None,
     ) -> Reconstruction:
-        """A window of clouds (oldest first; world meters, or the sensor's frame with ``sensor_pose``)
-        -> the newest frame's surface, world meters, with its observation residual."""
-        t0 = time.perf_counter()
-        frames = self.prepare_window(clouds, center, sensor_pose)
-        codes = self.encode_frames(frames)
-        t1 = time.perf_counter()
-        z = self.aggregate(codes)
-        t2 = time.perf_counter()
-        f = self.field(z, frames[-1].center)
-        t3 = time.perf_counter()
-        f.refine_to(frames[-1])
-        t4 = time.perf_counter()
-        rec = self.mesh(f, resolution, method, frames[-1].center)
+        """A window of clouds (oldest first; world meters, or the sensor's frame with ``sensor_pose``;
+        each at most ``max_points`` as well as the engine's limit) -> the newest frame's surface, world
+        meters, with its observation residual. Its stages go into ``timings`` (default a new record),
+        which becomes the reconstruction's."""
+        t = Timings() if timings is None else timings
+        with t.stage("encode"):
+            frames = self.prepare_window(clouds, center, sensor_pose, max_points)
+            codes = self.encode_frames(frames)
+        with t.stage("aggregate"):
+            z = self.aggregate(codes)
+        with t.stage("modulate"):
+            f = self.field(z, frames[-1].center)
+        with t.stage("refine"):
+            f.refine_to(frames[-1])
+        with t.stage("mesh"):
+            rec = self.mesh(f, resolution, method, frames[-1].center)
+        rec.timings = t
         rec.residual = self.residual(f, frames[-1])
-        rec.timings = {
-            "encode": t1 - t0,
-            "aggregate": t2 - t1,
-            "modulate": t3 - t2,
-            "refine": t4 - t3,
-            **rec.timings,
-            "total": time.perf_counter() - t0,
-        }
         return rec
 
     def stream(
@@ -537,6 +606,19 @@ class Engine:
         return FrameStream(self, center, window, sensor_pose)
 
 
+@dataclass
+class _Window:
+    """What a stream derives from its current window, each computed on first use: the one cache of a
+    session's products, dropped whole when a frame arrives."""
+
+    field: SDFField
+    """The window's (refined) SDF."""
+    residual: Residual | None = None
+    """Its observation residual at the newest frame."""
+    surface: tuple[tuple[int, str], Reconstruction] | None = None
+    """((resolution, method), the surface) last asked for; the reconstruction keeps its files."""
+
+
 class FrameStream:
     """The last T frames of one stream as cached codes: adding a frame encodes only that frame.
 
@@ -545,6 +627,9 @@ class FrameStream:
     when the band moves farther the stream re-centres and re-encodes the frames it holds (their
     prepared points are kept for that), so every window is seen in the frame the model was trained
     in. A ``sensor_pose`` (4x4 world-from-sensor) maps each cloud into the world first.
+
+    What the window gives (its field, residual and last mesh) is computed once and kept until the next
+    frame arrives.
     """
 
     def __init__(
@@ -566,10 +651,10 @@ class FrameStream:
         engine._check_window_length(self.window)
         self._frames: collections.deque[PreparedFrame] = collections.deque(maxlen=self.window)
         self._codes: collections.deque[np.ndarray] = collections.deque(maxlen=self.window)
-        self._field: SDFField | None = None
+        self._window: _Window | None = None
         self._lock = threading.Lock()
         self.frames_seen = 0
-        """Frames added since creation or the last reset."""
+        """Frames added since creation."""
         self.reanchors = 0
         """How often the stream re-centred on a moved band."""
 
@@ -577,29 +662,31 @@ class FrameStream:
         return len(self._codes)
 
     @property
-    def codes(self) -> np.ndarray:
-        """(T', d) cached codes, oldest first."""
-        with self._lock:
-            if not self._codes:
-                return np.zeros((0, self.engine.code_dim), np.float32)
-            return np.stack(self._codes)
-
-    def _follows(self) -> bool:
+    def follows(self) -> bool:
+        """Whether the domain follows the observations (no fixed centre, a canonical model)."""
         return self.fixed_center is None and self.engine.anchor_mode == "observed_median"
+
+    def to_world(self, points: Any, sensor_pose: Any = None, max_points: int | None = None) -> np.ndarray:
+        """``Engine.to_world`` with the stream's default pose: a validated cloud in world meters."""
+        pose = self.sensor_pose if sensor_pose is None else sensor_pose
+        return self.engine.to_world(points, pose, max_points)
 
     def add_frame(self, points: Any, sensor_pose: Any = None) -> PreparedFrame:
         """Validate and encode one cloud and push its code (the oldest drops out at T).
 
         Everything that can fail (validation, encoding) runs before the stream changes."""
+        return self.add_world(self.to_world(points, sensor_pose))
+
+    def add_world(self, world: np.ndarray) -> PreparedFrame:
+        """``add_frame`` of a cloud that ``to_world`` already validated and mapped to the world."""
         e = self.engine
-        pose = self.sensor_pose if sensor_pose is None else e.sensor_pose(sensor_pose)
-        world = e.to_world(points, pose)
+        world = np.asarray(world, np.float64)
         with self._lock:
             center = self.center
             held = list(self._frames)
             codes = list(self._codes)
         moved = None
-        if self._follows():
+        if self.follows:
             a = observation_anchor(world)
             if not held or np.linalg.norm(a - np.asarray(center)) > e.cfg.reanchor_m:
                 moved = a
@@ -610,7 +697,7 @@ class FrameStream:
             # Re-centre the frames still held on the new anchor. Points that leave the domain are
             # dropped, as the crop does; a frame left with too few keeps them all (a band that jumped
             # that far between frames), so the stream holds the same frames as before.
-            shift = ((np.asarray(center) - np.asarray(new_center)) / e.frame.scale).astype(np.float32)
+            shift = e.frame.to_model(center, new_center)  # the old origin in the new frame, model units
             regrid = []
             for fr in held[-(self.window - 1) :] if self.window > 1 else []:
                 x = fr.points + shift
@@ -628,37 +715,48 @@ class FrameStream:
                 self.reanchors += 1 if self.frames_seen else 0
             self._frames.append(prepared)
             self._codes.append(code)
-            self._field = None
+            self._window = None
             self.frames_seen += 1
         return prepared
 
+    def _current(self) -> _Window:
+        """The current window's cache, its field made on first use (under ``_lock``)."""
+        if self._window is None:
+            if not self._codes:
+                raise InvalidWindowError("the stream has no frames yet; add a frame first")
+            field = self.engine.field(self.engine.aggregate(np.stack(self._codes)), self.center)
+            self._window = _Window(field.refine_to(self._frames[-1]))
+        return self._window
+
+    def _residual(self, w: _Window) -> Residual:
+        if w.residual is None:
+            w.residual = self.engine.residual(w.field, self._frames[-1])
+        return w.residual
+
     def field(self) -> SDFField:
-        """The current window's SDF (aggregated once per new frame)."""
+        """The current window's SDF (aggregated, modulated and refined once per new frame)."""
         with self._lock:
-            if self._field is None:
-                if not self._codes:
-                    raise InvalidWindowError("the stream has no frames yet; add a frame first")
-                field = self.engine.field(self.engine.aggregate(np.stack(self._codes)), self.center)
-                self._field = field.refine_to(self._frames[-1])
-            return self._field
+            return self._current().field
 
     def residual(self) -> Residual:
-        """Observation residual of the current window at its newest frame."""
-        f = self.field()
+        """Observation residual of the current window at its newest frame (once per new frame)."""
         with self._lock:
-            newest = self._frames[-1]
-        return self.engine.residual(f, newest)
+            return self._residual(self._current())
 
-    def mesh(self, resolution: int = 128, method: str = "sparse") -> Reconstruction:
-        """The current window's surface in world meters, with its observation residual."""
-        f = self.field()
-        rec = self.engine.mesh(f, resolution, method, self.center)
-        rec.residual = self.residual()
-        return rec
-
-    def reset(self) -> None:
+    def mesh(
+        self, resolution: int = 128, method: str = "sparse", timings: Timings | None = None
+    ) -> Reconstruction:
+        """The current window's surface in world meters, with its observation residual; the last one
+        asked for is kept until the next frame. Stages ``aggregate`` (the field) and ``mesh`` go into
+        ``timings``, taken whether or not they were cached."""
+        t = Timings() if timings is None else timings
         with self._lock:
-            self._frames.clear()
-            self._codes.clear()
-            self._field = None
-            self.frames_seen = 0
+            with t.stage("aggregate"):
+                w = self._current()
+            with t.stage("mesh"):
+                key = (resolution, method)
+                if w.surface is None or w.surface[0] != key:
+                    rec = self.engine.mesh(w.field, resolution, method, self.center)
+                    rec.residual = self._residual(w)
+                    w.surface = (key, rec)
+                return w.surface[1]

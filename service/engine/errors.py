@@ -17,12 +17,29 @@ class InvalidPointsError(InvalidInputError):
     """A point cloud is not a finite (N, 3) array of meters, or lies outside the model domain."""
 
 
+class PointsShapeError(InvalidPointsError):
+    """A point array does not have shape (N, 3)."""
+
+
+class NonFinitePointsError(InvalidPointsError):
+    """Some points have NaN or infinite coordinates."""
+
+
 class TooFewPointsError(InvalidPointsError):
     """Fewer points than the engine's ``min_points`` (after cropping to the model domain)."""
 
 
+class NoPointsError(TooFewPointsError):
+    """An empty point array (shape (0, 3))."""
+
+
 class TooManyPointsError(InvalidPointsError):
-    """More points than the engine's ``max_points`` (the service maps this to 413)."""
+    """More points than the limit of their kind (the service maps this to 413)."""
+
+    def __init__(self, message: str, what: str = "points"):
+        super().__init__(message)
+        self.what = what
+        """What was counted: "points" (a frame's cloud) or "query points"."""
 
 
 class InvalidCenterError(InvalidInputError):
@@ -59,6 +76,9 @@ __all__ = [
     "InvalidPointsError",
     "InvalidSensorPoseError",
     "InvalidWindowError",
+    "NoPointsError",
+    "NonFinitePointsError",
+    "PointsShapeError",
     "TooFewPointsError",
     "TooManyPointsError",
 ]

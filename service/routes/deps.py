@@ -1,7 +1,8 @@
 """Dependencies shared by the routes, as ``Annotated`` aliases: the service, the loaded engine (503 until
-it is), a session by id (404 / 410), the API key check, validated resolutions and the ``sensor_pose``
-query parameter (validated before the body is read). They are ``async`` so they run on the event
-loop, which owns the session store, instead of FastAPI's thread pool."""
+it is), a session by id (404 / 410), the request's ``Work`` (the one way a route runs work, on a
+session or without one), the API key check, validated resolutions and the ``sensor_pose`` query
+parameter (validated before the body is read). They are ``async`` so they run on the event loop, which
+owns the session store, instead of FastAPI's thread pool."""
 
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ import numpy as np
 from fastapi import Depends, Query, Request
 from parco.service.engine import Engine, InvalidSensorPoseError
 from parco.service.errors import Problem, unprocessable
-from parco.service.sessions import Service, Session
+from parco.service.session import Session
+from parco.service.state import Service
+from parco.service.work import Work
 
 MESH_TYPES = {"glb": "model/gltf-binary", "ply": "application/ply", "obj": "model/obj"}
 MeshFormat = Literal["glb", "ply", "obj"]
@@ -51,6 +54,20 @@ async def get_session(session_id: str, service: ServiceDep, _: EngineDep) -> Ses
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
+
+
+async def session_work(service: ServiceDep, session: SessionDep) -> Work:
+    """The request's way to run work on its session (``Work``)."""
+    return Work(service, session)
+
+
+async def engine_work(service: ServiceDep, _: EngineDep) -> Work:
+    """The request's way to run stateless work on the engine (``Work`` without a session)."""
+    return Work(service)
+
+
+SessionWorkDep = Annotated[Work, Depends(session_work)]
+WorkDep = Annotated[Work, Depends(engine_work)]
 
 
 async def require_api_key(request: Request, service: ServiceDep) -> None:
@@ -183,11 +200,15 @@ __all__ = [
     "SensorPoseQuery",
     "ServiceDep",
     "SessionDep",
+    "SessionWorkDep",
+    "WorkDep",
+    "engine_work",
     "get_engine",
     "get_service",
     "get_session",
     "parse_sensor_pose",
     "require_api_key",
     "resolve_sensor_pose",
+    "session_work",
     "validate_sensor_pose",
 ]

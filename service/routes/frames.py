@@ -12,52 +12,16 @@ query string before the body is read), and the session is left as it was.
 
 from __future__ import annotations
 
-import time
-from typing import Annotated, Any
+from typing import Annotated
 
-import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
 from parco.service.bodies import openapi_points_body, read_points
-from parco.service.engine import InvalidInputError
 from parco.service.errors import Problem, problem_responses, unprocessable
-from parco.service.routes.deps import (
-    SensorPoseQuery,
-    ServiceDep,
-    SessionDep,
-    require_api_key,
-    resolve_sensor_pose,
-)
+from parco.service.routes.deps import SensorPoseQuery, SessionWorkDep, require_api_key, resolve_sensor_pose
 from parco.service.schemas import FrameAck
-from parco.service.sessions import Service, Session
+from parco.service.session import Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Depends(require_api_key)])
-
-
-def _push(
-    service: Service,
-    session: Session,
-    points: np.ndarray,
-    frame_idx: int | None,
-    sensor_pose: np.ndarray | None = None,
-) -> tuple[dict[str, Any], str]:
-    with session.mutex:
-        kind, idx = session.classify(frame_idx)
-        if kind == "replay":
-            return session.acks[idx], kind
-        if kind == "stale":
-            raise Problem(
-                409,
-                "stale-frame",
-                "Frame out of order",
-                f"frame_idx {idx} is older than the session's last frame {session.last_frame_idx}; "
-                "frames must arrive in increasing frame_idx order (a repeat of a frame still in "
-                "the window is replayed)",
-                last_frame_idx=session.last_frame_idx,
-            )
-        t0 = time.perf_counter()
-        ack = session.add_frame(points, idx, sensor_pose)
-        service.stage("encode", t0)
-        return ack, kind
 
 
 @router.post(
@@ -80,8 +44,7 @@ def _push(
 async def push_frame(
     request: Request,
     response: Response,
-    service: ServiceDep,
-    session: SessionDep,
+    work: SessionWorkDep,
     sensor_pose: SensorPoseQuery,
     frame_idx: Annotated[
         int | None,
@@ -90,18 +53,17 @@ async def push_frame(
             description="Frame index for binary bodies (JSON bodies may carry it too); default: last + 1.",
         ),
     ] = None,
-) -> dict:
+) -> FrameAck:
     """Push one partial point cloud (N x 3, world meters) into the session's window."""
-    s = service.settings
+    s, frames = work.settings, work.service.metrics.frames
     try:
-        async with service.pool.admit():
-            t0 = time.perf_counter()
-            body = await read_points(
+        async with work:
+            body = await work.parse(
+                read_points,
                 request,
                 s.max_points,
                 s.max_body_bytes,
                 json_fields=("points", "frame_idx", "sensor_pose"),
-                run=service.pool.run,
             )
             if body.frame_idx is not None and frame_idx is not None and body.frame_idx != frame_idx:
                 raise unprocessable(
@@ -109,16 +71,11 @@ async def push_frame(
                     f"frame_idx is {body.frame_idx} in the body but {frame_idx} in the query string",
                 )
             pose = resolve_sensor_pose(sensor_pose, body.sensor_pose)
-            service.stage("parse", t0)
             idx = body.frame_idx if body.frame_idx is not None else frame_idx
-            async with service.store.use(session):
-                ack, kind = await service.pool.run(_push, service, session, body.points, idx, pose)
+            ack, replayed = await work.run(Session.push, body.points, idx, pose, s.max_points)
     except Problem as e:
-        service.metrics.frames.inc(result="stale" if e.status == 409 else "rejected")
+        frames.inc(result="stale" if e.status == 409 else "rejected")
         raise
-    except InvalidInputError:
-        service.metrics.frames.inc(result="rejected")
-        raise
-    service.metrics.frames.inc(result="replayed" if kind == "replay" else "accepted")
-    response.headers["Parco-Replayed"] = "true" if kind == "replay" else "false"
+    frames.inc(result="replayed" if replayed else "accepted")
+    response.headers["Parco-Replayed"] = "true" if replayed else "false"
     return ack

@@ -11,23 +11,22 @@ A field without a zero crossing is not an error: 200 with a valid empty file and
 
 from __future__ import annotations
 
-import time
 from collections.abc import Sequence
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response
-from parco.service.engine import Reconstruction, Residual
-from parco.service.errors import Problem, problem_responses
+from parco.service.engine import Reconstruction, Residual, Timings
+from parco.service.errors import problem_responses
 from parco.service.routes.deps import (
     MESH_TYPES,
     MeshFormat,
     MeshResolution,
     Method,
-    ServiceDep,
     SessionDep,
+    SessionWorkDep,
     require_api_key,
 )
-from parco.service.sessions import Service, Session
+from parco.service.session import Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["mesh"], dependencies=[Depends(require_api_key)])
 
@@ -94,10 +93,11 @@ def mesh_response(
     rec: Reconstruction,
     data: bytes,
     fmt: str,
-    timings: dict[str, float],
+    timings: Timings,
     name: str,
     frame_idx: int | None = None,
 ) -> Response:
+    """The file with its facts in headers (``MESH_HEADERS``); ``timings`` is the request's record."""
     topo = rec.topology
     headers = {
         "Parco-Empty": str(rec.is_empty).lower(),
@@ -108,7 +108,7 @@ def mesh_response(
         "Parco-Faces": str(topo.n_faces),
         "Parco-Resolution": str(rec.stats.resolution),
         "Parco-Method": rec.stats.method,
-        "Server-Timing": ", ".join(f"{k};dur={v * 1e3:.1f}" for k, v in timings.items()),
+        "Server-Timing": timings.header(),
         "Content-Disposition": f'attachment; filename="{name}.{fmt}"',
         **observation_headers(rec.residual, rec.center),
     }
@@ -117,45 +117,16 @@ def mesh_response(
     return Response(data, media_type=MESH_TYPES[fmt], headers=headers)
 
 
-def no_frames(session: Session) -> Problem:
-    return Problem(
-        409,
-        "no-frames",
-        "Session has no frames",
-        f"session {session.id} has no frames yet; push a frame to /v1/sessions/{session.id}/frames first",
-    )
-
-
-def _mesh(
-    service: Service, session: Session, resolution: int, method: str, fmt: str
-) -> tuple[Reconstruction, bytes, dict[str, float], int]:
-    with session.mutex:
-        if session.last_frame_idx is None:
-            raise no_frames(session)
-        t0 = time.perf_counter()
-        session.stream.field()  # aggregate + modulate once per new frame (cached by the stream)
-        t1 = service.stage("aggregate", t0)
-        rec = session.mesh(resolution, method)
-        t2 = service.stage("mesh", t1)
-        data = session.mesh_bytes(rec, fmt)
-        t3 = service.stage("serialize", t2)
-        rec.topology  # noqa: B018 - computed here, on the worker thread, not on the event loop
-        t4 = service.stage("topology", t3)
-        timings = {"aggregate": t1 - t0, "mesh": t2 - t1, "serialize": t3 - t2, "topology": t4 - t3}
-        return rec, data, timings, session.last_frame_idx
-
-
 @router.get(
     "/{session_id}/mesh", response_class=Response, responses=mesh_openapi((401, 404, 409, 410, 422, 429, 503))
 )
 async def get_mesh(
-    service: ServiceDep,
+    work: SessionWorkDep,
     session: SessionDep,
     resolution: MeshResolution,
     format: Annotated[MeshFormat, Query(description="glb (model/gltf-binary), ply or obj")] = "glb",
     method: Annotated[Method, Query(description="sparse narrow band (fast) or dense")] = "sparse",
 ) -> Response:
     """The surface of the session's current window (world meters) as GLB, PLY or OBJ."""
-    async with service.pool.admit(), service.store.use(session):
-        rec, data, timings, idx = await service.pool.run(_mesh, service, session, resolution, method, format)
-    return mesh_response(rec, data, format, timings, f"session-{session.id}-frame-{idx}", idx)
+    rec, data, idx = await work.run(Session.mesh, resolution, method, format)
+    return mesh_response(rec, data, format, work.timings, f"session-{session.id}-frame-{idx}", idx)

@@ -7,24 +7,42 @@ residual and the domain centre included.
 
 from __future__ import annotations
 
-import time
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from parco.service.bodies import openapi_window_body, read_window
+from parco.service.engine import Engine, Reconstruction, Timings
 from parco.service.routes.deps import (
-    EngineDep,
     MeshFormat,
     MeshResolution,
     Method,
     SensorPoseQuery,
-    ServiceDep,
+    WorkDep,
     require_api_key,
     resolve_sensor_pose,
 )
 from parco.service.routes.mesh import mesh_openapi, mesh_response
 
 router = APIRouter(prefix="/v1", tags=["reconstruct"], dependencies=[Depends(require_api_key)])
+
+
+def _reconstruct(
+    engine: Engine,
+    clouds: list[Any],
+    center: Any,
+    sensor_pose: Any,
+    resolution: int,
+    method: str,
+    fmt: str,
+    max_points: int,
+    *,
+    timings: Timings,
+) -> tuple[Reconstruction, bytes]:
+    """The window's surface and its file (on the worker)."""
+    rec = engine.reconstruct(
+        clouds, center, resolution, method, sensor_pose=sensor_pose, max_points=max_points, timings=timings
+    )
+    return rec, rec.file(fmt, timings)
 
 
 @router.post(
@@ -35,37 +53,18 @@ router = APIRouter(prefix="/v1", tags=["reconstruct"], dependencies=[Depends(req
 )
 async def reconstruct(
     request: Request,
-    service: ServiceDep,
-    engine: EngineDep,
+    work: WorkDep,
     resolution: MeshResolution,
     sensor_pose: SensorPoseQuery,
     format: Annotated[MeshFormat, Query(description="glb, ply or obj")] = "glb",
     method: Annotated[Method, Query(description="sparse or dense")] = "sparse",
 ) -> Response:
     """Reconstruct the newest frame's surface from a whole window of clouds (1..T, oldest first)."""
-    s = service.settings
-    async with service.pool.admit():
-        t0 = time.perf_counter()
-        body = await read_window(request, engine.window, s.max_points, s.max_body_bytes, run=service.pool.run)
+    s, engine = work.settings, work.engine
+    async with work:
+        body = await work.parse(read_window, request, engine.window, s.max_points, s.max_body_bytes)
         pose = resolve_sensor_pose(sensor_pose, body.sensor_pose)
-        service.stage("parse", t0)
-
-        def run():
-            t0 = time.perf_counter()
-            rec = engine.reconstruct(body.clouds, body.center, resolution, method, sensor_pose=pose)
-            t1 = service.stage("reconstruct", t0)
-            data = rec.to_bytes(format)
-            t2 = service.stage("serialize", t1)
-            rec.topology  # noqa: B018 - on the worker thread
-            return (
-                rec,
-                data,
-                {
-                    **{k: v for k, v in rec.timings.items() if k != "total"},
-                    "serialize": t2 - t1,
-                    "topology": service.stage("topology", t2) - t2,
-                },
-            )
-
-        rec, data, timings = await service.pool.run(run)
-    return mesh_response(rec, data, format, timings, "reconstruction")
+        rec, data = await work.run(
+            _reconstruct, engine, body.clouds, body.center, pose, resolution, method, format, s.max_points
+        )
+    return mesh_response(rec, data, format, work.timings, "reconstruction")

@@ -12,22 +12,23 @@ from __future__ import annotations
 
 import io
 import json
-import time
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
-from parco.core.meshing import dense_grid
 from parco.service.bodies import openapi_points_body, read_points
+from parco.service.engine import Timings
 from parco.service.errors import problem_responses
-from parco.service.routes.deps import SdfResolution, ServiceDep, SessionDep, require_api_key
-from parco.service.routes.mesh import OBSERVATION_HEADERS, header_docs, no_frames, observation_headers
+from parco.service.routes.deps import SdfResolution, SessionWorkDep, require_api_key
+from parco.service.routes.mesh import OBSERVATION_HEADERS, header_docs, observation_headers
 from parco.service.schemas import SdfGrid, SdfQuery
-from parco.service.sessions import Service, Session
+from parco.service.session import Session
 
 router = APIRouter(prefix="/v1/sessions", tags=["sdf"], dependencies=[Depends(require_api_key)])
 NPY = "application/x-npy"
 ArrayFormat = Literal["npy", "json"]
+Answer = tuple[bytes, str, dict[str, str]]
+"""(body, media type, headers) of a response."""
 
 
 def npy_bytes(a: np.ndarray) -> bytes:
@@ -40,26 +41,30 @@ def json_bytes(doc: dict) -> bytes:
     return json.dumps(doc, separators=(",", ":")).encode()
 
 
-def _observed(session: Session) -> tuple[dict[str, str], dict[str, Any]]:
-    """The window's residual and domain centre as headers and as JSON fields (under ``mutex``)."""
-    residual, center = session.residual(), [float(v) for v in session.stream.center]
-    return observation_headers(residual, center), {"center": center, "residual": residual.to_dict()}
-
-
-def _grid(
-    service: Service, session: Session, resolution: int
-) -> tuple[np.ndarray, np.ndarray, float, int, tuple[dict[str, str], dict[str, Any]]]:
-    with session.mutex:
-        if session.last_frame_idx is None:
-            raise no_frames(session)
-        t0 = time.perf_counter()
-        f = session.stream.field()
-        frame = f.engine.frame
-        grid = dense_grid(f.sdf, frame, resolution) * np.float32(frame.scale)  # (R, R, R) meters
-        service.stage("sdf_grid", t0)
-        origin = session.stream.center + frame.origin * frame.scale
-        voxel = float(frame.voxel_size(resolution) * frame.scale)
-        return grid, origin, voxel, session.last_frame_idx, _observed(session)
+def _grid(session: Session, resolution: int, fmt: str, *, timings: Timings) -> Answer:
+    """The session's grid as a response (on the worker: R^3 floats are encoded off the event loop)."""
+    grid, idx, residual = session.sdf_grid(resolution, timings=timings)
+    headers = {
+        "Parco-Origin": ",".join(repr(float(v)) for v in grid.origin),
+        "Parco-Voxel-Size": repr(grid.voxel_size),
+        "Parco-Resolution": str(resolution),
+        "Parco-Frame-Index": str(idx),
+        **observation_headers(residual, grid.center),
+    }
+    if fmt == "npy":
+        return npy_bytes(grid.sdf), NPY, headers
+    doc = {
+        "session_id": session.id,
+        "frame_idx": idx,
+        "resolution": resolution,
+        "shape": list(grid.sdf.shape),
+        "origin": grid.origin.tolist(),
+        "voxel_size": grid.voxel_size,
+        "sdf": grid.sdf.ravel().tolist(),
+        "center": list(grid.center),
+        "residual": residual.to_dict(),
+    }
+    return json_bytes(doc), "application/json", headers
 
 
 @router.get(
@@ -84,53 +89,35 @@ def _grid(
     },
 )
 async def get_sdf_grid(
-    service: ServiceDep,
-    session: SessionDep,
+    work: SessionWorkDep,
     resolution: SdfResolution,
     format: Annotated[ArrayFormat, Query(description="npy (default) or json")] = "npy",
 ) -> Any:
     """The SDF of the session's current window on an R^3 grid over the model domain (meters)."""
-    async with service.pool.admit(), service.store.use(session):
-        grid, origin, voxel, idx, (observed, fields) = await service.pool.run(
-            _grid, service, session, resolution
-        )
-        headers = {
-            "Parco-Origin": ",".join(repr(float(v)) for v in origin),
-            "Parco-Voxel-Size": repr(voxel),
-            "Parco-Resolution": str(resolution),
-            "Parco-Frame-Index": str(idx),
-            **observed,
-        }
-        if format == "json":  # R^3 floats: encoded on a worker, not on the event loop
-            doc = {
-                "session_id": session.id,
-                "frame_idx": idx,
-                "resolution": resolution,
-                "shape": list(grid.shape),
-                "origin": origin.tolist(),
-                "voxel_size": voxel,
-                "sdf": grid.ravel().tolist(),
-                **fields,
-            }
-            return Response(
-                await service.pool.run(json_bytes, doc), media_type="application/json", headers=headers
-            )
-    return Response(npy_bytes(grid), media_type=NPY, headers=headers)
+    body, media_type, headers = await work.run(_grid, resolution, format)
+    return Response(body, media_type=media_type, headers=headers)
 
 
-def _query(
-    service: Service, session: Session, points: np.ndarray
-) -> tuple[np.ndarray, int, int, tuple[dict[str, str], dict[str, Any]]]:
-    with session.mutex:
-        if session.last_frame_idx is None:
-            raise no_frames(session)
-        t0 = time.perf_counter()
-        f = session.stream.field()
-        frame = f.engine.frame
-        outside = int((~frame.contains(frame.to_model(points, session.stream.center))).sum())
-        d = f.sdf_world(points, session.stream.center)
-        service.stage("query", t0)
-        return d, outside, session.last_frame_idx, _observed(session)
+def _query(session: Session, points: np.ndarray, max_points: int, fmt: str, *, timings: Timings) -> Answer:
+    """The session's distances at ``points`` as a response (on the worker)."""
+    values, idx, residual = session.sdf(points, max_points, timings=timings)
+    headers = {
+        "Parco-Frame-Index": str(idx),
+        "Parco-Outside-Domain": str(values.outside),
+        **observation_headers(residual, values.center),
+    }
+    if fmt == "npy":
+        return npy_bytes(values.sdf.astype(np.float32)), NPY, headers
+    doc = {
+        "session_id": session.id,
+        "frame_idx": idx,
+        "n_points": len(values.sdf),
+        "outside_domain": values.outside,
+        "sdf": values.sdf.tolist(),
+        "center": list(values.center),
+        "residual": residual.to_dict(),
+    }
+    return json_bytes(doc), "application/json", headers
 
 
 @router.post(
@@ -154,31 +141,12 @@ def _query(
 )
 async def query_sdf(
     request: Request,
-    service: ServiceDep,
-    session: SessionDep,
+    work: SessionWorkDep,
     format: Annotated[ArrayFormat, Query(description="json (default) or npy")] = "json",
 ) -> Any:
     """Signed distances (meters, negative inside) of the current window's SDF at query points."""
-    s = service.settings
-    async with service.pool.admit():
-        body = await read_points(
-            request, s.max_query_points, s.max_body_bytes, "query points", run=service.pool.run
-        )
-        async with service.store.use(session):
-            d, outside, idx, (observed, fields) = await service.pool.run(
-                _query, service, session, body.points
-            )
-        headers = {"Parco-Frame-Index": str(idx), "Parco-Outside-Domain": str(outside), **observed}
-        if format == "npy":
-            return Response(npy_bytes(d.astype(np.float32)), media_type=NPY, headers=headers)
-        doc = {
-            "session_id": session.id,
-            "frame_idx": idx,
-            "n_points": len(d),
-            "outside_domain": outside,
-            "sdf": d.tolist(),
-            **fields,
-        }
-        return Response(
-            await service.pool.run(json_bytes, doc), media_type="application/json", headers=headers
-        )
+    s = work.settings
+    async with work:
+        body = await work.parse(read_points, request, s.max_query_points, s.max_body_bytes, "query points")
+        answer, media_type, headers = await work.run(_query, body.points, s.max_query_points, format)
+    return Response(answer, media_type=media_type, headers=headers)

@@ -13,7 +13,7 @@ router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depen
 @router.post("", status_code=201, response_model=SessionInfo, responses=problem_responses(400, 401, 422, 503))
 async def create_session(
     service: ServiceDep, engine: EngineDep, response: Response, body: SessionCreate | None = None
-) -> dict:
+) -> SessionInfo:
     """Create a session: a sliding window of the last `window` frames' codes, centred at `center`."""
     body = body or SessionCreate()
     s = service.settings
@@ -35,7 +35,7 @@ async def create_session(
 
 
 @router.get("/{session_id}", response_model=SessionInfo, responses=problem_responses(401, 404, 410, 503))
-async def get_session_info(service: ServiceDep, session: SessionDep) -> dict:
+async def get_session_info(service: ServiceDep, session: SessionDep) -> SessionInfo:
     """A session's window, frames, times and model (reading it does not count as activity)."""
     return session.info(service.settings.max_lifetime_s, service.model_id)
 

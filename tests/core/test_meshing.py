@@ -234,7 +234,7 @@ def band_mesh():
 @pytest.mark.parametrize("fmt", ["glb", "ply", "obj"])
 def test_round_trip_through_files(band_mesh, fmt):
     data = band_mesh.to_bytes(fmt)
-    assert data == {"glb": band_mesh.to_glb, "ply": band_mesh.to_ply, "obj": band_mesh.to_obj}[fmt]()
+    assert data == band_mesh.to_bytes(f".{fmt.upper()}")  # the same bytes, however the format is spelled
     back = Mesh.from_bytes(data, fmt)
     assert len(back.vertices) == len(band_mesh.vertices) and len(back.faces) == len(band_mesh.faces)
     np.testing.assert_allclose(back.vertices, band_mesh.vertices, atol=1e-6)
@@ -256,7 +256,7 @@ def test_empty_mesh_exports(fmt):
 
 def test_plain_mesh_round_trip_has_no_normals_or_colours():
     ico = trimesh.creation.icosphere(subdivisions=1)
-    back = Mesh.from_bytes(Mesh(ico.vertices, ico.faces).to_ply(), "ply")
+    back = Mesh.from_bytes(Mesh(ico.vertices, ico.faces).to_bytes("ply"), "ply")
     assert back.vertex_normals is None and back.vertex_colors is None
     with pytest.raises(ValueError):
         Mesh(ico.vertices, ico.faces).to_bytes("stl")

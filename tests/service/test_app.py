@@ -27,7 +27,9 @@ def test_service_and_client_import_without_torch():
     out = run_without_torch("""
         import importlib
         for name in ["parco.service.app", "parco.service.cli", "parco.service.routes", "parco.service.bodies",
-                     "parco.service.sessions", "parco.clients", "parco.clients.cli", "parco.clients.client"]:
+                     "parco.service.session", "parco.service.store", "parco.service.workers",
+                     "parco.service.state", "parco.service.work",
+                     "parco.clients", "parco.clients.cli", "parco.clients.client"]:
             importlib.import_module(name)
         from parco.service.app import create_app
         create_app()

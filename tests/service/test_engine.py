@@ -227,7 +227,7 @@ def test_field_without_surface_gives_an_empty_mesh(engine, field):
     far.params = type(far.params)(far.params.weights, far.params.biases, far.params.w_out, np.float32(100.0))
     for method in ("sparse", "dense"):
         rec = engine.mesh(far, 32, method)
-        assert rec.is_empty and rec.summary()["empty"] and rec.stats.n_evaluations > 0
+        assert rec.is_empty and rec.mesh.is_empty and rec.stats.n_evaluations > 0
         assert rec.topology.n_faces == 0
     assert Mesh.from_bytes(rec.to_bytes("glb"), "glb").is_empty
 
@@ -245,7 +245,15 @@ def test_mesh_formats_load_back(engine, field):
     assert rec.to_bytes("OBJ").startswith(b"#") or b"v " in rec.to_bytes("obj")
     with pytest.raises(InvalidMeshRequestError, match="format"):
         rec.to_bytes("stl")
-    json.dumps(rec.summary())  # JSON-ready
+    # The facts a caller reports are JSON-ready.
+    json.dumps(
+        {
+            "topology": rec.topology.to_dict(),
+            "stats": rec.stats.to_dict(),
+            "timings": dict(rec.timings),
+            "center": list(rec.center),
+        }
+    )
 
 
 def test_stream_caches_codes_and_encodes_one_frame_per_add(engine, monkeypatch):
@@ -264,8 +272,10 @@ def test_stream_caches_codes_and_encodes_one_frame_per_add(engine, monkeypatch):
     assert stream.field() is stream.field()  # aggregated once per new frame
     assert stream.frames_seen == 6
     assert not stream.mesh(32).is_empty
-    stream.reset()
-    assert len(stream) == 0 and stream.codes.shape == (0, 64)
+    fresh = engine.stream()  # a stream starts empty: no codes, no field
+    assert len(fresh) == 0 and fresh.frames_seen == 0
+    with pytest.raises(InvalidWindowError, match="no frames"):
+        fresh.field()
 
 
 def test_tampered_or_broken_bundle_is_refused(bundle, tmp_path):

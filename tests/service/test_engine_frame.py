@@ -79,22 +79,25 @@ def test_bad_sensor_poses_are_named_and_change_nothing(canonical, band_clouds, p
         canonical.stream(sensor_pose=pose)
 
 
-def test_stream_keeps_its_anchor_for_small_moves_and_recentres_for_large(canonical, band_clouds):
+def test_stream_keeps_its_anchor_for_small_moves_and_recentres_for_large(canonical, band_clouds, monkeypatch):
+    codes = []  # every code the engine encodes, in order
+    encode = canonical.encode_prepared
+    monkeypatch.setattr(canonical, "encode_prepared", lambda f: codes.append(encode(f)) or codes[-1])
     base = band_clouds[2]
     stream = canonical.stream(window=3)
     stream.add_frame(base)
     anchor = stream.center.copy()
     np.testing.assert_allclose(anchor, observation_anchor(base))
-    codes = stream.codes.copy()
     stream.add_frame(base + np.array([0.004, 0.0, 0.0]))  # within reanchor_m (1 cm): anchor and codes kept
     np.testing.assert_array_equal(stream.center, anchor)
-    np.testing.assert_array_equal(stream.codes[0], codes[0])
+    assert len(codes) == 2 and len(stream) == 2  # only the new frame was encoded: the first code is kept
     assert stream.reanchors == 0
     far = base + np.array([0.08, 0.0, 0.0])
     stream.add_frame(far)  # the band moved 8 cm: re-centred on it, held frames re-encoded
     np.testing.assert_allclose(stream.center, observation_anchor(far))
     assert stream.reanchors == 1 and len(stream) >= 1
-    assert not np.allclose(stream.codes[0], codes[0])
+    assert len(codes) == 5  # the new frame, then the two held frames around the new anchor
+    assert not np.allclose(codes[3], codes[0])  # the first frame's code changed with the anchor
     # The mesh is made around the new anchor and carries its residual.
     rec = stream.mesh(32)
     assert rec.center == pytest.approx(tuple(observation_anchor(far)))

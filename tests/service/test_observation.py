@@ -221,23 +221,24 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         assert observed(r.headers)[0] == pytest.approx(expected.median_mm, abs=1e-3)
 
 
-def test_the_residual_is_computed_once_per_window(server, band_clouds, monkeypatch):
-    from parco.service.engine import FrameStream
-
+def test_the_residual_is_computed_once_per_window(server, service_engine, band_clouds, monkeypatch):
     calls = []
-    original = FrameStream.residual
-    monkeypatch.setattr(FrameStream, "residual", lambda self: calls.append(1) or original(self))
+    original = Engine.residual
+    monkeypatch.setattr(Engine, "residual", lambda self, *a: calls.append(1) or original(self, *a))
+    # Per window: the window's residual, and (when the server refines) the feed-forward one refinement
+    # reports, both computed once.
+    per_window = 1 + (service_engine.cfg.refine.steps > 0)
     with ParcoClient(server.url) as c, c.create_session() as s:
         s.push(band_clouds[0])
         s.mesh(resolution=16)
         s.mesh(resolution=32)
         s.sdf_grid(16)
         s.query(band_clouds[0][:5])
-        assert len(calls) == 1
+        assert len(calls) == per_window
         s.push(band_clouds[1])
         s.query(band_clouds[0][:5])
         s.mesh(resolution=16)
-        assert len(calls) == 2
+        assert len(calls) == 2 * per_window
 
 
 def test_model_info_and_session_info_report_the_frame(server, band_clouds):

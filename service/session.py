@@ -1,0 +1,205 @@
+"""One client's streaming session: the engine's ``FrameStream`` plus the bookkeeping that makes pushes
+ordered and idempotent, and the session's answers (its mesh, SDF grid and distances).
+
+Work on a session is serialised twice: an ``asyncio.Lock`` (``queue``) orders its requests on the event
+loop without holding a worker thread, and a ``threading.Lock`` (``mutex``) inside the worker keeps the
+state consistent even if an awaiting request is cancelled. The methods marked "worker" run in a worker
+thread under ``mutex`` (``parco.service.work.Work.run`` takes both locks); each writes its stages into
+the request's ``Timings``. The derived products of a window (field, residual, last mesh) are cached by
+the stream, which drops them when a frame arrives.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import threading
+from datetime import UTC, datetime
+
+import numpy as np
+from parco.service.engine import FrameStream, Grid, Reconstruction, Residual, SdfValues, Timings
+from parco.service.errors import Problem
+from parco.service.schemas import FrameAck, SessionInfo
+
+IDLE, LIFETIME, EVICTED, DELETED = "idle_timeout", "max_lifetime", "evicted", "deleted"
+END_REASONS = (IDLE, LIFETIME, EVICTED, DELETED)
+
+
+def iso(t: float) -> str:
+    """Epoch seconds -> ISO 8601 UTC with milliseconds."""
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def no_frames(sid: str) -> Problem:
+    return Problem(
+        409,
+        "no-frames",
+        "Session has no frames",
+        f"session {sid} has no frames yet; push a frame to /v1/sessions/{sid}/frames first",
+    )
+
+
+class Session:
+    """One client's stream: frame-index bookkeeping, replayed answers, locks and times."""
+
+    def __init__(self, sid: str, stream: FrameStream, idle_ttl_s: float, now: float):
+        self.id = sid
+        self.stream = stream
+        """The engine's sliding window of cached codes (its centre, its frame count, its products)."""
+        self.idle_ttl_s = float(idle_ttl_s)
+        self.created_at = now
+        self.last_used = now
+        """Last successful request (failed requests leave the session exactly as it was, expiry included)."""
+        self.queue = asyncio.Lock()
+        """Orders this session's requests on the event loop."""
+        self.mutex = threading.Lock()
+        """Guards the state below inside the worker thread."""
+        self.pending = 0
+        """Requests waiting for or holding ``queue``."""
+        self.ended: tuple[str, str] | None = None
+        """(reason, detail) once the session is gone; queued requests then answer 410."""
+        self.last_frame_idx: int | None = None
+        self.held: collections.deque[int] = collections.deque(maxlen=stream.window)
+        """Frame indices of the codes in the window, oldest first."""
+        self.acks: dict[int, FrameAck] = {}
+        """The answer to each held frame's push, replayed on a repeated frame_idx."""
+        self.snapshot: tuple[list[int], int | None, int] = ([], None, 0)
+        """(held, last_frame_idx, the stream's frames_seen), swapped in whole after each frame: ``info``
+        reads it from the event loop without waiting for a worker that holds ``mutex``."""
+
+    @property
+    def window(self) -> int:
+        return self.stream.window
+
+    def expires_at(self, max_lifetime_s: float) -> float:
+        return min(self.last_used + self.idle_ttl_s, self.created_at + max_lifetime_s)
+
+    def expiry_reason(self, now: float, max_lifetime_s: float) -> str | None:
+        if now >= self.created_at + max_lifetime_s:
+            return LIFETIME
+        if now >= self.last_used + self.idle_ttl_s:
+            return IDLE
+        return None
+
+    @property
+    def center_mode(self) -> str:
+        """How the domain is placed: "fixed" (a client's centre, or a fixed-anchor model) or "observed"."""
+        return "observed" if self.stream.follows else "fixed"
+
+    def info(self, max_lifetime_s: float, model_id: str) -> SessionInfo:
+        """The session's state (event loop: reads the snapshot, never waits for a worker)."""
+        held, last, seen = self.snapshot
+        pose = self.stream.sensor_pose
+        return SessionInfo(
+            id=self.id,
+            window=self.window,
+            frames_held=len(held),
+            frames_seen=seen,
+            last_frame_idx=last,
+            frame_indices=list(held),
+            center=[float(v) for v in self.stream.center],
+            center_mode=self.center_mode,
+            reanchors=int(self.stream.reanchors),
+            sensor_pose=None if pose is None else pose.tolist(),
+            idle_ttl_s=self.idle_ttl_s,
+            created_at=iso(self.created_at),
+            last_used_at=iso(self.last_used),
+            expires_at=iso(self.expires_at(max_lifetime_s)),
+            model_id=model_id,
+        )
+
+    # ---- frames (worker) -----------------------------------------------------------------------------
+
+    def classify(self, frame_idx: int | None) -> tuple[str, int]:
+        """("new" | "replay" | "stale", the index the frame gets)."""
+        if frame_idx is None:
+            return "new", 0 if self.last_frame_idx is None else self.last_frame_idx + 1
+        if frame_idx in self.acks:
+            return "replay", frame_idx
+        if self.last_frame_idx is not None and frame_idx <= self.last_frame_idx:
+            return "stale", frame_idx
+        return "new", frame_idx
+
+    def push(
+        self,
+        points: np.ndarray,
+        frame_idx: int | None,
+        sensor_pose: np.ndarray | None,
+        max_points: int,
+        *,
+        timings: Timings,
+    ) -> tuple[FrameAck, bool]:
+        """Validate one cloud (N, 3) meters (in the sensor's frame of ``sensor_pose``, default the
+        session's), then append it as frame ``frame_idx`` (default last + 1) or replay that frame's
+        answer; (the answer, whether it was replayed). Nothing changes unless the frame is accepted: the
+        engine validates the cloud before the index is looked at, and fully before the window changes."""
+        world = self.stream.to_world(points, sensor_pose, max_points)
+        kind, idx = self.classify(frame_idx)
+        if kind == "replay":
+            return self.acks[idx], True
+        if kind == "stale":
+            raise Problem(
+                409,
+                "stale-frame",
+                "Frame out of order",
+                f"frame_idx {idx} is older than the session's last frame {self.last_frame_idx}; "
+                "frames must arrive in increasing frame_idx order (a repeat of a frame still in "
+                "the window is replayed)",
+                last_frame_idx=self.last_frame_idx,
+            )
+        with timings.stage("encode"):
+            prepared = self.stream.add_world(world)
+        if len(self.held) == self.held.maxlen:
+            self.acks.pop(self.held[0], None)
+        self.held.append(idx)
+        self.last_frame_idx = idx
+        self.snapshot = (list(self.held), idx, self.stream.frames_seen)
+        ack = FrameAck(
+            session_id=self.id,
+            frame_idx=idx,
+            frames_held=len(self.held),
+            window=self.window,
+            frames_seen=self.stream.frames_seen,
+            points_received=prepared.n_input,
+            points_inside=prepared.n_inside,
+        )
+        self.acks[idx] = ack
+        return ack, False
+
+    # ---- answers (worker) ----------------------------------------------------------------------------
+
+    def _newest(self) -> int:
+        """The newest frame's index; 409 before the first frame."""
+        if self.last_frame_idx is None:
+            raise no_frames(self.id)
+        return self.last_frame_idx
+
+    def mesh(
+        self, resolution: int, method: str, fmt: str, *, timings: Timings
+    ) -> tuple[Reconstruction, bytes, int]:
+        """The current window's surface (world meters, with its residual), its file in ``fmt`` and the
+        newest frame's index; the surface and its files are cached until the next frame."""
+        idx = self._newest()
+        rec = self.stream.mesh(resolution, method, timings)
+        return rec, rec.file(fmt, timings), idx
+
+    def sdf_grid(self, resolution: int, *, timings: Timings) -> tuple[Grid, int, Residual]:
+        """The current window's SDF on a ``resolution``^3 lattice over the domain (meters), the newest
+        frame's index and the window's observation residual."""
+        idx = self._newest()
+        with timings.stage("sdf_grid"):
+            grid = self.stream.field().grid(resolution)
+        return grid, idx, self.stream.residual()
+
+    def sdf(
+        self, points: np.ndarray, max_points: int, *, timings: Timings
+    ) -> tuple[SdfValues, int, Residual]:
+        """Signed distances (meters) of the current window's SDF at (Q, 3) world points (validated by
+        the engine, at most ``max_points``), the newest frame's index and the window's residual."""
+        idx = self._newest()
+        with timings.stage("query"):
+            values = self.stream.field().query(points, max_points)
+        return values, idx, self.stream.residual()
+
+
+__all__ = ["DELETED", "END_REASONS", "EVICTED", "IDLE", "LIFETIME", "Session", "iso", "no_frames"]

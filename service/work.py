@@ -1,0 +1,98 @@
+"""``Work``: the one way a route runs work. A route gets one per request from a dependency
+(``parco.service.routes.deps``) and calls it instead of doing its own plumbing::
+
+    rec, data, idx = await work.run(Session.mesh, resolution, method, format)
+
+``run`` admits the request (503 past ``max_in_flight``), queues it on its session (429 past
+``max_pending_per_session``, 410 if the session ended meanwhile; a success marks the session used),
+runs ``fn(session, *args, timings=...)`` on a worker thread under the session's lock (``fn(*args,
+timings=...)`` for work without a session), and maps the engine's typed input errors to problems
+(``parco.service.errors.from_engine``). A route with a body holds the admission over the read as well::
+
+    async with work:
+        body = await work.parse(read_points, request, limit, max_body_bytes)
+        ack, replayed = await work.run(Session.push, body.points, ...)
+
+Every stage lands in ``work.timings``, the request's one timing record (``Server-Timing``, the stage
+metrics).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar
+
+from parco.service.engine import Engine, InvalidInputError
+from parco.service.errors import from_engine
+from parco.service.session import Session
+from parco.service.settings import Settings
+from parco.service.state import Service
+
+T = TypeVar("T")
+
+
+class Work:
+    """One request's way through admission, its session's queue and lock, and the worker pool."""
+
+    def __init__(self, service: Service, session: Session | None = None):
+        self.service = service
+        self.session = session
+        """The session the work runs on (None: stateless work, e.g. ``/v1/reconstruct``)."""
+        self.timings = service.timings()
+        """The request's timing record."""
+        self._admission: contextlib.AsyncExitStack | None = None
+
+    @property
+    def settings(self) -> Settings:
+        return self.service.settings
+
+    @property
+    def engine(self) -> Engine:
+        """The loaded engine (the dependency that made this ``Work`` answered 503 before it was)."""
+        assert self.service.engine is not None
+        return self.service.engine
+
+    async def __aenter__(self) -> Work:
+        """Admit the request (503 past ``max_in_flight``) until the block ends."""
+        stack = contextlib.AsyncExitStack()
+        await stack.enter_async_context(self.service.pool.admit())
+        self._admission = stack
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        stack, self._admission = self._admission, None
+        if stack is not None:
+            await stack.aclose()
+
+    async def parse(self, read: Callable[..., Awaitable[T]], *args: Any, **kwargs: Any) -> T:
+        """``await read(*args, run=<the worker pool>, **kwargs)``: the body read on the event loop and
+        parsed on a worker (stage ``parse``, kept out of ``Server-Timing``); inside ``async with work``."""
+        assert self._admission is not None, "parse a body inside 'async with work'"
+        with self.timings.stage("parse", in_header=False):
+            return await read(*args, run=self.service.pool.run, **kwargs)
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn([session,] *args, timings=self.timings)`` admitted, queued on the session, under its lock,
+        on a worker thread; the engine's input errors come back as problems."""
+        if self._admission is None:
+            async with self:
+                return await self.run(fn, *args)
+        if self.session is None:
+            return await self._on_worker(fn, *args)
+        async with self.service.store.use(self.session):
+            return await self._on_worker(self._locked, fn, *args)
+
+    def _locked(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        assert self.session is not None
+        with self.session.mutex:
+            return fn(self.session, *args, **kwargs)
+
+    async def _on_worker(self, fn: Callable[..., T], *args: Any) -> T:
+        try:
+            return await self.service.pool.run(fn, *args, timings=self.timings)
+        except InvalidInputError as e:
+            raise from_engine(e) from None
+
+
+__all__ = ["Work"]
