@@ -39,23 +39,14 @@ FALLBACK_DIR = Path("runs/bench-fallback")
 # ----------------------------------------------------------------------------- inputs
 
 
-def rest_band(frame: ModelFrame):
-    """The band at rest as an exact tube, in model units."""
-    from parco.core.tube import Tube
-    from parco.model.data.band import DEFAULT_BAND
-
-    nodes = DEFAULT_BAND.rest_nodes()
-    tube = Tube.from_nodes(nodes, np.full(len(nodes), DEFAULT_BAND.tube_radius))
-    return tube.transformed(frame.scale, np.asarray(frame.center))
-
-
 def band_clouds(frame: ModelFrame, T: int, seed: int = 0, n_surface: int = 4096) -> list[np.ndarray]:
     """T partial observations (world meters) of the band at rest: area-uniform samples of the tube,
     seen from a random side with the training's spherical masks (``mask_augment``)."""
+    from parco.model.data.band import rest_tube
     from parco.model.data.observe import mask_augment
 
     rng = np.random.default_rng(seed)
-    tube = rest_band(frame)  # model units: the masks are sized there
+    tube = rest_tube(frame)  # model units: the masks are sized there
     clouds = []
     for _ in range(T):
         pts, nrm = tube.sample_surface(n_surface, rng)
@@ -70,38 +61,37 @@ def fallback_bundle(out: Path, steps: int = 300) -> str:
     import torch
     from parco.export.onnx_export import export_model
     from parco.model.config import cpu
+    from parco.model.data.band import rest_tube
+    from parco.model.decoder import fit_base_
     from parco.model.network import build_model
 
     frame = ModelFrame()
     cfg = cpu()
     model = build_model(cfg, fit_init=False)
-    dec = model.decoder
     rng = np.random.default_rng(0)
-    tube = rest_band(frame)
+    tube = rest_tube(frame)
     h = frame.half_extent
     surf, _ = tube.sample_surface(20000, rng)
     x = np.concatenate([rng.uniform(-h, h, (20000, 3)), surf + rng.normal(0, 0.05, surf.shape)])
     x_t = torch.from_numpy(x.astype(np.float32))
     y_t = torch.from_numpy(tube.sdf(x).astype(np.float32))
-    zero = torch.zeros(1, cfg.decoder.n_hidden, cfg.decoder.hidden)
-    params = [p for n, p in dec.named_parameters() if not n.startswith("modulators.")]
-    opt = torch.optim.Adam(params, lr=5e-4)
     gen = torch.Generator().manual_seed(0)
+
+    def batches():  # 1024 of the points at a time, drawn with replacement
+        for _ in range(steps):
+            i = torch.randint(0, len(x_t), (1024,), generator=gen)
+            yield x_t[i][None], y_t[i][None]
+
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # on the shared 2-core machine one thread fits ~5x faster than two (measured)
     try:
-        for _ in range(steps):
-            i = torch.randint(0, len(x_t), (1024,), generator=gen)
-            loss = (dec.sdf_shifted(x_t[i][None], zero)[0] - y_t[i]).abs().mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        err = fit_base_(model.decoder, batches(), lr=5e-4)
     finally:
         torch.set_num_threads(threads)
-    export_model(model.eval(), cfg, frame, out, metrics={"fallback_fit_l1": loss.item()})
+    export_model(model.eval(), cfg, frame, out, metrics={"fallback_fit_l1": err})
     return (
         f"fallback: cpu() preset, random init, decoder fitted to the rest band's SDF "
-        f"({steps} steps, L1 {loss.item():.4f} model units)"
+        f"({steps} steps, L1 {err:.4f} model units)"
     )
 
 

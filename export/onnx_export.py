@@ -12,11 +12,13 @@ network is cut where the data rate changes:
 The modulator emits every weight and bias of the window's sine MLP (FiLM shifts already added, omega
 already folded in), so the decoder graphs hold no weights and are the same function for every method:
 ParCo-SDF's shifted SIREN and INR-DOM's hypernetwork SIREN both export through them. The decoder graphs
-call ``parco.model.decoder.siren_sdf`` / ``siren_sdf_and_grad``, the same code training runs.
+call ``parco.model.decoder.siren_sdf`` / ``siren_sdf_and_grad``, the same code training runs. What each
+cut holds is the network's to say (``parco.model.network.Exportable``); this module reads nothing else.
 
 ``manifest.json`` (``parco.core.manifest``) records the config, window, point count, world->model frame,
-domain, versions, the checkpoint's metrics and a sha256 per file. Every export is checked: onnx.checker
-on each graph, then onnxruntime against torch on a random window (max abs SDF difference <= 1e-4).
+the domain (the frame's), versions, the checkpoint's metrics and a sha256 per file. Every export is
+checked: onnx.checker on each graph, then onnxruntime against torch on a random window (max abs SDF
+difference <= 1e-4).
 """
 
 from __future__ import annotations
@@ -41,11 +43,12 @@ from parco.core.manifest import (
     MODULATOR,
     FileEntry,
     Manifest,
-    SirenLayout,
     sha256_file,
 )
 from parco.model.config import ParcoConfig
+from parco.model.data.band import rest_tube
 from parco.model.decoder import siren_sdf, siren_sdf_and_grad
+from parco.model.network import Exportable
 
 PARITY_TOL = 1e-4
 """Max abs SDF difference (model units) allowed between onnxruntime and torch at export."""
@@ -61,7 +64,7 @@ class ExportError(RuntimeError):
 class EncoderGraph(nn.Module):
     """One frame: points (N, 3) model units -> code (d)."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: Exportable):
         super().__init__()
         self.frame_encoder = model.frame_encoder
 
@@ -72,7 +75,7 @@ class EncoderGraph(nn.Module):
 class AggregatorGraph(nn.Module):
     """A window's codes (T', d), oldest first -> z (d) at the newest frame."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: Exportable):
         super().__init__()
         self.model = model
 
@@ -80,36 +83,15 @@ class AggregatorGraph(nn.Module):
         return self.model.aggregate(codes[None])[0]
 
 
-def siren_parameters(model: nn.Module, z: torch.Tensor) -> list[torch.Tensor]:
-    """The window's sine MLP as plain tensors: z (B, d) -> [w0 (B, H, 3), b0 (B, H), ..., w_out (B, 1, H),
-    b_out (B, 1)], omegas folded into the weights. ``siren_sdf`` of these with omegas 1 is ``model.sdf``."""
-    B = z.shape[0]
-    params: list[torch.Tensor] = []
-    if hasattr(model, "decoder"):  # ParCo-SDF: fixed weights, biases shifted by the FiLM modulators
-        dec = model.decoder
-        shifts = dec.shifts(z)  # (B, L, H)
-        for i, (lin, om) in enumerate(zip([dec.first, *dec.hidden], dec.omegas, strict=True)):
-            w = lin.weight if om == 1.0 else om * lin.weight
-            params += [w.expand(B, *w.shape), lin.bias + shifts[:, i]]
-        params += [dec.out.weight.expand(B, 1, -1), dec.out.bias.expand(B, 1)]
-    else:  # INR-DOM: every weight predicted per sample by the hypernetwork
-        layers = model.hyper(z)  # [(W (B, out, in), b (B, 1, out))], output layer last
-        for (w, b), om in zip(layers[:-1], model.hyper.omegas, strict=True):
-            params += [w if om == 1.0 else om * w, b[:, 0]]
-        w_out, b_out = layers[-1]
-        params += [w_out, b_out[:, 0]]
-    return params
-
-
 class ModulatorGraph(nn.Module):
     """z (d) -> the window's SIREN parameters (``SirenLayout.param_names``)."""
 
-    def __init__(self, model: nn.Module):
+    def __init__(self, model: Exportable):
         super().__init__()
         self.model = model
 
     def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return tuple(p[0] for p in siren_parameters(self.model, z[None]))
+        return tuple(p[0] for p in self.model.siren_parameters(z[None]))
 
 
 def _split_params(params: tuple[torch.Tensor, ...]):
@@ -133,19 +115,6 @@ class DecoderGradGraph(nn.Module):
     def forward(self, points: torch.Tensor, *params: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         f, g = siren_sdf_and_grad(points[None], *_split_params(params))
         return f[0], g[0]
-
-
-def siren_layout(model: nn.Module, code_dim: int) -> SirenLayout:
-    with torch.no_grad():
-        params = siren_parameters(model, torch.zeros(1, code_dim))
-    n = (len(params) - 2) // 2
-    names = [s for i in range(n) for s in (f"w{i}", f"b{i}")] + ["w_out", "b_out"]
-    return SirenLayout(
-        n_layers=n,
-        hidden=int(params[1].shape[-1]),
-        param_names=names,
-        param_shapes=[list(p.shape[1:]) for p in params],
-    )
 
 
 # ----------------------------------------------------------------------------- export
@@ -193,17 +162,16 @@ def _export_graph(
         )
 
 
-def _random_window(cfg: ParcoConfig, gen: torch.Generator) -> torch.Tensor:
-    """(T, N, 3) noisy points of the rest band (a torus in model units) for the export self-check."""
+def _random_window(cfg: ParcoConfig, frame: ModelFrame, rng: np.random.Generator) -> torch.Tensor:
+    """(T, N, 3) noisy points of the band at rest (``rest_tube``, model units) for the export self-check."""
     T, N = cfg.data.window, cfg.data.points_per_frame
-    u, v = (torch.rand(T, N, generator=gen) * 2 * torch.pi for _ in range(2))
-    n = torch.stack([torch.cos(u) * torch.cos(v), torch.sin(u) * torch.cos(v), torch.sin(v)], -1)
-    c = torch.stack([torch.cos(u), torch.sin(u), torch.zeros_like(u)], -1) * 0.5
-    return c + n * 0.167 + 0.01 * torch.randn(T, N, 3, generator=gen)
+    pts, _ = rest_tube(frame).sample_surface(T * N, rng)
+    pts = pts + 0.01 * rng.standard_normal(pts.shape)
+    return torch.from_numpy(pts.reshape(T, N, 3).astype(np.float32))
 
 
 def check_bundle(
-    model: nn.Module, cfg: ParcoConfig, out: Path, manifest: Manifest, n_queries: int = 4096, seed: int = 0
+    model: Exportable, cfg: ParcoConfig, out: Path, manifest: Manifest, n_queries: int = 4096, seed: int = 0
 ) -> dict[str, float]:
     """onnx.checker on every graph, then onnxruntime vs torch on a random window; returns the max abs
     differences and raises ExportError if the SDF differs by more than ``PARITY_TOL``."""
@@ -214,12 +182,12 @@ def check_bundle(
     for role, entry in manifest.files.items():
         onnx.checker.check_model(onnx.load(str(out / entry.path)), full_check=True)
         sessions[role] = ort.InferenceSession(str(out / entry.path), providers=["CPUExecutionProvider"])
+    frame = ModelFrame.from_dict(manifest.frame)
+    window = _random_window(cfg, frame, np.random.default_rng(seed))  # (T, N, 3)
     gen = torch.Generator().manual_seed(seed)
-    window = _random_window(cfg, gen)  # (T, N, 3)
-    h = manifest.domain["half_extent"]
-    x = (torch.rand(n_queries, 3, generator=gen) * 2 - 1) * h  # (Q, 3)
+    x = (torch.rand(n_queries, 3, generator=gen) * 2 - 1) * frame.half_extent  # (Q, 3)
     with torch.no_grad():
-        codes_t = model.encode_frames(window[None])[0]  # (T, d)
+        codes_t = model.frame_encoder(window)  # (T, d)
         z_t = model.aggregate(codes_t[None])[0]
         f_t, g_t = model.sdf_and_grad(x[None], z_t[None])
     codes = np.stack([sessions[ENCODER].run(None, {"points": w.numpy()})[0] for w in window])
@@ -245,7 +213,7 @@ def check_bundle(
 
 
 def export_model(
-    model: nn.Module,
+    model: Exportable,
     cfg: ParcoConfig,
     frame: ModelFrame,
     out: str | Path,
@@ -254,20 +222,19 @@ def export_model(
     opset: int = DEFAULT_OPSET,
     check: bool = True,
 ) -> Manifest:
-    """Write the five graphs and ``manifest.json`` for ``model`` into ``out``; returns the manifest."""
+    """Write the five graphs and ``manifest.json`` for ``model`` into ``out``; returns the manifest.
+    The manifest's domain is ``frame``'s (the one the model was trained in)."""
     import onnx
 
     if opset < 17:
         raise ValueError(f"opset must be >= 17, got {opset}")
-    if abs(frame.half_extent - cfg.data.domain_half_extent) > 1e-9:
-        raise ValueError(
-            f"frame half extent {frame.half_extent} != config's domain {cfg.data.domain_half_extent}"
-        )
+    if not isinstance(model, Exportable):
+        raise TypeError(f"{type(model).__name__} is not an Exportable network")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model = model.eval()
     d, T, N = cfg.encoder.code_dim, cfg.data.window, cfg.data.points_per_frame
-    layout = siren_layout(model, d)
+    layout = model.siren_layout()
     cloud = torch.rand(N, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1  # tracing input
     with torch.no_grad():
         z0 = torch.zeros(d)
@@ -428,6 +395,4 @@ __all__ = [
     "check_bundle",
     "export_checkpoint",
     "export_model",
-    "siren_layout",
-    "siren_parameters",
 ]

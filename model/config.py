@@ -5,6 +5,12 @@ them all and travels inside every checkpoint (``to_dict``/``from_dict``), so exp
 rebuild the exact model without the training script. Presets are whole objects (``paper()``,
 ``cpu()``); command-line tweaks go through ``apply_overrides``, which rejects unknown or mistyped keys.
 
+One pydantic ``TypeAdapter`` over these (standard-library) dataclasses does the (de)serialising and
+the type checks, the same way for a checkpoint's saved config and for ``key=value`` overrides: what
+stays here is only the dotted-key plumbing and the wording of the errors ("did you mean ...").
+The model domain is not a config field: it is the ``ModelFrame``'s (``half_extent``), which travels
+from the dataset through the checkpoint into the manifest.
+
 This module never imports torch: the service and the data engine may read a config too.
 """
 
@@ -12,15 +18,32 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import json
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args, get_origin, get_type_hints
+from typing import Annotated, Any, Literal, get_args
+
+from pydantic import BeforeValidator, ConfigDict, TypeAdapter, ValidationError, with_config
 
 Method = Literal["parco", "parco_no_temporal", "inr_dom"]
 METHODS: tuple[str, ...] = get_args(Method)
 
 
+def _comma_separated(v: Any) -> Any:
+    """``"16,16,32"`` (or ``"(16, 16, 32)"``) -> ``["16", "16", "32"]``, for tuple fields set on the
+    command line; anything else passes through to pydantic unchanged."""
+    if isinstance(v, str):
+        return [s.strip() for s in v.strip("()[] ").split(",") if s.strip()]
+    return v
+
+
+Widths = Annotated[tuple[int, ...], BeforeValidator(_comma_separated)]
+"""Layer widths: a tuple of ints, given as a list in a saved config or ``32,32,64`` in an override."""
+
+_STRICT_KEYS = with_config(ConfigDict(extra="forbid"))
+"""Unknown keys in a saved config or an override are errors, at every level."""
+
+
+@_STRICT_KEYS
 @dataclass
 class EncoderConfig:
     """Per-observation encoder: learnable Fourier features, then a DGCNN, then global pooling."""
@@ -31,7 +54,7 @@ class EncoderConfig:
     """Std of the Gaussian init of B, in cycles per model unit (ours; the paper gives no value)."""
     k: int = 20
     """Neighbours per point in each EdgeConv k-NN graph (DGCNN default 20); needs points >= k."""
-    edge_widths: tuple[int, ...] = (64, 64, 128, 256)
+    edge_widths: Widths = (64, 64, 128, 256)
     """Output width of each EdgeConv layer (DGCNN classification widths)."""
     first_graph: Literal["xyz", "features"] = "xyz"
     """Space of the first k-NN graph: raw coordinates (as DGCNN's first layer) or the Fourier features."""
@@ -47,6 +70,7 @@ class EncoderConfig:
     """Latent dimensionality d of a frame code and of z^t (the paper does not give d)."""
 
 
+@_STRICT_KEYS
 @dataclass
 class AggregatorConfig:
     """Self-attention over the window's stacked frame codes; the output at the newest frame is z^t."""
@@ -67,6 +91,7 @@ class AggregatorConfig:
     """Mask attention so a frame only sees older frames (changes only intermediate layers' outputs)."""
 
 
+@_STRICT_KEYS
 @dataclass
 class DecoderConfig:
     """FiLM (shift-only) conditioned SIREN: omega_0 on the first layer only, linear output."""
@@ -91,13 +116,14 @@ class DecoderConfig:
     """Adam steps of that sphere fit (about 10 s on 2 CPU cores)."""
 
 
+@_STRICT_KEYS
 @dataclass
 class InrDomConfig:
     """Our re-implementation of the INR-DOM baseline: hypernetwork-predicted SIREN + skeleton loss."""
 
     encoder: Literal["dgcnn", "pointnet"] = "dgcnn"
     """Single-frame encoder: the same DGCNN as ParCo-SDF (its EncoderConfig), or a PointNet."""
-    pointnet_widths: tuple[int, ...] = (64, 128, 256)
+    pointnet_widths: Widths = (64, 128, 256)
     """Pointwise MLP widths of the PointNet encoder (encoder == "pointnet")."""
     siren_hidden: int = 128
     """Width of the predicted SIREN's hidden layers."""
@@ -117,6 +143,7 @@ class InrDomConfig:
     """Heads' weight std relative to each layer's SIREN scale: at init z moves the SIREN init this much."""
 
 
+@_STRICT_KEYS
 @dataclass
 class LossConfig:
     """Weights of L = L_surface + lambda_eik L_eik + lambda_z L_z (+ our optional additions)."""
@@ -141,6 +168,7 @@ class LossConfig:
     """INR-DOM only: weight of Focal(f(c_i), -r_i) at centerline samples c_i with tube radius r_i."""
 
 
+@_STRICT_KEYS
 @dataclass
 class DataConfig:
     """What one training sample holds; produced by the data pipeline, consumed by the losses."""
@@ -160,8 +188,6 @@ class DataConfig:
     chord_share: float = 0.0
     """Ours: share of the off-surface queries placed on chords between random centerline points (the
     ring's hole, gaps between strands; ``losses.sample_chords``). Needs the exact SDF to be useful."""
-    domain_half_extent: float = 1.6
-    """Half side of the cubic model domain (model units); equals ModelFrame.half_extent."""
     augment_rotate: bool = False
     """Training only: turn each window by a random angle about the vertical axis (ours, not the paper's)."""
     augment_mirror: bool = False
@@ -180,6 +206,7 @@ class DataConfig:
     """Training only: turn each window by a uniformly random 3D rotation (rotation invariance learned)."""
 
 
+@_STRICT_KEYS
 @dataclass
 class TrainConfig:
     """Optimisation and bookkeeping."""
@@ -214,6 +241,7 @@ class TrainConfig:
     """torch.set_num_threads on CPU (0 keeps torch's default)."""
 
 
+@_STRICT_KEYS
 @dataclass
 class ParcoConfig:
     """Everything needed to build, train and rebuild one model."""
@@ -236,15 +264,23 @@ class ParcoConfig:
     """Optimisation."""
 
     def to_dict(self) -> dict[str, Any]:
-        return to_dict(self)
+        """Nested plain dict (tuples become lists) that ``json.dumps`` accepts."""
+        return _ADAPTER.dump_python(self, mode="json")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ParcoConfig:
-        return from_dict(cls, d)
+        """Inverse of ``to_dict``: missing keys take the defaults (configs saved before a field
+        existed), retired keys (``RETIRED``) are dropped; an unknown key raises KeyError and a
+        mistyped value ValueError, each naming the dotted key."""
+        d = {k: dict(v) if isinstance(v, dict) else v for k, v in d.items()}
+        for section, name in RETIRED:
+            if isinstance(d.get(section), dict):
+                d[section].pop(name, None)
+        return _parse(d)
 
     def validate(self) -> ParcoConfig:
-        """Raise ValueError on inconsistent settings; returns self."""
-        _check_literals(self)
+        """Raise ValueError on mistyped or inconsistent settings; returns self."""
+        _parse(dataclasses.asdict(self))  # types and choices, as for a loaded config
         d, a, e = self.data, self.aggregator, self.encoder
         errors = []
         if d.min_window < 1 or d.min_window > d.window:
@@ -265,9 +301,15 @@ class ParcoConfig:
         """A copy for another method, keeping every size."""
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
-        cfg = from_dict(ParcoConfig, to_dict(self))
-        cfg.method = method  # type: ignore[assignment]
-        return cfg
+        return ParcoConfig.from_dict({**self.to_dict(), "method": method})
+
+
+_ADAPTER: TypeAdapter[ParcoConfig] = TypeAdapter(ParcoConfig)
+"""Validates a nested dict into a ``ParcoConfig`` (and dumps one back): the one (de)serialiser."""
+
+RETIRED: tuple[tuple[str, str], ...] = (("data", "domain_half_extent"),)
+"""(section, field) pairs older checkpoints saved that are no longer config fields: the model
+domain is the ``ModelFrame``'s, saved beside the config (it always equalled it, 1.6 model units)."""
 
 
 # ----------------------------------------------------------------------------- presets
@@ -343,131 +385,77 @@ def get_preset(name: str, method: str = "parco") -> ParcoConfig:
     return cfg if method == "parco" else cfg.with_method(method).validate()
 
 
-# ----------------------------------------------------------------------------- (de)serialisation
-
-
-def to_dict(cfg: Any) -> dict[str, Any]:
-    """Nested plain dict (tuples become lists) that ``json.dumps`` accepts."""
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(v):
-            v = to_dict(v)
-        elif isinstance(v, tuple):
-            v = list(v)
-        out[f.name] = v
-    return out
-
-
-def from_dict(cls: type, d: dict[str, Any]) -> Any:
-    """Inverse of ``to_dict``; unknown keys are an error, missing keys take the defaults."""
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(d) - names
-    if unknown:
-        raise KeyError(f"{cls.__name__}: unknown keys {sorted(unknown)}; valid keys are {sorted(names)}")
-    kwargs = {}
-    for name, v in d.items():
-        t = hints[name]
-        if dataclasses.is_dataclass(t):
-            kwargs[name] = from_dict(t, v)
-        elif _is_tuple(t):
-            kwargs[name] = tuple(v)
-        else:
-            kwargs[name] = v
-    return cls(**kwargs)
-
-
-def to_json(cfg: ParcoConfig) -> str:
-    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
-
-
-def from_json(text: str) -> ParcoConfig:
-    return from_dict(ParcoConfig, json.loads(text))
-
-
 # ----------------------------------------------------------------------------- overrides
 
 
 def apply_overrides(cfg: ParcoConfig, overrides: typing.Iterable[str]) -> ParcoConfig:
     """A copy of ``cfg`` with ``"section.field=value"`` overrides applied (``"method=inr_dom"`` at top level).
 
-    Values are parsed by the field's type: ints, floats, booleans (true/false/1/0/yes/no), tuples as
-    comma-separated ints (``encoder.edge_widths=32,32,64``), and strings checked against the field's
-    allowed choices. Unknown sections or fields, and unparsable values, raise ValueError naming them.
+    Values are parsed by the field's type (pydantic's lax mode): ints, floats, booleans
+    (true/false/1/0/yes/no/on/off), tuples as comma-separated ints (``encoder.edge_widths=32,32,64``),
+    and strings checked against the field's allowed choices. Unknown sections or fields, and
+    unparsable values, raise ValueError naming them.
     """
-    cfg = from_dict(ParcoConfig, to_dict(cfg))
+    tree = cfg.to_dict()
+    keys: dict[tuple[str, ...], str] = {}
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r} is not of the form key=value")
         key, raw = (s.strip() for s in item.split("=", 1))
-        parts = key.split(".")
-        target: Any = cfg
-        for depth, part in enumerate(parts):
-            valid = [f.name for f in dataclasses.fields(target)]
-            if part not in valid:
-                where = ".".join(parts[:depth]) or "top level"
-                hint = difflib.get_close_matches(part, valid, n=1)
-                sugg = f" (did you mean {hint[0]!r}?)" if hint else ""
-                raise ValueError(
-                    f"unknown config key {key!r}: no field {part!r} at {where}{sugg}; valid: {valid}"
-                )
-            if depth < len(parts) - 1:
-                target = getattr(target, part)
-                if not dataclasses.is_dataclass(target):
-                    raise ValueError(f"config key {key!r}: {'.'.join(parts[: depth + 1])} is not a section")
-        name = parts[-1]
-        t = get_type_hints(type(target))[name]
-        if dataclasses.is_dataclass(t):
+        *sections, name = parts = tuple(key.split("."))
+        node = tree
+        for depth, part in enumerate(sections):
+            node = node.setdefault(part, {})  # an unknown section is reported by the validation
+            if not isinstance(node, dict):
+                raise ValueError(f"config key {key!r}: {'.'.join(parts[: depth + 1])} is not a section")
+        if isinstance(node.get(name), dict):
             raise ValueError(f"config key {key!r} is a section; set one of its fields instead")
-        setattr(target, name, _parse(key, raw, t))
-    return cfg.validate()
+        node[name] = raw
+        keys[parts] = key
+    return _parse(tree, keys).validate()
 
 
-def _is_tuple(t: Any) -> bool:
-    return t is tuple or get_origin(t) is tuple
-
-
-def _parse(key: str, raw: str, t: Any) -> Any:
+def _parse(d: dict[str, Any], keys: dict[tuple[str, ...], str] | None = None) -> ParcoConfig:
+    """``_ADAPTER.validate_python`` with its errors in our words. ``keys``: the override behind each
+    dotted path, so an error names what the user typed."""
     try:
-        if get_origin(t) is Literal:
-            if raw not in get_args(t):
-                raise ValueError(f"expected one of {list(get_args(t))}")
-            return raw
-        if _is_tuple(t):
-            items = [s for s in raw.strip("()[] ").split(",") if s.strip()]
-            return tuple(int(s) for s in items)
-        if t is bool:
-            low = raw.lower()
-            if low in ("true", "1", "yes", "on"):
-                return True
-            if low in ("false", "0", "no", "off"):
-                return False
-            raise ValueError("expected a boolean (true/false)")
-        if t is int:
-            return int(raw)
-        if t is float:
-            return float(raw)
-        if t is str:
-            return raw
-    except ValueError as e:
-        raise ValueError(f"bad value {raw!r} for config key {key!r}: {e}") from None
-    raise ValueError(f"config key {key!r} has an unsupported type {t!r}")
+        return _ADAPTER.validate_python(d)
+    except ValidationError as e:
+        unknown, messages = False, []
+        for err in e.errors():
+            loc = tuple(str(p) for p in err["loc"])
+            key = next(
+                (k for parts, k in (keys or {}).items() if loc[: len(parts)] == parts[: len(loc)]),
+                ".".join(loc),
+            )
+            if err["type"] in ("unexpected_keyword_argument", "extra_forbidden"):
+                unknown = True
+                valid = _field_names(loc[:-1])
+                hint = difflib.get_close_matches(loc[-1], valid, n=1)
+                sugg = f" (did you mean {hint[0]!r}?)" if hint else ""
+                where = ".".join(loc[:-1]) or "top level"
+                messages.append(
+                    f"unknown config key {key!r}: no field {loc[-1]!r} at {where}{sugg}; valid: {valid}"
+                )
+            else:
+                literal = err["type"] == "literal_error"
+                why = f"expected one of {err['ctx']['expected']}" if literal else err["msg"]
+                messages.append(f"bad value {err['input']!r} for config key {key!r}: {why}")
+        raise (KeyError if unknown and keys is None else ValueError)("; ".join(messages)) from None
 
 
-def _check_literals(cfg: Any) -> None:
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        t = get_type_hints(type(cfg))[f.name]
-        if dataclasses.is_dataclass(v):
-            _check_literals(v)
-        elif get_origin(t) is Literal and v not in get_args(t):
-            raise ValueError(f"{type(cfg).__name__}.{f.name}={v!r}: expected one of {list(get_args(t))}")
+def _field_names(section: tuple[str, ...]) -> list[str]:
+    """Field names of the config dataclass at a dotted path (the top level for ``()``)."""
+    cls: Any = ParcoConfig
+    for part in section:
+        cls = typing.get_type_hints(cls)[part]
+    return [f.name for f in dataclasses.fields(cls)]
 
 
 __all__ = [
     "METHODS",
     "PRESETS",
+    "RETIRED",
     "AggregatorConfig",
     "DataConfig",
     "DecoderConfig",
@@ -477,11 +465,8 @@ __all__ = [
     "ParcoConfig",
     "TrainConfig",
     "apply_overrides",
+    "broad",
     "cpu",
-    "from_dict",
-    "from_json",
     "get_preset",
     "paper",
-    "to_dict",
-    "to_json",
 ]

@@ -10,9 +10,11 @@ a plain graph that a single ``backward`` differentiates (about 20% faster on CPU
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator
 
 import torch
 import torch.nn as nn
+from parco.core.frames import DEFAULT_FRAME
 from parco.model.config import DecoderConfig
 
 
@@ -158,15 +160,64 @@ class FiLMSiren(nn.Module):
         w, b = self._layers(self.shifts(z))
         return siren_sdf_and_grad(x, w, b, self.out.weight, self.out.bias, self.omegas)
 
+    def siren_parameters(self, z: torch.Tensor) -> list[torch.Tensor]:
+        """z (B, d) -> [w0 (B, H, 3), b0 (B, H), ..., w_out (B, 1, H), b_out (B, 1)]: the fixed weights
+        (omega_0 folded into the first) and the biases shifted by the FiLM modulators, so that
+        ``siren_sdf`` of these with omegas 1 is ``sdf(x, z)``."""
+        B = z.shape[0]
+        shifts = self.shifts(z)  # (B, L, H)
+        params: list[torch.Tensor] = []
+        for i, (lin, om) in enumerate(zip([self.first, *self.hidden], self.omegas, strict=True)):
+            w = lin.weight if om == 1.0 else om * lin.weight
+            params += [w.expand(B, *w.shape), lin.bias + shifts[:, i]]
+        return [*params, self.out.weight.expand(B, 1, -1), self.out.bias.expand(B, 1)]
+
     def forward(self, x: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.sdf(x, z)
+
+
+def fit_base_(
+    net: nn.Module, batches: Iterable[tuple[torch.Tensor, torch.Tensor]], lr: float = 1e-4
+) -> float:
+    """Fit a SIREN's unconditioned field to target values, in place: one Adam step on
+    ``net.base_parameters()`` per batch of points x (1, n, 3) and target SDF values y (1, n), model
+    units, minimising the plain L1 mean |base_sdf(x) - y| (no gradients needed).
+
+    ``net`` exposes ``base_sdf(x)`` and ``base_parameters()``: the FiLM-SIREN (modulators untouched)
+    and INR-DOM's hypernetwork (the SIREN its heads predict for a zero trunk output) both do.
+    Returns the last batch's mean absolute error.
+    """
+    opt = torch.optim.Adam(net.base_parameters(), lr=lr)
+    err = float("nan")
+    with torch.enable_grad():
+        for x, y in batches:
+            loss = (net.base_sdf(x) - y).abs().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            err = loss.item()
+    return err
+
+
+def sphere_batches(
+    radius: float, steps: int, half_extent: float, n_points: int, gen: torch.Generator
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    """``steps`` batches (x (1, n, 3), |x| - radius): half the points uniform in the domain
+    [-half_extent, half_extent]^3, half within about 0.1 of the sphere (model units)."""
+    for _ in range(steps):
+        uni = (torch.rand(n_points // 2, 3, generator=gen) * 2 - 1) * half_extent
+        d = torch.randn(n_points - n_points // 2, 3, generator=gen)
+        d = d / d.norm(dim=-1, keepdim=True)
+        near = d * (radius + 0.1 * torch.randn(d.shape[0], 1, generator=gen))
+        x = torch.cat([uni, near])[None]  # (1, n, 3)
+        yield x, x.norm(dim=-1) - radius
 
 
 def fit_sphere_(
     net: nn.Module,
     radius: float,
     steps: int,
-    half_extent: float = 1.6,
+    half_extent: float = DEFAULT_FRAME.half_extent,
     n_points: int = 2048,
     lr: float = 1e-4,
     seed: int = 0,
@@ -175,26 +226,9 @@ def fit_sphere_(
 
     The SIREN init is a random field of unit scale with zero crossings everywhere in the domain; the
     paper's losses (no off-surface term) remove them only slowly. Starting from a sphere SDF -- positive
-    far out, unit gradient -- gives the Eikonal term a sane field to keep. Plain L1 on values (no
-    gradients needed), half the points uniform in the domain and half within 0.1 of the sphere.
-
-    ``net`` exposes ``base_sdf(x)`` and ``base_parameters()``: the FiLM-SIREN (modulators untouched)
-    and INR-DOM's hypernetwork (the SIREN its heads predict for a zero trunk output) both do, so the
-    methods start from the same field. Returns the final mean absolute error.
+    far out, unit gradient -- gives the Eikonal term a sane field to keep. ``fit_base_`` on
+    ``sphere_batches``, so every method (see ``fit_base_``) starts from the same field. Returns the
+    final mean absolute error.
     """
     gen = torch.Generator().manual_seed(seed)
-    opt = torch.optim.Adam(net.base_parameters(), lr=lr)
-    err = float("nan")
-    with torch.enable_grad():
-        for _ in range(steps):
-            uni = (torch.rand(n_points // 2, 3, generator=gen) * 2 - 1) * half_extent
-            d = torch.randn(n_points - n_points // 2, 3, generator=gen)
-            d = d / d.norm(dim=-1, keepdim=True)
-            near = d * (radius + 0.1 * torch.randn(d.shape[0], 1, generator=gen))
-            x = torch.cat([uni, near])[None]  # (1, n, 3)
-            loss = (net.base_sdf(x) - (x.norm(dim=-1) - radius)).abs().mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            err = loss.item()
-    return err
+    return fit_base_(net, sphere_batches(radius, steps, half_extent, n_points, gen), lr)

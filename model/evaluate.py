@@ -20,7 +20,6 @@ Writes ``frames.csv`` (one row per method, observation kind and frame), ``summar
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -103,7 +102,7 @@ def evaluate(
         method = mcfg.method
         summary["methods"][method] = {"checkpoint": str(ckpt), "step": blob["step"]}
         for kind in cfg.observations:
-            wcfg = dataclasses.replace(window_config(mcfg, kind), surface_points=16, stride=cfg.stride)
+            wcfg = window_config(mcfg, kind, surface_points=16, stride=cfg.stride)
             ds = WindowDataset(data, "val", wcfg, seed=cfg.seed)
             per = []
             t0 = time.perf_counter()
@@ -149,8 +148,7 @@ def write_error_meshes(
     """A few held-out reconstructions (world meters) coloured by per-vertex error, like the paper's
     qualitative figure: blue = on the true surface, red = 10 mm or more away."""
     out.mkdir(parents=True, exist_ok=True)
-    wcfg = dataclasses.replace(window_config(mcfg, "masking"), surface_points=16)
-    ds = WindowDataset(data, "val", wcfg, seed=cfg.seed)
+    ds = WindowDataset(data, "val", window_config(mcfg, "masking", surface_points=16), seed=cfg.seed)
     for i in np.linspace(0, len(ds) - 1, n).astype(int):
         item = ds[int(i)]
         seq = data.sequences[int(item["sequence"])]

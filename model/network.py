@@ -3,19 +3,68 @@
 Every method exposes the same interface, so training, evaluation and export treat them alike:
 ``encode_frames`` (B, T, N, 3) -> (B, T, d), ``aggregate`` (B, T, d) -> z (B, d), ``encode`` (both,
 computing only what the method uses), ``sdf(x, z)`` (B, Q, 3) x (B, d) -> (B, Q), ``sdf_and_grad`` and
-``forward(obs, queries)``. ``frame_encoder`` is the per-frame module that export turns into ONNX.
+``forward(obs, queries)``. What export needs besides is the ``Exportable`` interface below.
 """
 
 from __future__ import annotations
 
+import abc
+
+import numpy as np
 import torch
 import torch.nn as nn
+from parco.core.frames import DEFAULT_FRAME, ModelFrame
+from parco.core.manifest import SirenLayout
 from parco.model.config import ParcoConfig
+from parco.model.data.band import rest_tube
 from parco.model.decoder import FiLMSiren, fit_sphere_
 from parco.model.encoder import FrameEncoder, TemporalAggregator
 
 
-class ParcoSDF(nn.Module):
+class Exportable(abc.ABC):
+    """What ``parco.export`` reads of a network, and all it reads: the bundle's graphs are cut where
+    the data rate changes (one cloud, one window, one query batch), and each network says what goes
+    into each cut.
+
+    - ``frame_encoder``: the module run once per incoming cloud, points (F, N, 3) model units ->
+      frame codes (F, d);
+    - ``aggregate``: a window's codes -> z, once per window;
+    - ``siren_parameters``: the modulator, z -> every weight and bias of the window's sine MLP;
+    - ``siren_layout``: the names and shapes of those parameters, i.e. the decoder graphs' inputs;
+    - ``sdf_and_grad``: the torch field the exported graphs must reproduce (the export self-check).
+    """
+
+    cfg: ParcoConfig
+    frame_encoder: nn.Module
+
+    @abc.abstractmethod
+    def aggregate(self, codes: torch.Tensor) -> torch.Tensor:
+        """(B, T', d) codes, oldest first -> z (B, d) at the newest frame."""
+
+    @abc.abstractmethod
+    def siren_parameters(self, z: torch.Tensor) -> list[torch.Tensor]:
+        """z (B, d) -> the window's sine MLP as plain tensors [w0 (B, H, 3), b0 (B, H), ...,
+        w_out (B, 1, H), b_out (B, 1)], every omega folded into its weights: ``siren_sdf`` of these
+        with all omegas 1 is ``sdf(x, z)``."""
+
+    @abc.abstractmethod
+    def sdf_and_grad(self, x: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, Q, 3), (B, d) -> f (B, Q), grad_x f (B, Q, 3)."""
+
+    def siren_layout(self) -> SirenLayout:
+        """The layout of ``siren_parameters`` (per sample, batch axis dropped), read off a zero code."""
+        with torch.no_grad():
+            params = self.siren_parameters(torch.zeros(1, self.cfg.encoder.code_dim))
+        n = (len(params) - 2) // 2
+        return SirenLayout(
+            n_layers=n,
+            hidden=int(params[1].shape[-1]),
+            param_names=[s for i in range(n) for s in (f"w{i}", f"b{i}")] + ["w_out", "b_out"],
+            param_shapes=[list(p.shape[1:]) for p in params],
+        )
+
+
+class ParcoSDF(nn.Module, Exportable):
     """Frame encoder + temporal self-attention + FiLM-SIREN.
 
     With ``method == "parco_no_temporal"`` (ParCo-SDF^-T) only the newest frame's code enters the same
@@ -55,16 +104,20 @@ class ParcoSDF(nn.Module):
         """(B, Q, 3), (B, d) -> f (B, Q), grad_x f (B, Q, 3), differentiable for the losses."""
         return self.decoder.sdf_and_grad(x, z)
 
+    def siren_parameters(self, z: torch.Tensor) -> list[torch.Tensor]:
+        """z (B, d) -> the FiLM-shifted SIREN's parameters (``Exportable.siren_parameters``)."""
+        return self.decoder.siren_parameters(z)
+
     def forward(self, obs: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
         """(B, T', N, 3) window, (B, Q, 3) queries -> (B, Q) signed distances."""
         return self.sdf(queries, self.encode(obs))
 
 
-def build_model(cfg: ParcoConfig, fit_init: bool = True) -> nn.Module:
+def build_model(cfg: ParcoConfig, fit_init: bool = True, frame: ModelFrame = DEFAULT_FRAME) -> nn.Module:
     """The network ``cfg.method`` names, seeded from ``cfg.train.seed``.
 
     ``fit_init=False`` skips the sphere pre-fit of ``decoder.init == "sphere"``: pass it when the weights
-    are about to be loaded from a checkpoint anyway.
+    are about to be loaded from a checkpoint anyway. ``frame``: the fit samples its model domain.
     """
     cfg.validate()
     with torch.random.fork_rng(devices=[]):
@@ -82,7 +135,7 @@ def build_model(cfg: ParcoConfig, fit_init: bool = True) -> nn.Module:
             field,
             cfg.decoder.sphere_radius,
             cfg.decoder.sphere_fit_steps,
-            half_extent=cfg.data.domain_half_extent,
+            half_extent=frame.half_extent,
             seed=cfg.train.seed,
         )
     return model
@@ -95,28 +148,23 @@ def count_parameters(model: nn.Module) -> int:
 # ----------------------------------------------------------------------------- step benchmark
 
 
-def _torus_batch(B: int, T: int, N: int, S: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
-    """Random points of a flat torus (R = 0.5, r = 0.167 model units, the rest band) in the shapes of a
-    training batch; the benchmark only needs realistic sizes, not a dataset."""
+def _band_batch(B: int, T: int, N: int, S: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+    """Points of the band at rest (``rest_tube``, model units) in the shapes of a training batch; the
+    benchmark only needs realistic sizes, not a dataset."""
+    tube = rest_tube()
+    obs, _ = tube.sample_surface(B * T * N, rng)
+    surf, nrm = tube.sample_surface(B * S, rng)
 
-    def torus(*shape: int) -> tuple[torch.Tensor, torch.Tensor]:
-        u, v = (torch.rand(*shape, generator=gen) * 2 * torch.pi for _ in range(2))
-        n = torch.stack([torch.cos(u) * torch.cos(v), torch.sin(u) * torch.cos(v), torch.sin(v)], -1)
-        c = torch.stack([torch.cos(u), torch.sin(u), torch.zeros_like(u)], -1) * 0.5
-        return c + n * 0.167, n
+    def batched(a: np.ndarray, *shape: int) -> torch.Tensor:
+        return torch.from_numpy(a.astype(np.float32)).reshape(*shape)
 
-    obs, _ = torus(B, T, N)
-    surf, nrm = torus(B, S)
+    M = len(tube.points)
     return {
-        "observations": obs,
-        "surface_points": surf,
-        "surface_normals": nrm,
-        "centerline": torch.stack(
-            [torch.cos(torch.linspace(0, 6.28, 48)), torch.sin(torch.linspace(0, 6.28, 48)), torch.zeros(48)],
-            -1,
-        ).expand(B, 48, 3)
-        * 0.5,
-        "centerline_radii": torch.full((B, 48), 0.167),
+        "observations": batched(obs, B, T, N, 3),
+        "surface_points": batched(surf, B, S, 3),
+        "surface_normals": batched(nrm, B, S, 3),
+        "centerline": batched(tube.points, 1, M, 3).expand(B, M, 3),
+        "centerline_radii": batched(tube.radii, 1, M).expand(B, M),
     }
 
 
@@ -132,14 +180,13 @@ def benchmark_step(cfg: ParcoConfig, steps: int = 10, warmup: int = 2) -> dict[s
     model = build_model(cfg, fit_init=False)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     gen = torch.Generator().manual_seed(0)
-    d, B = cfg.data, cfg.train.batch
+    rng = np.random.default_rng(0)
+    d, B, h = cfg.data, cfg.train.batch, DEFAULT_FRAME.half_extent
     times = []
     for i in range(warmup + steps):
-        batch = _torus_batch(B, d.window, d.points_per_frame, d.surface_points, gen)
+        batch = _band_batch(B, d.window, d.points_per_frame, d.surface_points, rng)
         t0 = time.perf_counter()
-        off = sample_offsurface(
-            batch["surface_points"], d.offsurface_points, d.domain_half_extent, d.near_std, gen
-        )
+        off = sample_offsurface(batch["surface_points"], d.offsurface_points, h, d.near_std, gen)
         z = model.encode(batch["observations"])
         skel = cfg.method == "inr_dom"
         losses = sdf_losses(

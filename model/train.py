@@ -12,6 +12,7 @@ checkpoint), ``log.jsonl`` (every logged step and validation), ``curve.png``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
@@ -43,12 +44,16 @@ def _resume_key(cfg: ParcoConfig) -> dict[str, Any]:
     return d
 
 
-def window_config(cfg: ParcoConfig, observation: str = "masking", augment: bool = False) -> WindowConfig:
-    """The data layout a config trains on (``augment``: with its training-only symmetry augmentation)."""
+def window_config(
+    cfg: ParcoConfig, observation: str = "masking", augment: bool = False, **changes: Any
+) -> WindowConfig:
+    """The data layout a config trains on (``augment``: with its training-only symmetry augmentation);
+    ``changes`` set other ``WindowConfig`` fields (evaluation's stride and target size). The one
+    mapping from a ``DataConfig`` to the windows, used by training, evaluation and the benchmarks."""
     d = cfg.data
-    return WindowConfig(
+    layout = WindowConfig(
         window=d.window,
-        obs_points=d.points_per_frame,
+        points_per_frame=d.points_per_frame,
         surface_points=d.surface_points,
         observation=observation,
         rotate=augment and d.augment_rotate,
@@ -57,8 +62,8 @@ def window_config(cfg: ParcoConfig, observation: str = "masking", augment: bool 
         canonical=d.canonical,
         anchor_jitter=d.anchor_jitter if augment else 0.0,
         rotate_any=augment and d.augment_rotate_any,
-        domain_half_extent=d.domain_half_extent,
     )
+    return dataclasses.replace(layout, **changes)
 
 
 def lr_at(step: int, cfg: ParcoConfig) -> float:
@@ -92,7 +97,7 @@ class Batches:
         batch = collate([ds[int(i)] for i in idx])
         t_win = int(rng.integers(cfg.data.min_window, cfg.data.window + 1))
         batch["observations"] = batch["observations"][:, -t_win:]  # (B, T', N, 3)
-        return add_queries(batch, cfg, int(rng.integers(2**62)))
+        return add_queries(batch, cfg, ds.data.frame, int(rng.integers(2**62)))
 
     def _work(self, start: int, steps: int) -> None:
         for step in range(start, steps):
@@ -103,17 +108,20 @@ class Batches:
             yield self.q.get()
 
 
-def add_queries(batch: dict[str, torch.Tensor], cfg: ParcoConfig, seed: int) -> dict[str, torch.Tensor]:
-    """Off-surface queries for a batch (and their exact SDF when the loss uses it), seeded."""
+def add_queries(
+    batch: dict[str, torch.Tensor], cfg: ParcoConfig, frame: ModelFrame, seed: int
+) -> dict[str, torch.Tensor]:
+    """Off-surface queries for a batch in ``frame``'s model domain (and their exact SDF when the loss
+    uses it), seeded."""
     gen = torch.Generator().manual_seed(seed)
-    d = cfg.data
+    d, h = cfg.data, frame.half_extent
     n_chord = round(d.chord_share * d.offsurface_points)
     batch["offsurface"] = sample_offsurface(
-        batch["surface_points"], d.offsurface_points - n_chord, d.domain_half_extent, d.near_std, gen
+        batch["surface_points"], d.offsurface_points - n_chord, h, d.near_std, gen
     )
     if n_chord:
         chords = sample_chords(batch["centerline"], n_chord, d.near_std, gen)
-        chords = chords.clamp(-d.domain_half_extent, d.domain_half_extent)
+        chords = chords.clamp(-h, h)
         batch["offsurface"] = torch.cat([batch["offsurface"], chords], dim=1)
     if cfg.loss.lambda_sdf > 0:
         batch["sdf_gt"] = exact_sdf(batch["centerline"], batch["centerline_radii"], batch["offsurface"])
@@ -171,7 +179,8 @@ class Validator:
         self.ds.epoch = 0
         totals: dict[str, float] = {}
         for chunk in np.array_split(self.loss_idx, max(1, len(self.loss_idx) // self.cfg.train.batch)):
-            batch = add_queries(collate([self.ds[int(i)] for i in chunk]), self.cfg, int(chunk[0]))
+            batch = collate([self.ds[int(i)] for i in chunk])
+            batch = add_queries(batch, self.cfg, self.frame, int(chunk[0]))
             losses = compute_losses(model, batch, self.cfg, device)
             for k, v in losses.items():
                 totals[k] = totals.get(k, 0.0) + float(v.detach()) * len(chunk)
@@ -255,7 +264,7 @@ def train(
     # Validation sees what serving sees: camera clouds where the data has them, in the training frame.
     val_kind = "camera" if cfg.data.observation != "masking" else "masking"
     val_ds = WindowDataset(data, "val", window_config(cfg, val_kind), seed=cfg.train.seed + 1)
-    model = build_model(cfg).to(device)
+    model = build_model(cfg, frame=data.frame).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     start, best = 0, math.inf
     log_path = out / "log.jsonl"

@@ -4,7 +4,8 @@ sample, and a skeleton loss tying the SDF to the band's known centerline (``loss
 
 Not the authors' code: sizes and inits are ours (``InrDomConfig``). It exposes the same
 ``encode_frames / aggregate / encode / sdf / sdf_and_grad`` interface as ``ParcoSDF``; ``aggregate``
-returns the newest frame's code, so training and evaluation treat all methods alike.
+returns the newest frame's code, so training and evaluation treat all methods alike, and it is
+``Exportable`` the same way: its hypernetwork is the bundle's modulator.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import torch.nn as nn
 from parco.model.config import InrDomConfig, ParcoConfig
 from parco.model.decoder import siren_sdf, siren_sdf_and_grad
 from parco.model.encoder import FrameEncoder
+from parco.model.network import Exportable
 
 
 class PointNetEncoder(nn.Module):
@@ -100,6 +102,16 @@ class HyperSiren(nn.Module):
         *hidden, (out_w, out_b) = params
         return [w for w, _ in hidden], [b for _, b in hidden], out_w, out_b, self.omegas
 
+    def siren_parameters(self, z: torch.Tensor) -> list[torch.Tensor]:
+        """z (B, d) -> [w0 (B, H, 3), b0 (B, H), ..., w_out (B, 1, H), b_out (B, 1)], every weight
+        predicted per sample and each layer's omega folded into it (``Exportable.siren_parameters``)."""
+        layers = self(z)  # [(W (B, out, in), b (B, 1, out))], output layer last
+        params: list[torch.Tensor] = []
+        for (w, b), om in zip(layers[:-1], self.omegas, strict=True):
+            params += [w if om == 1.0 else om * w, b[:, 0]]
+        w_out, b_out = layers[-1]
+        return [*params, w_out, b_out[:, 0]]
+
     def base_sdf(self, x: torch.Tensor) -> torch.Tensor:
         """The SIREN the heads predict for a zero trunk output (their biases): x (1, Q, 3) -> (1, Q)."""
         return siren_sdf(x, *self.siren(self._unflatten([head.bias[None] for head in self.heads])))
@@ -109,7 +121,7 @@ class HyperSiren(nn.Module):
         return [head.bias for head in self.heads]
 
 
-class InrDom(nn.Module):
+class InrDom(nn.Module, Exportable):
     """Single-frame encoder + hypernetwork SIREN, with the ParcoSDF interface."""
 
     def __init__(self, cfg: ParcoConfig):
@@ -146,6 +158,10 @@ class InrDom(nn.Module):
     def sdf_and_grad(self, x: torch.Tensor, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, Q, 3), (B, d) -> f (B, Q), grad_x f (B, Q, 3)."""
         return siren_sdf_and_grad(x, *self._siren(z))
+
+    def siren_parameters(self, z: torch.Tensor) -> list[torch.Tensor]:
+        """z (B, d) -> the hypernetwork's SIREN for each code (``Exportable.siren_parameters``)."""
+        return self.hyper.siren_parameters(z)
 
     def forward(self, obs: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
         return self.sdf(queries, self.encode(obs))

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from parco.core.frames import DEFAULT_FRAME, ModelFrame
+from parco.core.tube import Tube
 
 
 @dataclass(frozen=True)
@@ -41,3 +43,12 @@ def thinned_radius(stretch: np.ndarray, r0: float) -> np.ndarray:
 
 
 DEFAULT_BAND = BandSpec()
+
+
+def rest_tube(frame: ModelFrame = DEFAULT_FRAME, band: BandSpec = DEFAULT_BAND) -> Tube:
+    """The band at rest, lying flat on the table, as an exact tube in ``frame``'s model units (for
+    the defaults: centerline radius 0.5, tube radius 0.167, centred 0.633 below the model origin).
+    ``rest_tube().sample_surface(n, rng)`` draws area-uniform points of it with their normals."""
+    nodes = band.rest_nodes()
+    tube = Tube.from_nodes(nodes, np.full(len(nodes), band.tube_radius))
+    return tube.transformed(frame.scale, np.asarray(frame.center))

@@ -113,11 +113,6 @@ class DepthCamera:
         right /= norm
         return np.stack([right, np.cross(forward, right), forward], axis=1)
 
-    @property
-    def intrinsics(self) -> np.ndarray:
-        """The 3x3 pinhole matrix K."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
     def to_camera(self, points_world: np.ndarray) -> np.ndarray:
         """(..., 3) world meters -> camera coordinates (z = depth)."""
         return (np.asarray(points_world, dtype=np.float64) - np.asarray(self.eye)) @ self.rotation

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from parco.model.data.actions import ActionKind
 from parco.model.data.dataset import BandDataset
 from parco.model.data.observe import mask_augment
-from parco.model.data.simulator import ActionKind
 
 
 def _scatter(ax, pts: np.ndarray, color, title: str, half: float, s: float = 0.6) -> None:

@@ -19,7 +19,6 @@ from scipy.sparse.csgraph import connected_components
 
 from parco.model.data.actions import (
     ActionConfig,
-    ActionKind,
     GripperTargets,
     episode,
     matrix_rotvec,
@@ -30,7 +29,6 @@ from parco.model.data.band import DEFAULT_BAND, BandSpec, thinned_radius
 from parco.core.frames import DEFAULT_FRAME
 
 __all__ = [
-    "ActionKind",
     "BandSim",
     "SequenceState",
     "SimConfig",

@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
+from parco.model.data.actions import ActionKind
 from parco.model.data.dataset import BandDataset
 from parco.model.data.observe import MaskingConfig, mask_augment
-from parco.model.data.simulator import ActionKind, projected_crossings
+from parco.model.data.simulator import projected_crossings
 
 STRETCH_ELONGATED = 1.10
 

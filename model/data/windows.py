@@ -25,8 +25,8 @@ class WindowConfig:
 
     window: int = 4
     """T: frames per window."""
-    obs_points: int = 512
-    """Points per partial observation fed to the encoder."""
+    points_per_frame: int = 512
+    """Points per partial observation fed to the encoder (``DataConfig.points_per_frame``)."""
     surface_points: int = 2048
     """Complete-cloud points per target (subset of the stored cloud)."""
     observation: str = "masking"
@@ -36,14 +36,13 @@ class WindowConfig:
     """Share of camera windows when ``observation == 'mixed'``."""
     canonical: bool = False
     """Centre the window on ``observation_anchor`` of its newest observation (the engine's canonical
-    frame) and drop points outside the model domain around it, as the engine does."""
+    frame) and drop points outside the model domain around it (the dataset frame's ``half_extent``),
+    as the engine does."""
     anchor_jitter: float = 0.0
     """Training only: move that centre by a uniform offset in a ball of this radius (model units), so
     the network tolerates a streaming session keeping its anchor while the band moves a little."""
     rotate_any: bool = False
     """Turn the whole window by a uniformly random 3D rotation (before anchoring)."""
-    domain_half_extent: float = 1.6
-    """Half side of the model domain (model units), for the canonical crop."""
     stride: int = 1
     """Step between consecutive window ends."""
     min_obs_points: int = 16
@@ -116,7 +115,7 @@ class WindowDataset:
                 while len(pts) < self.cfg.min_obs_points and g >= 0:
                     pts = self.observation(seq, g, rng)
                     g -= 1
-            obs.append(fixed_count(pts, self.cfg.obs_points, rng))
+            obs.append(fixed_count(pts, self.cfg.points_per_frame, rng))
         surf, nrm = seq.surface(t)
         pick = rng.choice(len(surf), size=min(self.cfg.surface_points, len(surf)), replace=False)
         tube = seq.tube(t)
@@ -157,7 +156,7 @@ class WindowDataset:
         if cfg.anchor_jitter > 0:
             v = rng.normal(size=3)
             centre = centre + v / np.linalg.norm(v) * cfg.anchor_jitter * rng.uniform() ** (1 / 3)
-        h = cfg.domain_half_extent
+        h = self.data.frame.half_extent
         obs, last_good = [], None
         for pts in raw:
             pts = pts - centre
@@ -169,7 +168,7 @@ class WindowDataset:
                 pts = last_good
             elif not len(pts):
                 pts = np.zeros((1, 3))  # nothing seen at all: the encoder gets one point at the anchor
-            obs.append(fixed_count(pts, cfg.obs_points, rng))
+            obs.append(fixed_count(pts, cfg.points_per_frame, rng))
         # Frames before the first usable one repeat it (the engine's windows only hold usable frames).
         first = next((k for k, o in enumerate(obs) if len(np.unique(o, axis=0)) >= cfg.min_obs_points), None)
         if first:

@@ -106,7 +106,9 @@ def test_dynamic_axes(exported):
 def test_onnxruntime_matches_torch_on_data_windows(exported, data, n_points):
     model, _, out, manifest = exported
     s = sessions(out, manifest)
-    windows = WindowDataset(data, "train", WindowConfig(window=4, obs_points=n_points, surface_points=512))
+    windows = WindowDataset(
+        data, "train", WindowConfig(window=4, points_per_frame=n_points, surface_points=512)
+    )
     names = manifest.siren.param_names
     rng = np.random.default_rng(n_points)
     for i, n_frames, n_queries in [(0, 1, 1), (5, 2, 37), (len(windows) - 1, 3, 600), (3, 4, 3000)]:
@@ -156,6 +158,8 @@ def test_export_checkpoint_command_and_inr_dom(tmp_path):
     m = Manifest.read(tmp_path / "b")
     assert m.method == "inr_dom" and m.frame == frame.to_dict() and m.metrics == {"val_cd": 0.25}
     assert m.checkpoint["step"] == 12 and m.checkpoint["sha256"] == sha256_file(ckpt)
+    h = frame.half_extent  # the manifest's domain is the checkpoint's frame's: one source
+    assert m.domain == {"half_extent": h, "min": [-h] * 3, "max": [h] * 3, "units": "model"}
     assert m.export_check["sdf"] <= TOL and m.siren.hidden == 32
     # Re-exporting the same checkpoint gives the same graphs, byte for byte.
     m2 = export_checkpoint(ckpt, tmp_path / "c", check=False)

@@ -1,24 +1,16 @@
-"""Contracts of the temporal geometry encoder, the assembled network and the config presets."""
+"""Contracts of the temporal geometry encoder and the assembled networks (the config's are in
+test_config.py)."""
 
 import dataclasses
-import json
 
 import numpy as np
 import pytest
 import torch
-from parco.model.config import (
-    AggregatorConfig,
-    EncoderConfig,
-    ParcoConfig,
-    apply_overrides,
-    cpu,
-    from_dict,
-    get_preset,
-    paper,
-    to_dict,
-)
+from parco.core.frames import ModelFrame
+from parco.model.config import AggregatorConfig, EncoderConfig, ParcoConfig, apply_overrides, get_preset
+from parco.model.decoder import siren_sdf, siren_sdf_and_grad
 from parco.model.encoder import FourierFeatures, FrameEncoder, TemporalAggregator, gather_max, knn
-from parco.model.network import ParcoSDF, build_model, count_parameters
+from parco.model.network import Exportable, ParcoSDF, build_model, count_parameters
 
 SMALL_ENC = EncoderConfig(k=8, edge_widths=(16, 16, 32), emb_dim=64, head_hidden=64, code_dim=32)
 
@@ -91,36 +83,20 @@ def test_frame_encoder_shape_and_permutation_invariance(first_graph):
 
 
 def test_frame_encoder_exports_to_onnx_with_dynamic_point_count(tmp_path):
+    """The encoder graph the bundle ships (``parco.export``'s own export path), run on other point
+    counts than it was traced with."""
     ort = pytest.importorskip("onnxruntime")
-    torch.manual_seed(0)
-    enc = FrameEncoder(SMALL_ENC)
+    from parco.export.onnx_export import export_model
 
-    class PerFrame(torch.nn.Module):  # points (N, 3) -> code (d), the exported signature
-        def __init__(self):
-            super().__init__()
-            self.enc = enc
-
-        def forward(self, p):
-            return self.enc(p[None])[0]
-
-    wrap = PerFrame().eval()
-    path = tmp_path / "enc.onnx"
-    # The TorchScript exporter, as export/onnx_export.py uses (the dynamo one needs onnxscript).
-    torch.onnx.export(
-        wrap,
-        (torch.rand(50, 3),),
-        str(path),
-        input_names=["p"],
-        output_names=["code"],
-        dynamic_axes={"p": {0: "N"}},
-        opset_version=17,
-        dynamo=False,
-    )
-    sess = ort.InferenceSession(str(path))
+    model = build_model(tiny_cfg(), fit_init=False).eval()
+    manifest = export_model(model, model.cfg, ModelFrame(), tmp_path, check=False)
+    sess = ort.InferenceSession(str(tmp_path / manifest.files["encoder"].path))
     for count in (37, 211):
         p = torch.rand(count, 3) * 3 - 1.5
         out = sess.run(None, {sess.get_inputs()[0].name: p.numpy()})[0]
-        np.testing.assert_allclose(out, wrap(p).detach().numpy(), atol=1e-4)
+        with torch.no_grad():
+            expected = model.frame_encoder(p[None])[0]
+        np.testing.assert_allclose(out, expected.numpy(), atol=1e-4)
 
 
 def test_aggregator_windows_of_every_length_and_end_indexed_positions():
@@ -193,63 +169,25 @@ def test_build_model_runs_the_sphere_init_unless_told_not_to():
     assert ((fitted < 0) == inside).float().mean() > ((bare < 0) == inside).float().mean() + 0.2
 
 
-# ----------------------------------------------------------------------------- config
-
-
-def test_presets_keep_the_paper_decoder_and_loss_weights():
-    for cfg in (paper(), cpu()):
-        d, lo = cfg.decoder, cfg.loss
-        assert (d.hidden, d.n_hidden, d.omega_0, d.mod_hidden, d.mod_layers) == (256, 5, 8.0, 256, 2)
-        weights = (lo.lambda_surface, lo.lambda_normal, lo.lambda_eik, lo.lambda_z, lo.alpha)
-        assert weights == (3000, 50, 50, 1e-3, 2)
-        assert cfg.encoder.n_fourier == 32
-    assert paper().loss.lambda_off == 0 and paper().loss.lambda_sdf == 0
-
-
-def test_config_round_trip_through_json():
-    cfg = apply_overrides(cpu(), ["method=inr_dom", "encoder.edge_widths=8,8", "loss.lambda_off=10"])
-    back = from_dict(ParcoConfig, json.loads(json.dumps(to_dict(cfg))))
-    assert back == cfg
-    assert back.encoder.edge_widths == (8, 8) and isinstance(back.encoder.edge_widths, tuple)
-
-
-def test_overrides_parse_types():
-    cfg = apply_overrides(
-        cpu(),
-        [
-            "train.batch=3",
-            "train.lr=3e-4",
-            "aggregator.causal=true",
-            "aggregator.block=plain",
-            "train.device=cpu",
-        ],
-    )
-    assert cfg.train.batch == 3 and cfg.train.lr == 3e-4 and cfg.aggregator.causal is True
-    assert cfg.aggregator.block == "plain"
-    assert cpu().train.batch != 3  # the preset itself is untouched
-
-
-@pytest.mark.parametrize(
-    "bad,match",
-    [
-        ("train.bach=4", "did you mean 'batch'"),
-        ("trian.batch=4", "no field 'trian'"),
-        ("train.batch=four", "bad value"),
-        ("train.batch", "key=value"),
-        ("aggregator.block=lstm", "expected one of"),
-        ("aggregator.causal=maybe", "boolean"),
-        ("method=pointnet", "expected one of"),
-        ("encoder=3", "is a section"),
-        ("data.min_window=9", "min_window"),
-    ],
-)
-def test_overrides_reject_unknown_and_mistyped_keys(bad, match):
-    with pytest.raises(ValueError, match=match):
-        apply_overrides(cpu(), [bad])
-
-
-def test_from_dict_rejects_unknown_keys():
-    d = to_dict(cpu())
-    d["train"]["bacth"] = 4
-    with pytest.raises(KeyError, match="bacth"):
-        from_dict(ParcoConfig, d)
+@pytest.mark.parametrize("method", ["parco", "parco_no_temporal", "inr_dom"])
+def test_every_network_is_exportable_and_its_siren_parameters_are_its_field(method):
+    """``Exportable.siren_parameters`` (omegas folded in) through the plain sine MLP is the
+    network's own field, and ``siren_layout`` describes those parameters."""
+    torch.manual_seed(0)
+    model = build_model(tiny_cfg(method), fit_init=False)
+    assert isinstance(model, Exportable)
+    z = torch.randn(2, model.cfg.encoder.code_dim)
+    x = torch.rand(2, 50, 3) * 3.2 - 1.6
+    params = model.siren_parameters(z)
+    layout = model.siren_layout()
+    assert len(params) == len(layout.param_names) == 2 * layout.n_layers + 2
+    assert [list(p.shape) for p in params] == [[2, *s] for s in layout.param_shapes]
+    n = layout.n_layers
+    plain = (list(params[0 : 2 * n : 2]), [b[:, None] for b in params[1 : 2 * n : 2]])
+    args = (*plain, params[-2], params[-1][:, None], [1.0] * n)
+    with torch.no_grad():
+        torch.testing.assert_close(siren_sdf(x, *args), model.sdf(x, z), atol=1e-5, rtol=1e-4)
+        f, g = siren_sdf_and_grad(x, *args)
+        f_ref, g_ref = model.sdf_and_grad(x, z)
+    torch.testing.assert_close(f, f_ref, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(g, g_ref, atol=1e-4, rtol=1e-4)

@@ -219,6 +219,7 @@ def test_chord_queries_cross_the_ring_hole():
 
 
 def test_training_queries_include_chords_with_exact_sdf():
+    from parco.core.frames import DEFAULT_FRAME
     from parco.model.config import apply_overrides, get_preset
     from parco.model.train import add_queries
 
@@ -230,7 +231,7 @@ def test_training_queries_include_chords_with_exact_sdf():
         "centerline": ring.clone(),
         "centerline_radii": torch.full((1, 96), 0.1),
     }
-    out = add_queries(batch, cfg, seed=3)
+    out = add_queries(batch, cfg, DEFAULT_FRAME, seed=3)
     assert out["offsurface"].shape == (1, 64, 3) and out["sdf_gt"].shape == (1, 64)
     chords = out["offsurface"][0, -16:]  # the last quarter
     assert (chords[:, :2].norm(dim=-1) < 0.35).any()  # reaches into the hole (tube: 0.4 .. 0.6)

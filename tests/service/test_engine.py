@@ -15,6 +15,7 @@ from parco.core.mesh import Mesh
 from parco.core.metrics import chamfer_distance
 from parco.export.onnx_export import export_model
 from parco.model.config import apply_overrides, cpu
+from parco.model.decoder import fit_base_
 from parco.model.network import build_model
 from parco.service.engine import (
     DEFAULT_MODEL_DIR,
@@ -63,17 +64,9 @@ def fit_to_torus_(model, steps: int = 200) -> float:
     x = np.concatenate([rng.uniform(-1.6, 1.6, (8000, 3)), near + rng.normal(0, 0.03, near.shape)])
     x = x.astype(np.float32)
     xt, yt = torch.from_numpy(x), torch.from_numpy(torus_sdf(x).astype(np.float32))
-    dec = model.decoder
-    zero = torch.zeros(1, dec.cfg.n_hidden, dec.cfg.hidden)
-    opt = torch.optim.Adam([p for n, p in dec.named_parameters() if not n.startswith("modulators.")], lr=1e-3)
     gen = torch.Generator().manual_seed(0)
-    for _ in range(steps):
-        i = torch.randint(0, len(xt), (1024,), generator=gen)
-        loss = (dec.sdf_shifted(xt[i][None], zero)[0] - yt[i]).abs().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    return loss.item()
+    picks = (torch.randint(0, len(xt), (1024,), generator=gen) for _ in range(steps))
+    return fit_base_(model.decoder, ((xt[i][None], yt[i][None]) for i in picks), lr=1e-3)
 
 
 @pytest.fixture(scope="module")

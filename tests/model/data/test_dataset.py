@@ -62,7 +62,7 @@ def test_missing_dataset_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("observation", ["masking", "camera"])
 def test_windows_are_deterministic_and_shaped(tiny, observation):
-    cfg = WindowConfig(window=4, obs_points=128, surface_points=256, observation=observation)
+    cfg = WindowConfig(window=4, points_per_frame=128, surface_points=256, observation=observation)
     ds = WindowDataset(BandDataset(tiny), "val", cfg, seed=3)
     assert len(ds) == 24 - 3
     a, b = ds[5], ds[5]
@@ -87,7 +87,7 @@ def test_camera_windows_need_camera_data(tiny):
 def test_symmetry_augmentation_moves_the_whole_window_consistently(tiny):
     from parco.core.tube import Tube
 
-    base = WindowConfig(window=3, obs_points=128, surface_points=256)
+    base = WindowConfig(window=3, points_per_frame=128, surface_points=256)
     plain = WindowDataset(BandDataset(tiny), "train", base, seed=3)
     aug = WindowDataset(
         BandDataset(tiny), "train", dataclasses.replace(base, rotate=True, mirror=True), seed=3
@@ -189,7 +189,7 @@ def test_canonical_windows_are_centred_rotated_and_exact(broad):
 
     out, _ = broad
     ds = BandDataset(out)
-    cfg = WindowConfig(window=3, obs_points=128, surface_points=256, observation="mixed",
+    cfg = WindowConfig(window=3, points_per_frame=128, surface_points=256, observation="mixed",
                        canonical=True, rotate_any=True)
     wd = WindowDataset(ds, "train", cfg, seed=2)
     kinds = set()
@@ -210,7 +210,7 @@ def test_canonical_windows_are_centred_rotated_and_exact(broad):
         np.testing.assert_allclose(back, seq.tube(int(item["frame"])).points, atol=1e-4)
     assert kinds == {True, False} or len(wd) < 4
     # Without jitter the newest observation's median sits at the origin (up to the crop and resample).
-    plain = WindowDataset(ds, "val", WindowConfig(window=2, obs_points=4096, canonical=True,
+    plain = WindowDataset(ds, "val", WindowConfig(window=2, points_per_frame=4096, canonical=True,
                                                   observation="camera"), seed=0)
     item = plain[0]
     assert np.linalg.norm(observation_anchor(item["observations"][-1])) < 0.05
