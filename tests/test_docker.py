@@ -70,7 +70,8 @@ def context_files(source: str) -> list[str]:
 
 
 def test_the_ignore_matcher_follows_docker_rules():
-    pats = [("**/__pycache__", False), ("*.pt", False), ("tests", False), ("docs", False), ("docs/a.md", True)]
+    pats = [("**/__pycache__", False), ("*.pt", False), ("tests", False), ("docs", False)]
+    pats.append(("docs/a.md", True))
     assert excluded("service/__pycache__/x.pyc", pats) and excluded("model/weights/a.pt", pats) is False
     assert excluded("a.pt", pats) and excluded("tests/x.py", pats) and not excluded("docs/a.md", pats)
     assert not excluded("service/app.py", pats)
@@ -114,11 +115,11 @@ def test_the_image_install_serves_without_torch(tmp_path):
     )
     assert install.returncode == 0, install.stderr[-3000:]
     shutil.rmtree(app)  # the image deletes its build folder: the install must not need it
-    check = subprocess.run(
-        [str(py), "-c", "import parco.service.app, parco.clients, sys; assert 'torch' not in sys.modules; "
-         "import importlib.util as u; print(u.find_spec('torch') is None)"],  # fmt: skip
-        cwd=tmp_path, env=env, capture_output=True, text=True,
-    )  # fmt: skip
+    code = (
+        "import parco.service.app, parco.clients, sys; assert 'torch' not in sys.modules; "
+        "import importlib.util as u; print(u.find_spec('torch') is None)"
+    )
+    check = subprocess.run([str(py), "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert check.returncode == 0 and check.stdout.strip() == "True", check.stderr
     top = {p.name for p in (venv / "lib").glob("python3*/site-packages/*")}
     assert "parco" in top and not top & {"model", "service", "export", "clients", "bench", "core"}
