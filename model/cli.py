@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 
 def _data_generate(args: argparse.Namespace) -> None:
@@ -71,7 +72,8 @@ def _train(args: argparse.Namespace) -> None:
     metrics = train(
         cfg, args.data, out, resume=args.resume, max_minutes=args.max_minutes, progress=not args.quiet
     )
-    print(json.dumps({"out": out, **metrics}, indent=2))
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports for the job
+        print(json.dumps({"out": out, **metrics}, indent=2))
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -132,7 +134,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--out", default=None, help="also write the JSON here")
     s.set_defaults(func=_data_stats)
 
-    t = sub.add_parser("train", help="train ParCo-SDF, its no-temporal ablation or the INR-DOM baseline")
+    t = sub.add_parser(
+        "train",
+        help="train ParCo-SDF, its no-temporal ablation or the INR-DOM baseline",
+        description="Train ParCo-SDF, its no-temporal ablation or the INR-DOM baseline.",
+        epilog="distributed (DDP: gloo on CPU, nccl on CUDA, one GPU per process): "
+        "torchrun --standalone --nproc_per_node=N -m parco.cli train ARGS. The config's train.batch is "
+        "the effective batch, split evenly over the N processes; rank 0 logs, validates and writes "
+        "OUT, in the same format as one process.",
+    )
     t.add_argument("--preset", choices=["cpu", "broad", "paper"], default="cpu", help="named config preset")
     t.add_argument("--method", choices=["parco", "parco_no_temporal", "inr_dom"], default="parco")
     t.add_argument("--data", default="data/default", help="dataset folder")

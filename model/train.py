@@ -8,13 +8,20 @@ reports the loss terms and, on a few windows, the genus match and Chamfer distan
 
 Outputs in ``--out``: ``last.pt`` (resumable), ``best.pt`` (lowest validation Chamfer, a release
 checkpoint), ``log.jsonl`` (every logged step and validation), ``curve.png``.
+
+Under ``torchrun --nproc_per_node=N -m parco.cli train ...`` the same loop runs data-parallel
+(DistributedDataParallel; gloo on CPU, nccl on CUDA with one GPU per process): each rank draws
+``train.batch / N`` windows of its own per step, so the effective batch and the schedule stay the
+config's, and rank 0 alone logs, validates and writes the same files a single process writes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
+import os
 import queue
 import threading
 import time
@@ -24,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from parco.core.frames import ModelFrame
 from parco.core.tube import Tube
 from parco.model.checkpoint import read_checkpoint, save_checkpoint
@@ -32,6 +40,7 @@ from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowConfig, WindowDataset
 from parco.model.losses import sample_chords, sample_offsurface, sdf_losses
 from parco.model.network import build_model, count_parameters
+from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 # Settings a resumed run may change: how long it runs, how often it reports, where it runs.
@@ -80,20 +89,104 @@ def collate(items: list[dict[str, np.ndarray]]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in items[0]}
 
 
-class Batches:
-    """Training batches as a pure function of (seed, step), prepared one step ahead in a thread."""
+@dataclass(frozen=True)
+class Ranks:
+    """This process's place in a ``torchrun`` job: rank 0 of 1 outside one."""
 
-    def __init__(self, ds: WindowDataset, cfg: ParcoConfig, start: int, steps: int):
+    rank: int = 0
+    local_rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the one process that logs, validates and writes checkpoints."""
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            dist.barrier()
+
+    def mean(self, terms: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Scalar terms averaged over the ranks (one all-reduce); as they are in a single process."""
+        if self.world == 1:
+            return terms
+        flat = torch.stack(list(terms.values()))
+        dist.all_reduce(flat)
+        return dict(zip(terms, flat / self.world, strict=True))
+
+    def any(self, flag: bool, device: torch.device) -> bool:
+        """Whether ``flag`` holds on some rank, so every rank takes the same branch."""
+        if self.world == 1:
+            return flag
+        t = torch.tensor(float(flag), device=device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item())
+
+
+def start_distributed(device: torch.device) -> tuple[Ranks, torch.device]:
+    """Join the process group ``torchrun`` describes in RANK, LOCAL_RANK and WORLD_SIZE (gloo on CPU,
+    nccl on CUDA, device cuda:LOCAL_RANK); outside torchrun, or with one process, nothing changes."""
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    if world == 1:
+        return Ranks(), device
+    ranks = Ranks(int(os.environ["RANK"]), int(os.environ["LOCAL_RANK"]), world)
+    if device.type == "cuda":
+        device = torch.device("cuda", ranks.local_rank)
+        torch.cuda.set_device(device)
+    cuda = device.type == "cuda"
+    dist.init_process_group(backend="nccl" if cuda else "gloo", device_id=device if cuda else None)
+    return ranks, device
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    """sha256 of a module's state (names and bytes, in order): equal digests, equal weights."""
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+class Objective(torch.nn.Module):
+    """One batch's loss terms as a module call. DistributedDataParallel averages the gradients of what
+    its wrapped ``forward`` computed, and the network is used through ``encode`` and ``sdf_and_grad``,
+    so DDP wraps this module rather than the network."""
+
+    def __init__(self, model: torch.nn.Module, cfg: ParcoConfig, device: torch.device):
+        super().__init__()
+        self.model, self.cfg, self.device = model, cfg, device
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return compute_losses(self.model, batch, self.cfg, self.device)
+
+
+class Batches:
+    """Training batches as a pure function of (seed, step), prepared one step ahead in a thread.
+
+    ``batch`` windows per step (default: the config's); a distributed run gives each rank its share of
+    the batch and its own ``seed``."""
+
+    def __init__(
+        self,
+        ds: WindowDataset,
+        cfg: ParcoConfig,
+        start: int,
+        steps: int,
+        batch: int | None = None,
+        seed: int | None = None,
+    ):
         self.ds, self.cfg = ds, cfg
+        self.batch = cfg.train.batch if batch is None else batch
+        self.seed = cfg.train.seed if seed is None else seed
         self.q: queue.Queue = queue.Queue(maxsize=2)
         self.thread = threading.Thread(target=self._work, args=(start, steps), daemon=True)
         self.thread.start()
 
     def make(self, step: int) -> dict[str, torch.Tensor]:
         cfg, ds = self.cfg, self.ds
-        rng = np.random.default_rng([cfg.train.seed, step])
+        rng = np.random.default_rng([self.seed, step])
         ds.epoch = step  # fresh augmentations every step, reproducibly
-        idx = rng.choice(len(ds), size=cfg.train.batch, replace=len(ds) < cfg.train.batch)
+        idx = rng.choice(len(ds), size=self.batch, replace=len(ds) < self.batch)
         batch = collate([ds[int(i)] for i in idx])
         t_win = int(rng.integers(cfg.data.min_window, cfg.data.window + 1))
         batch["observations"] = batch["observations"][:, -t_win:]  # (B, T', N, 3)
@@ -244,7 +337,8 @@ def train(
     val_meshes: int = 6,
     val_resolution: int = 64,
 ) -> dict[str, Any]:
-    """Train ``cfg`` on a dataset folder; returns the final validation metrics.
+    """Train ``cfg`` on a dataset folder; returns the final validation metrics (rank 0's under
+    torchrun: the other ranks return an empty dict).
 
     Validation uses ``val_windows`` held-out windows for the loss terms and meshes ``val_meshes`` of
     them at ``val_resolution`` for the genus match and Chamfer distance.
@@ -254,21 +348,27 @@ def train(
     device = torch.device(cfg.train.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError("train.device is cuda but no CUDA device is available; pass --device cpu")
+    ranks, device = start_distributed(device)
+    if cfg.train.batch % ranks.world:
+        raise ValueError(
+            f"train.batch={cfg.train.batch} (the effective batch) does not split evenly over "
+            f"{ranks.world} processes; use a multiple of {ranks.world}"
+        )
     if device.type == "cpu" and cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
     torch.manual_seed(cfg.train.seed)
+    # Each rank its own windows and augmentations (rank 0 draws what one process draws).
+    seed = cfg.train.seed + ranks.rank
     data = BandDataset(data_dir)
-    train_ds = WindowDataset(
-        data, "train", window_config(cfg, cfg.data.observation, augment=True), seed=cfg.train.seed
-    )
+    train_ds = WindowDataset(data, "train", window_config(cfg, cfg.data.observation, augment=True), seed=seed)
     # Validation sees what serving sees: camera clouds where the data has them, in the training frame.
     val_kind = "camera" if cfg.data.observation != "masking" else "masking"
     val_ds = WindowDataset(data, "val", window_config(cfg, val_kind), seed=cfg.train.seed + 1)
-    model = build_model(cfg, frame=data.frame).to(device)
+    model = build_model(cfg, frame=data.frame).to(device)  # seeded by the config: the same on every rank
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     start, best = 0, math.inf
     log_path = out / "log.jsonl"
-    if resume and (out / "last.pt").exists():
+    if resume and (out / "last.pt").exists():  # every rank loads the same checkpoint
         blob = read_checkpoint(out / "last.pt")
         if _resume_key(ParcoConfig.from_dict(blob["config"])) != _resume_key(cfg):
             raise ValueError(
@@ -278,12 +378,22 @@ def train(
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         start, best = blob["step"], blob["extra"].get("best", math.inf)
-    elif log_path.exists():
+    elif ranks.main and log_path.exists():
         log_path.unlink()
+    objective: torch.nn.Module = Objective(model, cfg, device)
+    if ranks.world > 1:
+        # DDP broadcasts rank 0's weights now and averages the gradients in every backward. `model`
+        # stays the bare network: it is what validation runs and the checkpoints save (no "module.").
+        objective = DDP(objective, device_ids=[device.index] if device.type == "cuda" else None)
+        if ranks.main:
+            tqdm.write(
+                f"DDP on {ranks.world} processes ({dist.get_backend()}): batch "
+                f"{cfg.train.batch // ranks.world} per rank, effective batch {cfg.train.batch}"
+            )
     validate = Validator(val_ds, cfg, data.frame, val_windows, val_meshes, val_resolution)
     n_params = count_parameters(model)
     t_start = time.perf_counter()
-    log = log_path.open("a")
+    log = log_path.open("a") if ranks.main else None  # rank 0 alone writes the run folder
     last_val: dict[str, float] = {}
     bad_steps = 0
 
@@ -299,44 +409,60 @@ def train(
             extra={"best": best, "n_params": n_params},
         )
 
-    bar = tqdm(total=cfg.train.steps, initial=start, desc=cfg.method, disable=not progress, smoothing=0.05)
+    bar = tqdm(
+        total=cfg.train.steps,
+        initial=start,
+        desc=cfg.method,
+        disable=not (progress and ranks.main),
+        smoothing=0.05,
+    )
+    batches = Batches(train_ds, cfg, start, cfg.train.steps, cfg.train.batch // ranks.world, seed)
     step = start
     model.train()
-    for step, batch in Batches(train_ds, cfg, start, cfg.train.steps):
+    for step, batch in batches:
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        losses = compute_losses(model, batch, cfg, device)
-        total = losses["total"]
+        losses = objective(batch)
         opt.zero_grad(set_to_none=True)
-        if not torch.isfinite(total):
+        # The terms averaged over the ranks: what rank 0 logs, and what the finiteness check reads, so
+        # that every rank takes the same branch (a rank skipping the backward would hang the others).
+        terms = ranks.mean({k: v.detach() for k, v in losses.items()})
+        if not torch.isfinite(terms["total"]):
             # A non-finite loss skips the step; a run of them means the run diverged.
             bad_steps += 1
             if bad_steps > 20:
-                checkpoint(step)
+                if ranks.main:
+                    checkpoint(step)
+                ranks.barrier()
                 raise FloatingPointError(f"{bad_steps} consecutive non-finite losses at step {step}")
             bar.update(1)
             continue
         bad_steps = 0
-        total.backward()
+        losses["total"].backward()
+        # After DDP's all-reduce every rank holds the same gradients, hence the same norm, clip and step.
         gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip or float("inf"))
         if torch.isfinite(gnorm):
             opt.step()
         done = step + 1
         bar.update(1)
-        if done % cfg.train.log_interval == 0 or done == start + 1:
+        if log is not None and (done % cfg.train.log_interval == 0 or done == start + 1):
             row = {
                 "kind": "train",
                 "step": done,
                 "lr": lr_at(step, cfg),
                 "grad_norm": float(gnorm),
                 "elapsed_s": round(time.perf_counter() - t_start, 1),
-                **{k: float(v.detach()) for k, v in losses.items()},
+                **{k: float(v) for k, v in terms.items()},
             }
             log.write(json.dumps(row) + "\n")
             log.flush()
             bar.set_postfix(loss=f"{row['total']:.3g}", eik=f"{row['eikonal']:.3f}")
-        out_of_time = max_minutes is not None and time.perf_counter() - t_start > 60 * max_minutes
-        if done % cfg.train.val_interval == 0 or done == cfg.train.steps or out_of_time:
+        out_of_time = max_minutes is not None and ranks.any(
+            time.perf_counter() - t_start > 60 * max_minutes, device
+        )
+        validating = done % cfg.train.val_interval == 0 or done == cfg.train.steps or out_of_time
+        saving = done % cfg.train.ckpt_interval == 0 or done == cfg.train.steps or out_of_time
+        if validating and log is not None:
             last_val = validate(model, device)
             log.write(json.dumps({"kind": "val", "step": done, **last_val}) + "\n")
             log.flush()
@@ -345,10 +471,22 @@ def train(
                 save_checkpoint(out / "best.pt", model, cfg, data.frame, done, metrics=last_val, strip=True)
             plot_curve(log_path, out / "curve.png")
             tqdm.write(f"step {done}: " + ", ".join(f"{k}={v:.4g}" for k, v in last_val.items()))
-        if done % cfg.train.ckpt_interval == 0 or done == cfg.train.steps or out_of_time:
+        if saving and ranks.main:
             checkpoint(done)
+        if validating or saving:
+            ranks.barrier()  # the other ranks wait while rank 0 validates and saves
         if done >= cfg.train.steps or out_of_time:
             break
     bar.close()
-    log.close()
+    if log is not None:
+        log.close()
+    if ranks.world > 1:
+        # The replicas must have stayed equal; a difference would be a bug, not noise.
+        digests: list[str | None] = [None] * ranks.world
+        dist.all_gather_object(digests, weights_digest(model))
+        if ranks.main:
+            tqdm.write(f"weights sha256 by rank: {', '.join(map(str, digests))}")
+        dist.destroy_process_group()
+        if len(set(digests)) > 1:
+            raise RuntimeError(f"the ranks' weights differ after step {step + 1}: {digests}")
     return last_val
