@@ -82,8 +82,9 @@ def too_large(slug: str, detail: str) -> Problem:
     return Problem(413, slug, "Request too large", detail)
 
 
-def unsupported_media_type(detail: str) -> Problem:
-    return Problem(415, "unsupported-media-type", "Unsupported media type", detail)
+def unsupported_media_type(detail: str, slug: str = "unsupported-media-type") -> Problem:
+    """415: a Content-Type, or an encoding inside the body (``unsupported-compression``), not accepted."""
+    return Problem(415, slug, "Unsupported media type", detail)
 
 
 def overloaded(status: int, slug: str, detail: str, retry_after_s: int) -> Problem:
@@ -208,7 +209,9 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         400: "Malformed body (invalid JSON, .npy, .npz or PLY; raw float32 length not a multiple of 12).",
         401: "Missing or wrong API key (Authorization: Bearer KEY).",
         404: "Unknown session id.",
-        409: "Stale frame_idx (older than the session's last frame), or the session has no frames yet.",
+        408: "The body did not arrive in time (body_timeout_s plus 1 s per body_min_rate bytes).",
+        409: "Stale frame_idx (older than the session's last frame), a frame_idx already in the window "
+        "with other points, or the session has no frames yet.",
         410: "The session ended: idle timeout, maximum lifetime, evicted by the session cap, or deleted "
         "(`reason` says which).",
         413: "Body larger than max_body_bytes, or more points than max_points / max_query_points "
