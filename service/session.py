@@ -6,23 +6,33 @@ loop without holding a worker thread, and a ``threading.Lock`` (``mutex``) insid
 state consistent even if an awaiting request is cancelled. The methods marked "worker" run in a worker
 thread under ``mutex`` (``parco.service.work.Work.run`` takes both locks); each writes its stages into
 the request's ``Timings``. The derived products of a window (field, residual, last mesh) are cached by
-the stream, which drops them when a frame arrives.
+the stream, which drops them when the window changes.
+
+``Session`` keeps its window in this process. A store that keeps windows elsewhere, shared by replicas
+(``parco.service.redis_store``), subclasses it and overrides the three steps a push is made of:
+``refresh`` (bring this copy up to the stored window), ``digest`` (what identifies a frame's points) and
+``commit`` (store an accepted frame, unless another replica changed the window first).
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import hashlib
 import threading
+from dataclasses import dataclass
 from datetime import UTC, datetime
 
 import numpy as np
 from parco.service.engine import FrameStream, Grid, Reconstruction, Residual, SdfValues, Timings
+from parco.service.engine.engine import WindowState
 from parco.service.errors import Problem
 from parco.service.schemas import FrameAck, SessionInfo
 
 IDLE, LIFETIME, EVICTED, DELETED = "idle_timeout", "max_lifetime", "evicted", "deleted"
 END_REASONS = (IDLE, LIFETIME, EVICTED, DELETED)
+MAX_PUSH_ATTEMPTS = 16
+"""Encodings one push may try when other replicas keep changing the window under it (then 503)."""
 
 
 def iso(t: float) -> str:
@@ -39,10 +49,32 @@ def no_frames(sid: str) -> Problem:
     )
 
 
+@dataclass(frozen=True)
+class Snapshot:
+    """What ``info`` reads of a window, swapped in whole after each frame: the event loop reads it
+    without waiting for a worker that holds ``mutex``."""
+
+    held: tuple[int, ...]
+    """Frame indices in the window, oldest first."""
+    last_frame_idx: int | None
+    frames_seen: int
+    """Frames accepted: the window's version (a newer snapshot has more)."""
+    center: tuple[float, float, float]
+    """World point (m) at the model origin."""
+    reanchors: int
+
+
+def points_digest(world: np.ndarray) -> str:
+    """sha256 of a frame's world points (float64): a repeated frame index replays only with these."""
+    return hashlib.sha256(np.ascontiguousarray(world, np.float64).tobytes()).hexdigest()
+
+
 class Session:
     """One client's stream: frame-index bookkeeping, replayed answers, locks and times."""
 
-    def __init__(self, sid: str, stream: FrameStream, idle_ttl_s: float, now: float):
+    def __init__(
+        self, sid: str, stream: FrameStream, idle_ttl_s: float, now: float, owner: str | None = None
+    ):
         self.id = sid
         self.stream = stream
         """The engine's sliding window of cached codes (its centre, its frame count, its products)."""
@@ -50,6 +82,8 @@ class Session:
         self.created_at = now
         self.last_used = now
         """Last successful request (failed requests leave the session exactly as it was, expiry included)."""
+        self.owner = owner
+        """Who the session belongs to: an opaque string kept with it (None: anyone with access)."""
         self.queue = asyncio.Lock()
         """Orders this session's requests on the event loop."""
         self.mutex = threading.Lock()
@@ -63,9 +97,9 @@ class Session:
         """Frame indices of the codes in the window, oldest first."""
         self.acks: dict[int, FrameAck] = {}
         """The answer to each held frame's push, replayed on a repeated frame_idx."""
-        self.snapshot: tuple[list[int], int | None, int] = ([], None, 0)
-        """(held, last_frame_idx, the stream's frames_seen), swapped in whole after each frame: ``info``
-        reads it from the event loop without waiting for a worker that holds ``mutex``."""
+        self.digests: dict[int, str] = {}
+        """Each held frame's ``digest`` (empty here: this session replays any repeat of an index)."""
+        self.snapshot = Snapshot((), None, 0, _point(stream.center), 0)
 
     @property
     def window(self) -> int:
@@ -88,18 +122,18 @@ class Session:
 
     def info(self, max_lifetime_s: float, model_id: str) -> SessionInfo:
         """The session's state (event loop: reads the snapshot, never waits for a worker)."""
-        held, last, seen = self.snapshot
+        snap = self.snapshot
         pose = self.stream.sensor_pose
         return SessionInfo(
             id=self.id,
             window=self.window,
-            frames_held=len(held),
-            frames_seen=seen,
-            last_frame_idx=last,
-            frame_indices=list(held),
-            center=[float(v) for v in self.stream.center],
+            frames_held=len(snap.held),
+            frames_seen=snap.frames_seen,
+            last_frame_idx=snap.last_frame_idx,
+            frame_indices=list(snap.held),
+            center=list(snap.center),
             center_mode=self.center_mode,
-            reanchors=int(self.stream.reanchors),
+            reanchors=snap.reanchors,
             sensor_pose=None if pose is None else pose.tolist(),
             idle_ttl_s=self.idle_ttl_s,
             created_at=iso(self.created_at),
@@ -108,13 +142,48 @@ class Session:
             model_id=model_id,
         )
 
+    # ---- where the window is kept (worker; overridden by a shared store's sessions) -------------------
+
+    def refresh(self) -> None:
+        """Bring this copy of the window up to the kept one (here it is the kept one)."""
+
+    def digest(self, world: np.ndarray) -> str:
+        """What identifies a frame's points, so that only an identical repeat replays."""
+        return points_digest(world)
+
+    def commit(self, idx: int, numbered: bool, digest: str | None, state: WindowState, ack: FrameAck) -> bool:
+        """Keep an accepted frame ``idx`` (``numbered``: the server chose the index) whose window is now
+        ``state``; False when the kept window changed since ``refresh`` and the push must be classified
+        again (never, in this process: the session's lock orders its pushes)."""
+        self.stream.restore(state)
+        self.record(idx, digest, state, ack)
+        return True
+
+    def record(self, idx: int, digest: str | None, state: WindowState, ack: FrameAck) -> None:
+        """This copy's bookkeeping of an accepted frame (the stream already holds ``state``)."""
+        if len(self.held) == self.held.maxlen:
+            dropped = self.held[0]
+            self.acks.pop(dropped, None)
+            self.digests.pop(dropped, None)
+        self.held.append(idx)
+        self.last_frame_idx = idx
+        self.acks[idx] = ack
+        if digest is not None:
+            self.digests[idx] = digest
+        self.snapshot = Snapshot(
+            tuple(self.held), idx, state.frames_seen, _point(state.center), state.reanchors
+        )
+
     # ---- frames (worker) -----------------------------------------------------------------------------
 
-    def classify(self, frame_idx: int | None) -> tuple[str, int]:
-        """("new" | "replay" | "stale", the index the frame gets)."""
+    def classify(self, frame_idx: int | None, digest: str | None = None) -> tuple[str, int]:
+        """("new" | "replay" | "stale" | "conflict", the index the frame gets); "conflict": a repeat of
+        a held index with other points (only where frames have a ``digest``)."""
         if frame_idx is None:
             return "new", 0 if self.last_frame_idx is None else self.last_frame_idx + 1
         if frame_idx in self.acks:
+            if digest is not None and self.digests.get(frame_idx) != digest:
+                return "conflict", frame_idx
             return "replay", frame_idx
         if self.last_frame_idx is not None and frame_idx <= self.last_frame_idx:
             return "stale", frame_idx
@@ -132,44 +201,61 @@ class Session:
         """Validate one cloud (N, 3) meters (in the sensor's frame of ``sensor_pose``, default the
         session's), then append it as frame ``frame_idx`` (default last + 1) or replay that frame's
         answer; (the answer, whether it was replayed). Nothing changes unless the frame is accepted: the
-        engine validates the cloud before the index is looked at, and fully before the window changes."""
+        engine validates the cloud before the index is looked at, and fully before the window changes.
+        Where replicas share the window, a push that lost a race to another is classified again."""
         world = self.stream.to_world(points, sensor_pose, max_points)
-        kind, idx = self.classify(frame_idx)
-        if kind == "replay":
-            return self.acks[idx], True
-        if kind == "stale":
-            raise Problem(
-                409,
-                "stale-frame",
-                "Frame out of order",
-                f"frame_idx {idx} is older than the session's last frame {self.last_frame_idx}; "
-                "frames must arrive in increasing frame_idx order (a repeat of a frame still in "
-                "the window is replayed)",
-                last_frame_idx=self.last_frame_idx,
+        digest = self.digest(world)
+        for _ in range(MAX_PUSH_ATTEMPTS):
+            self.refresh()
+            kind, idx = self.classify(frame_idx, digest)
+            if kind == "replay":
+                return self.acks[idx], True
+            if kind == "stale":
+                raise Problem(
+                    409,
+                    "stale-frame",
+                    "Frame out of order",
+                    f"frame_idx {idx} is older than the session's last frame {self.last_frame_idx}; "
+                    "frames must arrive in increasing frame_idx order (a repeat of a frame still in "
+                    "the window is replayed)",
+                    last_frame_idx=self.last_frame_idx,
+                )
+            if kind == "conflict":
+                raise Problem(
+                    409,
+                    "frame-conflict",
+                    "Frame index already used",
+                    f"frame_idx {idx} is already in the session's window with other points; a repeat is "
+                    "replayed only with the same points (send new frames with a larger frame_idx)",
+                    last_frame_idx=self.last_frame_idx,
+                )
+            with timings.stage("encode"):
+                state, prepared = self.stream.advance(world)
+            ack = FrameAck(
+                session_id=self.id,
+                frame_idx=idx,
+                frames_held=len(state.codes),
+                window=self.window,
+                frames_seen=state.frames_seen,
+                points_received=prepared.n_input,
+                points_inside=prepared.n_inside,
             )
-        with timings.stage("encode"):
-            prepared = self.stream.add_world(world)
-        if len(self.held) == self.held.maxlen:
-            self.acks.pop(self.held[0], None)
-        self.held.append(idx)
-        self.last_frame_idx = idx
-        self.snapshot = (list(self.held), idx, self.stream.frames_seen)
-        ack = FrameAck(
-            session_id=self.id,
-            frame_idx=idx,
-            frames_held=len(self.held),
-            window=self.window,
-            frames_seen=self.stream.frames_seen,
-            points_received=prepared.n_input,
-            points_inside=prepared.n_inside,
+            if self.commit(idx, frame_idx is None, digest, state, ack):
+                return ack, False
+        raise Problem(
+            503,
+            "session-contention",
+            "Session changed too often",
+            f"session {self.id}'s window changed under {MAX_PUSH_ATTEMPTS} encodings of this frame "
+            "(other replicas pushing to it at once); retry",
+            headers={"Retry-After": "1"},
         )
-        self.acks[idx] = ack
-        return ack, False
 
     # ---- answers (worker) ----------------------------------------------------------------------------
 
     def _newest(self) -> int:
-        """The newest frame's index; 409 before the first frame."""
+        """The newest frame's index (of the kept window); 409 before the first frame."""
+        self.refresh()
         if self.last_frame_idx is None:
             raise no_frames(self.id)
         return self.last_frame_idx
@@ -202,4 +288,19 @@ class Session:
         return values, idx, self.stream.residual()
 
 
-__all__ = ["DELETED", "END_REASONS", "EVICTED", "IDLE", "LIFETIME", "Session", "iso", "no_frames"]
+def _point(c: np.ndarray) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in c)
+    return x, y, z
+
+
+__all__ = [
+    "DELETED",
+    "END_REASONS",
+    "EVICTED",
+    "IDLE",
+    "LIFETIME",
+    "Session",
+    "Snapshot",
+    "iso",
+    "no_frames",
+]

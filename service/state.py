@@ -1,5 +1,6 @@
 """``Service``: what every request reaches through ``app.state.service``: the settings, the engine once
-loaded (and its model id), the session store, the worker pool, the metrics and the clock."""
+loaded (and its model id), the session store (this process's memory, or Redis shared by replicas), the
+worker pool, the metrics and the clock."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import time
 from parco.service.engine import Engine, Timings
 from parco.service.metrics import Metrics
 from parco.service.settings import Settings
-from parco.service.store import Clock, SessionStore
+from parco.service.store import Clock, SessionStore, StoreFactory, open_store
 from parco.service.workers import WorkerPool
 
 
@@ -23,7 +24,13 @@ def model_id(engine: Engine) -> str:
 class Service:
     """Settings, the engine once loaded, sessions, workers, metrics and the clock of one app."""
 
-    def __init__(self, settings: Settings, clock: Clock = time.time, engine: Engine | None = None):
+    def __init__(
+        self,
+        settings: Settings,
+        clock: Clock = time.time,
+        engine: Engine | None = None,
+        store: StoreFactory = open_store,
+    ):
         self.settings = settings
         self.clock = clock
         self.engine: Engine | None = None
@@ -34,13 +41,15 @@ class Service:
             in_flight=lambda: self.pool.in_flight,
             model_loaded=lambda: float(self.engine is not None),
         )
-        self.store = SessionStore(settings, clock, self.metrics)
+        self.store: SessionStore = store(settings, clock, self.metrics)
+        """Where sessions live (``open_store``: Redis with ``redis_url``, else this process's memory)."""
         self.pool = WorkerPool(settings.workers, settings.max_in_flight, settings.retry_after_s, self.metrics)
         if engine is not None:
             self.set_engine(engine)
 
     def set_engine(self, engine: Engine) -> None:
         self.model_id = model_id(engine)
+        self.store.bind(engine, self.model_id)
         self.engine = engine
 
     def timings(self) -> Timings:

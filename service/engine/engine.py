@@ -22,7 +22,6 @@ function; the tests hold them to 1e-4 model units of each other and of torch.
 
 from __future__ import annotations
 
-import collections
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -57,6 +56,9 @@ MIN_POINTS = 16
 """Fewest points a frame may have (inside the domain); raised to the encoder's k-NN size if larger."""
 MAX_POINTS = 250_000
 """Most points a frame may have (bounds the work and memory of one request)."""
+MAX_COORDINATE_M = 1e6
+"""Largest |x|, |y| or |z| of a point, in meters (422 beyond): far past any scene, and far short of
+where the field's float32 arithmetic overflows into NaN (1e300 m, 3e38 m)."""
 MIN_RESOLUTION, MAX_RESOLUTION = 8, 512
 """Lattice points per axis accepted by ``mesh``."""
 METHODS = ("sparse", "dense")
@@ -413,6 +415,12 @@ class Engine:
             raise NonFinitePointsError(
                 f"{int(bad.sum())} of {len(p)} {what} have non-finite coordinates (NaN or Inf)"
             )
+        far = np.abs(p) > MAX_COORDINATE_M
+        if far.any():
+            raise InvalidPointsError(
+                f"{what} must lie within {MAX_COORDINATE_M:g} m of the origin in x, y and z; "
+                f"{int(far.any(axis=1).sum())} of {len(p)} {what} lie farther"
+            )
         if len(p) < min_points:
             raise TooFewPointsError(f"{len(p)} {what} in one frame; at least {min_points} are needed")
         return p
@@ -606,10 +614,29 @@ class Engine:
         return FrameStream(self, center, window, sensor_pose)
 
 
+@dataclass(frozen=True)
+class WindowState:
+    """What a stream's window is: the frames' codes, their prepared points (kept to re-encode them
+    around a new anchor, and the newest to refine the field and measure it against) and the centre
+    they are expressed around. Everything a stream derives comes from this alone, so a store that
+    persists it (``parco.service.redis_store``) lets any replica rebuild the same field."""
+
+    center: np.ndarray
+    """(3,) float64 world point (m) at the model origin of every held frame."""
+    frames: tuple[PreparedFrame, ...] = ()
+    """The held frames in model units around ``center``, oldest first."""
+    codes: tuple[np.ndarray, ...] = ()
+    """Their codes, (code_dim,) float32 each, oldest first."""
+    frames_seen: int = 0
+    """Frames added since the stream began: the window's version (nothing else changes a window)."""
+    reanchors: int = 0
+    """How often the stream re-centred on a moved band."""
+
+
 @dataclass
 class _Window:
     """What a stream derives from its current window, each computed on first use: the one cache of a
-    session's products, dropped whole when a frame arrives."""
+    session's products, dropped whole when the window changes."""
 
     field: SDFField
     """The window's (refined) SDF."""
@@ -628,8 +655,9 @@ class FrameStream:
     prepared points are kept for that), so every window is seen in the frame the model was trained
     in. A ``sensor_pose`` (4x4 world-from-sensor) maps each cloud into the world first.
 
-    What the window gives (its field, residual and last mesh) is computed once and kept until the next
-    frame arrives.
+    The window is one immutable ``WindowState``: ``advance`` computes the next one without touching
+    the stream, ``restore`` makes a state the stream's (``add_world`` is the two in a row). What the
+    window gives (its field, residual and last mesh) is computed once and kept until the state changes.
     """
 
     def __init__(
@@ -644,22 +672,36 @@ class FrameStream:
         """The caller's centre override (m), or None: the stream follows its observations."""
         self.sensor_pose = engine.sensor_pose(sensor_pose)
         """Default world-from-sensor transform of this stream's clouds (None: clouds are in the world)."""
-        self.center = self.fixed_center if self.fixed_center is not None else engine.center(None)
-        """World point (m) currently mapped to the model origin (the manifest's centre until a frame)."""
         self.window = engine.window if window is None else int(window)
         """Frames kept (the model's T unless a shorter window was asked for)."""
         engine._check_window_length(self.window)
-        self._frames: collections.deque[PreparedFrame] = collections.deque(maxlen=self.window)
-        self._codes: collections.deque[np.ndarray] = collections.deque(maxlen=self.window)
+        start = self.fixed_center if self.fixed_center is not None else engine.center(None)
+        self._state = WindowState(np.asarray(start, np.float64))
         self._window: _Window | None = None
         self._lock = threading.Lock()
-        self.frames_seen = 0
-        """Frames added since creation."""
-        self.reanchors = 0
-        """How often the stream re-centred on a moved band."""
 
     def __len__(self) -> int:
-        return len(self._codes)
+        return len(self._state.codes)
+
+    @property
+    def state(self) -> WindowState:
+        """The current window (immutable: a later frame replaces it, never changes it)."""
+        return self._state
+
+    @property
+    def center(self) -> np.ndarray:
+        """World point (m) currently mapped to the model origin (the manifest's centre until a frame)."""
+        return self._state.center
+
+    @property
+    def frames_seen(self) -> int:
+        """Frames added since creation."""
+        return self._state.frames_seen
+
+    @property
+    def reanchors(self) -> int:
+        """How often the stream re-centred on a moved band."""
+        return self._state.reanchors
 
     @property
     def follows(self) -> bool:
@@ -679,58 +721,70 @@ class FrameStream:
 
     def add_world(self, world: np.ndarray) -> PreparedFrame:
         """``add_frame`` of a cloud that ``to_world`` already validated and mapped to the world."""
+        state, prepared = self.advance(world)
+        self.restore(state)
+        return prepared
+
+    def advance(self, world: np.ndarray) -> tuple[WindowState, PreparedFrame]:
+        """The window after a validated world cloud joins the current one, and the cloud as prepared;
+        the stream itself is unchanged (anything that fails, fails before it would)."""
         e = self.engine
+        s = self._state
         world = np.asarray(world, np.float64)
-        with self._lock:
-            center = self.center
-            held = list(self._frames)
-            codes = list(self._codes)
         moved = None
         if self.follows:
             a = observation_anchor(world)
-            if not held or np.linalg.norm(a - np.asarray(center)) > e.cfg.reanchor_m:
+            if not s.frames or np.linalg.norm(a - s.center) > e.cfg.reanchor_m:
                 moved = a
-        new_center = center if moved is None else moved
+        new_center = s.center if moved is None else np.asarray(moved, np.float64)
         prepared = e.prepare(world, new_center, validated=True)
         code = e.encode_prepared(prepared)
-        if moved is not None and held:
+        frames, codes = s.frames, s.codes
+        if moved is not None and frames:
             # Re-centre the frames still held on the new anchor. Points that leave the domain are
             # dropped, as the crop does; a frame left with too few keeps them all (a band that jumped
             # that far between frames), so the stream holds the same frames as before.
-            shift = e.frame.to_model(center, new_center)  # the old origin in the new frame, model units
+            shift = e.frame.to_model(s.center, new_center)  # the old origin in the new frame, model units
             regrid = []
-            for fr in held[-(self.window - 1) :] if self.window > 1 else []:
+            for fr in frames[-(self.window - 1) :] if self.window > 1 else ():
                 x = fr.points + shift
                 inside = x[e.frame.contains(x)]
                 if len(np.unique(inside, axis=0)) >= e.min_points:
                     x = fixed_count(inside, e.points_per_frame, np.random.default_rng(e.cfg.seed))
                 regrid.append(PreparedFrame(x.astype(np.float32), fr.n_input, fr.n_inside, tuple(new_center)))
-            held = regrid
-            codes = [e.encode_prepared(fr) for fr in held]
+            frames = tuple(regrid)
+            codes = tuple(e.encode_prepared(fr) for fr in frames)
+        keep = self.window - 1
+        nxt = WindowState(
+            center=new_center,
+            frames=(*(frames[-keep:] if keep else ()), prepared),
+            codes=(*(codes[-keep:] if keep else ()), code),
+            frames_seen=s.frames_seen + 1,
+            reanchors=s.reanchors + (1 if moved is not None and s.frames_seen else 0),
+        )
+        return nxt, prepared
+
+    def restore(self, state: WindowState) -> None:
+        """Make ``state`` the stream's window (``advance``'s result, or one a store kept); the products
+        of the previous window are dropped unless it is the same state."""
         with self._lock:
-            if moved is not None:
-                self._frames = collections.deque(held, maxlen=self.window)
-                self._codes = collections.deque(codes, maxlen=self.window)
-                self.center = np.asarray(new_center, np.float64)
-                self.reanchors += 1 if self.frames_seen else 0
-            self._frames.append(prepared)
-            self._codes.append(code)
-            self._window = None
-            self.frames_seen += 1
-        return prepared
+            if state is not self._state:
+                self._state = state
+                self._window = None
 
     def _current(self) -> _Window:
         """The current window's cache, its field made on first use (under ``_lock``)."""
         if self._window is None:
-            if not self._codes:
+            s = self._state
+            if not s.codes:
                 raise InvalidWindowError("the stream has no frames yet; add a frame first")
-            field = self.engine.field(self.engine.aggregate(np.stack(self._codes)), self.center)
-            self._window = _Window(field.refine_to(self._frames[-1]))
+            field = self.engine.field(self.engine.aggregate(np.stack(s.codes)), s.center)
+            self._window = _Window(field.refine_to(s.frames[-1]))
         return self._window
 
     def _residual(self, w: _Window) -> Residual:
         if w.residual is None:
-            w.residual = self.engine.residual(w.field, self._frames[-1])
+            w.residual = self.engine.residual(w.field, self._state.frames[-1])
         return w.residual
 
     def field(self) -> SDFField:

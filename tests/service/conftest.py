@@ -1,5 +1,6 @@
 """Fixtures of the service tests: a small exported bundle, a tiny simulated sequence seen by the depth
-camera, a controllable clock, and a real uvicorn server on 127.0.0.1 (in a thread) around ``create_app``.
+camera, a controllable clock, a real uvicorn server on 127.0.0.1 (in a thread) around ``create_app``, and
+a throwaway ``redis-server`` for the Redis session store (skipped where none is installed).
 
 Torch builds the bundle here, in the test process; the server code under test never imports it
 (``test_torch_free_service`` runs it in a subprocess with torch blocked).
@@ -8,7 +9,9 @@ Torch builds the bundle here, in the test process; the server code under test ne
 from __future__ import annotations
 
 import contextlib
+import shutil
 import socket
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -172,3 +175,75 @@ def server(service_bundle, service_engine) -> Iterator[LiveServer]:
     with LiveServer(app) as s:
         s.clock = clock
         yield s
+
+
+@pytest.fixture(scope="session")
+def redis_server(tmp_path_factory) -> Iterator[str]:
+    """A ``redis-server`` of this session on a free port, nothing persisted; its URL. Skipped where the
+    server or the client is missing (CI installs both)."""
+    pytest.importorskip("redis", reason="the Redis store needs the client: pip install -e '.[redis]'")
+    exe = shutil.which("redis-server")
+    if exe is None:
+        pytest.skip(
+            "redis-server is not installed (apt-get install redis-server); the Redis store tests need it"
+        )
+    import redis
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    folder = tmp_path_factory.mktemp("redis")
+    argv = [exe, "--port", str(port), "--bind", "127.0.0.1", "--save", "", "--appendonly", "no"]
+    proc = subprocess.Popen(
+        [*argv, "--dir", str(folder)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, cwd=folder
+    )
+    url = f"redis://127.0.0.1:{port}/0"
+    client = redis.Redis.from_url(url)
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            client.ping()
+            break
+        except redis.ConnectionError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise RuntimeError(f"redis-server did not start on port {port}") from None
+            time.sleep(0.05)
+    try:
+        yield url
+    finally:
+        client.close()
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture
+def redis_url(redis_server) -> str:
+    """The session's Redis, emptied for this test."""
+    import redis
+
+    with redis.Redis.from_url(redis_server) as r:
+        r.flushall()
+    return redis_server
+
+
+class _WithRedis(Settings):
+    """``Settings`` with ``redis_url`` (PARCO_REDIS_URL), for as long as the service's own lack it."""
+
+    redis_url: str | None = None
+
+
+@pytest.fixture
+def redis_settings(redis_url, service_bundle):
+    """``redis_settings(**overrides)``: the test settings, sessions in this test's Redis."""
+
+    def make(**overrides) -> Settings:
+        if "redis_url" in Settings.model_fields:
+            return test_settings(service_bundle, redis_url=redis_url, **overrides)
+        return _WithRedis(**test_settings(service_bundle, **overrides).model_dump(), redis_url=redis_url)
+
+    return make

@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
-from parco.clients import GoneError, ParcoClient
+from parco.clients import ConflictError, GoneError, ParcoClient
 from parco.clients.cli import main as client_main
 from parco.clients.cli import read_recording
 from parco.core.frames import ModelFrame
@@ -107,8 +107,11 @@ def test_server_numbers_frames_and_a_repeat_is_replayed(client, band_clouds):
     with client.create_session(window=2) as s:
         assert [s.push(c).frame_idx for c in band_clouds[:3]] == [0, 1, 2]
         before = s.info()
-        ack = s.push(band_clouds[0], frame_idx=2)  # a repeat: the original answer, nothing changes
+        ack = s.push(band_clouds[2], frame_idx=2)  # a repeat: the original answer, nothing changes
         assert ack.replayed and ack.frame_idx == 2 and ack.frames_seen == 3
+        assert s.info() == before
+        with pytest.raises(ConflictError, match="other points"):  # the same index with other points
+            s.push(band_clouds[0], frame_idx=2)
         assert s.info() == before
         assert s.push(band_clouds[3]).frame_idx == 3
         assert s.info().frame_indices == [2, 3]
