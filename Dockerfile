@@ -24,7 +24,7 @@ COPY export/ export/
 COPY service/ service/
 COPY clients/ clients/
 COPY bench/ bench/
-RUN pip install . \
+RUN pip install ".[redis]" \
     && cd / && rm -rf /app \
     && python -c "import parco.service.app, parco.clients, sys; assert 'torch' not in sys.modules" \
     && useradd --create-home --uid 10001 parco

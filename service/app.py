@@ -2,9 +2,13 @@
 
 The model loads in the lifespan on a background thread (``/readyz`` is 503 until it is; an injected
 engine makes the app ready at once), a sweeper ends idle sessions, and one ASGI middleware gives every
-request an id (``X-Request-ID``), records its metrics, drains an unread request body before an early
-error response (so a client still uploading sees the 413 / 404 rather than a reset connection), and
-answers anything unexpected with a logged traceback and a generic 500 problem.
+request an id (``X-Request-ID``), refuses ambiguous framing (Content-Length with Transfer-Encoding: 400),
+holds every body to a deadline (``body_timeout_s`` plus its size over ``body_min_rate``: 408), records
+its metrics, and answers anything unexpected with a logged traceback and a generic 500. An answer sent
+before its body ended (an early 401 / 404 / 413) leaves the rest to the server to read and discard, so
+a client still uploading sees it rather than a reset connection; a declared body over
+``max_drain_bytes``, or one past its deadline, gets its connection closed instead. ``/openapi.json``
+states the running limits (``parco.service.routes.limits``).
 """
 
 from __future__ import annotations
@@ -21,8 +25,9 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from parco.service.engine import Engine, EngineConfig
-from parco.service.errors import install_handlers, problem_response
-from parco.service.routes import ROUTERS
+from parco.service.errors import Problem, install_handlers, problem_response
+from parco.service.routes import COMPONENTS, ROUTERS
+from parco.service.routes.limits import document_limits
 from parco.service.settings import Settings
 from parco.service.state import Service
 from parco.service.store import Clock
@@ -67,7 +72,7 @@ def engine_config(settings: Settings) -> EngineConfig:
 
 
 class RequestContext:
-    """Pure ASGI middleware: request id, metrics, body draining, and the catch-all 500."""
+    """Pure ASGI middleware: request id, strict framing, the body deadline, metrics, and the catch-all 500."""
 
     def __init__(self, app: Any, service: Service):
         self.app, self.service = app, service
@@ -79,45 +84,76 @@ class RequestContext:
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         rid = headers.get("x-request-id", "")[:128] or uuid.uuid4().hex
         scope.setdefault("state", {})["request_id"] = rid
-        t0 = time.perf_counter()
-        body_done = (
-            scope["method"] in ("GET", "HEAD", "DELETE", "OPTIONS") and "content-length" not in headers
-        )
-        started, status = False, 500
-        limit = 4 * self.service.settings.max_body_bytes
+        settings, loop = self.service.settings, asyncio.get_running_loop()
+        t0, deadline = time.perf_counter(), loop.time() + settings.body_timeout_s
+        declared = headers.get("content-length")
+        chunked = "transfer-encoding" in headers
+        body_done = not chunked and declared in (None, "0")
+        started, status, received, timed_out = False, 500, 0, False
 
         async def tracked_receive() -> dict:
-            nonlocal body_done
-            message = await receive()
+            """The next body message, within the body deadline (408 past it)."""
+            nonlocal body_done, received, timed_out
+            if body_done:
+                return await receive()
+            budget = deadline + received / settings.body_min_rate - loop.time()
+            try:
+                async with asyncio.timeout(max(budget, 0.0)):
+                    message = await receive()
+            except TimeoutError:
+                timed_out = True
+                raise Problem(
+                    408,
+                    "body-timeout",
+                    "Request Timeout",
+                    f"the request body did not arrive in time: {received} bytes "
+                    f"{'' if declared is None else f'of {declared} '}came within "
+                    f"{settings.body_timeout_s:g} s plus 1 s per {settings.body_min_rate} bytes",
+                ) from None
+            received += len(message.get("body", b""))
             if message["type"] != "http.request" or not message.get("more_body", False):
                 body_done = True
             return message
 
-        async def drain() -> bool:
-            """Read what is left of the body (discarding it); False if it is too large to bother."""
-            nonlocal body_done
+        def must_close() -> bool:
+            """Whether an answer sent before its body ended closes the connection: after a body timeout,
+            or when the rest is too large to discard (otherwise the server reads and discards it, so a
+            client still uploading sees the answer rather than a reset connection)."""
+            if timed_out:
+                return True
             try:
-                declared = int(headers.get("content-length", "0"))
+                return int(declared or 0) > settings.max_drain_bytes
             except ValueError:
-                declared = limit + 1
-            if declared > limit:
-                return False
-            seen = 0
-            while not body_done and seen <= limit:
-                seen += len((await tracked_receive()).get("body", b""))
-            return body_done
+                return True
 
         async def tracked_send(message: dict) -> None:
             nonlocal started, status
             if message["type"] == "http.response.start":
                 started, status = True, message["status"]
                 extra = [(b"x-request-id", rid.encode("latin-1"))]
-                if not body_done and not await drain():
+                if not body_done and must_close():
                     extra.append((b"connection", b"close"))
                 message = {**message, "headers": [*message.get("headers", []), *extra]}
             await send(message)
 
+        def problem(status: int, title: str, detail: str, slug: str | None = None, **extra: str) -> Any:
+            """A problem answered by the middleware itself (``extra``: response headers)."""
+            return problem_response(
+                None, status, slug, title, detail, extra or None, path=scope.get("path", ""), request_id=rid
+            )
+
         try:
+            if chunked and declared is not None:  # RFC 9112 6.1: the two framings disagree (smuggling)
+                response = problem(
+                    400,
+                    "Malformed request headers",
+                    "Content-Length together with Transfer-Encoding is refused (request smuggling); "
+                    "send one of them",
+                    "malformed-headers",
+                    connection="close",
+                )
+                await response(scope, tracked_receive, tracked_send)
+                return
             await self.app(scope, tracked_receive, tracked_send)
         except ClientDisconnect:  # the client went away mid-request: nobody to answer
             log.info("client disconnected during %s %s (request %s)", scope["method"], scope.get("path"), rid)
@@ -126,14 +162,10 @@ class RequestContext:
             log.exception("unhandled error in %s %s (request %s)", scope["method"], scope.get("path"), rid)
             if started:
                 raise
-            response = problem_response(
-                None,
+            response = problem(
                 500,
-                None,
                 "Internal Server Error",
                 "unexpected server error; it has been logged with request id " + rid,
-                path=scope.get("path", ""),
-                request_id=rid,
             )
             await response(scope, tracked_receive, tracked_send)
         finally:
@@ -184,6 +216,7 @@ def create_app(
                 with contextlib.suppress(asyncio.CancelledError):
                     await t
             service.pool.close()
+            service.store.close()
             if engine is None and service.engine is not None:
                 service.engine.close()
 
@@ -200,6 +233,21 @@ def create_app(
             if isinstance(route, APIRoute) and not route.summary and route.description:
                 route.summary = route.description.strip().splitlines()[0]
         app.include_router(router)
+    generated = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        """The generated schema with the running limits; kept once the model (its T) is known."""
+        if app.openapi_schema is None:
+            schema = generated()
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for name, model in COMPONENTS.items():
+                components[name] = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            schema = document_limits(schema, settings, service.engine)
+            app.openapi_schema = schema if service.engine is not None else None
+            return schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     app.add_middleware(RequestContext, service=service)
     return app
 

@@ -4,7 +4,8 @@ Every ``Settings`` field is a flag (``max_sessions`` -> ``--max-sessions``), mad
 CLI source on the ``serve`` subparser; flags beat ``PARCO_*`` environment variables, which beat the
 defaults. A value of the wrong type or out of range is refused as "invalid settings" when ``Settings``
 is built, before anything starts. The service is one process: sessions live in its memory, and
-``--workers`` sets its inference threads.
+``--workers`` sets its inference threads. uvicorn runs with the connection deadlines of
+``parco.service.server`` (header, idle and body timeouts, from the same settings).
 """
 
 from __future__ import annotations
@@ -68,6 +69,7 @@ def main(args: argparse.Namespace) -> None:
     import uvicorn
     from parco.service.app import create_app
     from parco.service.engine import BundleError, load_bundle
+    from parco.service.server import uvicorn_options
 
     try:
         settings = settings_from_args(args)
@@ -80,14 +82,7 @@ def main(args: argparse.Namespace) -> None:
         load_bundle(settings.model_dir)  # refuse to start on a missing or tampered bundle (sha256 checked)
     except BundleError as e:
         sys.exit(f"parco serve: {e}")
-    uvicorn.run(
-        create_app(settings),
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        workers=None,
-        timeout_graceful_shutdown=10,
-    )
+    uvicorn.run(create_app(settings), workers=None, **uvicorn_options(settings))
 
 
 def _standalone(argv: list[str] | None = None) -> None:

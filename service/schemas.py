@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
+from parco.service.settings import MIN_IDLE_TTL_S
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -20,7 +21,7 @@ Pose = Annotated[list[Row4], Field(min_length=4, max_length=4)]
 class SessionCreate(BaseModel):
     """Optional settings of a new session (every field may be left out)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)  # JSON types as documented: no "2", no true
 
     window: int | None = Field(None, ge=1, description="Frames kept, 1..T of the model (default T).")
     center: Vec3 | None = Field(
@@ -39,9 +40,10 @@ class SessionCreate(BaseModel):
     )
     idle_ttl_s: float | None = Field(
         None,
-        gt=0,
-        description="Idle time-to-live in seconds (default: the "
-        "server's idle_ttl_s, at most max_idle_ttl_s).",
+        ge=MIN_IDLE_TTL_S,
+        allow_inf_nan=False,
+        description=f"Idle time-to-live in seconds, at least {MIN_IDLE_TTL_S:g} (default: the server's "
+        "idle_ttl_s, at most max_idle_ttl_s).",
     )
 
 

@@ -14,6 +14,9 @@ from parco.service.engine.bundle import DEFAULT_MODEL_DIR
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+MIN_IDLE_TTL_S = 1.0
+"""The shortest idle time-to-live of a session (a shorter one would end before its first frame)."""
+
 
 class Settings(BaseSettings):
     """Model, network, limits, lifetimes and threads of one service process."""
@@ -48,6 +51,36 @@ class Settings(BaseSettings):
         4, ge=1, description="Requests one session may have waiting or running; more get 429 + Retry-After."
     )
     retry_after_s: int = Field(1, ge=0, description="Seconds sent in Retry-After with 429 / 503.")
+
+    # ---- connections (slow and idle clients)
+    body_timeout_s: float = Field(
+        4.0,
+        gt=0,
+        description="Seconds a request body may take to arrive, plus one second per body_min_rate bytes "
+        "that have arrived; a slower body is answered 408 and its connection closed.",
+    )
+    body_min_rate: int = Field(
+        256 * 1024,
+        ge=1,
+        description="Bytes per second a body must keep up beyond body_timeout_s (each arrived chunk "
+        "extends the deadline by its size over this rate).",
+    )
+    header_timeout_s: float = Field(
+        4.0,
+        gt=0,
+        description="Seconds a request line and headers may take, from the connection opening or the "
+        "previous response; then the connection is closed (parco serve).",
+    )
+    keep_alive_timeout_s: float = Field(
+        5.0, gt=0, description="Seconds an idle connection is kept open between requests (parco serve)."
+    )
+    max_header_bytes: int = Field(
+        16 * 1024,
+        ge=1024,
+        le=1024 * 1024,
+        description="Most bytes of a request line and headers held while they are incomplete "
+        "(h11_max_incomplete_event_size); more is answered 400 (parco serve).",
+    )
     engine_threads: int = Field(
         0, ge=0, description="SDF evaluation threads of the engine (0: min(2, CPUs))."
     )
@@ -63,12 +96,21 @@ class Settings(BaseSettings):
         description="Live sessions; creating one more evicts the least "
         "recently used idle session (410 'evicted').",
     )
-    idle_ttl_s: float = Field(300.0, gt=0, description="Default idle time-to-live of a session (seconds).")
-    max_idle_ttl_s: float = Field(3600.0, gt=0, description="Largest idle_ttl_s a client may ask for.")
+    idle_ttl_s: float = Field(
+        300.0, ge=MIN_IDLE_TTL_S, description="Default idle time-to-live of a session (seconds)."
+    )
+    max_idle_ttl_s: float = Field(
+        3600.0, ge=MIN_IDLE_TTL_S, description="Largest idle_ttl_s a client may ask for."
+    )
     max_lifetime_s: float = Field(14400.0, gt=0, description="A session ends this long after creation.")
     tombstone_ttl_s: float = Field(3600.0, ge=0, description="How long an ended session still answers 410.")
     max_tombstones: int = Field(10000, ge=0, description="Ended sessions remembered for 410 answers.")
     sweep_interval_s: float = Field(5.0, gt=0, description="Seconds between background expiry sweeps.")
+    redis_url: SecretStr | None = Field(
+        None,
+        description="Redis URL (redis://[:password@]host:6379/0) of a session store shared by replicas, "
+        "so sessions outlive a process; unset: sessions live in this process's memory.",
+    )
 
     # ---- request limits
     min_points: int = Field(MIN_POINTS, ge=1, description="Fewest points per frame inside the model domain.")
@@ -107,6 +149,13 @@ class Settings(BaseSettings):
         "passes through the newest frame (0: the feed-forward field alone).",
     )
 
+    @property
+    def max_drain_bytes(self) -> int:
+        """The most bytes of a body left unread by an early answer (401, 404, 413, ...) that the server
+        still reads and discards, so the client sees the answer rather than a reset; a larger declared
+        body gets the answer with its connection closed."""
+        return 4 * self.max_body_bytes
+
     @model_validator(mode="after")
     def _check(self) -> Settings:
         if self.backend not in BACKENDS:
@@ -133,4 +182,4 @@ class Settings(BaseSettings):
         return self
 
 
-__all__ = ["Settings"]
+__all__ = ["MIN_IDLE_TTL_S", "Settings"]

@@ -7,12 +7,15 @@
 ``max_pending_per_session``, 410 if the session ended meanwhile; a success marks the session used),
 runs ``fn(session, *args, timings=...)`` on a worker thread under the session's lock (``fn(*args,
 timings=...)`` for work without a session), and maps the engine's typed input errors to problems
-(``parco.service.errors.from_engine``). A route with a body holds the admission over the read as well::
+(``parco.service.errors.from_engine``). A route with a body reads it first, unadmitted (its pace is the
+client's, bounded by the body deadline of ``parco.service.app.RequestContext``), and is admitted when
+the whole body is handed to a worker to parse; the admission lasts until the block ends::
 
     async with work:
         body = await work.parse(read_points, request, limit, max_body_bytes)
         ack, replayed = await work.run(Session.push, body.points, ...)
 
+So slow uploads hold no admission slot: ``max_in_flight`` counts requests whose bodies are in.
 Every stage lands in ``work.timings``, the request's one timing record (``Server-Timing``, the stage
 metrics).
 """
@@ -42,6 +45,7 @@ class Work:
         self.timings = service.timings()
         """The request's timing record."""
         self._admission: contextlib.AsyncExitStack | None = None
+        self._admitted = False
 
     @property
     def settings(self) -> Settings:
@@ -54,10 +58,10 @@ class Work:
         return self.service.engine
 
     async def __aenter__(self) -> Work:
-        """Admit the request (503 past ``max_in_flight``) until the block ends."""
-        stack = contextlib.AsyncExitStack()
-        await stack.enter_async_context(self.service.pool.admit())
-        self._admission = stack
+        """Open the request's admission scope: admitted by the first ``run`` (or a parse handed to a
+        worker), held until the block ends."""
+        self._admission = contextlib.AsyncExitStack()
+        self._admitted = False
         return self
 
     async def __aexit__(self, *exc: object) -> None:
@@ -65,12 +69,24 @@ class Work:
         if stack is not None:
             await stack.aclose()
 
+    async def _admit(self) -> None:
+        """Take one of ``max_in_flight`` slots for the rest of the block (503 when none is free)."""
+        assert self._admission is not None
+        if not self._admitted:
+            await self._admission.enter_async_context(self.service.pool.admit())
+            self._admitted = True
+
     async def parse(self, read: Callable[..., Awaitable[T]], *args: Any, **kwargs: Any) -> T:
-        """``await read(*args, run=<the worker pool>, **kwargs)``: the body read on the event loop and
-        parsed on a worker (stage ``parse``, kept out of ``Server-Timing``); inside ``async with work``."""
+        """``await read(*args, run=..., **kwargs)``: the body read on the event loop, unadmitted, then
+        parsed on a worker once admitted (``run`` admits; stage ``parse``, kept out of
+        ``Server-Timing``); inside ``async with work``."""
         assert self._admission is not None, "parse a body inside 'async with work'"
         with self.timings.stage("parse", in_header=False):
-            return await read(*args, run=self.service.pool.run, **kwargs)
+            return await read(*args, run=self._parse_on_worker, **kwargs)
+
+    async def _parse_on_worker(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        await self._admit()  # the body is in: from here on the request holds a slot
+        return await self.service.pool.run(fn, *args, **kwargs)
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         """``fn([session,] *args, timings=self.timings)`` admitted, queued on the session, under its lock,
@@ -78,6 +94,7 @@ class Work:
         if self._admission is None:
             async with self:
                 return await self.run(fn, *args)
+        await self._admit()
         if self.session is None:
             return await self._on_worker(fn, *args)
         async with self.service.store.use(self.session):

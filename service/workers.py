@@ -1,6 +1,7 @@
 """The worker pool: a fixed number of inference threads (numpy and onnxruntime release the GIL, so
 different sessions run at once) behind a bounded admission counter. Past ``max_in_flight`` admitted
-requests the service answers 503 with ``Retry-After`` instead of queueing without bound.
+requests the service answers 503 with ``Retry-After`` instead of queueing without bound. A request is
+admitted once its body is in (``parco.service.work.Work``), so slow uploads hold no slot.
 """
 
 from __future__ import annotations

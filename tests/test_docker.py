@@ -111,7 +111,7 @@ def test_the_image_install_serves_without_torch(tmp_path):
     py = venv / "bin" / "python"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV", "PARCO_"))}
     install = subprocess.run(
-        [str(py), "-m", "pip", "install", "--quiet", str(app)], env=env, capture_output=True, text=True
+        [str(py), "-m", "pip", "install", "--quiet", f"{app}[redis]"], env=env, capture_output=True, text=True
     )
     assert install.returncode == 0, install.stderr[-3000:]
     shutil.rmtree(app)  # the image deletes its build folder: the install must not need it

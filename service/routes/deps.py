@@ -11,15 +11,43 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import Depends, Query, Request
+from fastapi.routing import APIRoute
 from parco.service.engine import Engine, InvalidSensorPoseError
 from parco.service.errors import Problem, unprocessable
 from parco.service.session import Session
 from parco.service.state import Service
 from parco.service.work import Work
+from starlette.exceptions import HTTPException
 
 MESH_TYPES = {"glb": "model/gltf-binary", "ply": "application/ply", "obj": "model/obj"}
 MeshFormat = Literal["glb", "ply", "obj"]
 Method = Literal["sparse", "dense"]
+
+
+class Route(APIRoute):
+    """An ``APIRoute`` whose 405 lists in ``Allow`` every method of its path (Starlette's names only the
+    route's own: ``OPTIONS /v1/sessions/{id}`` said ``GET`` without ``DELETE``). ``path_methods`` is
+    filled once the routers exist (``allow_every_method`` in ``parco.service.routes``)."""
+
+    path_methods: frozenset[str] = frozenset()
+
+    async def handle(self, scope: dict, receive: Any, send: Any) -> None:
+        if self.methods and scope["method"] not in self.methods:
+            allow = ", ".join(sorted(self.path_methods | self.methods))
+            raise HTTPException(status_code=405, headers={"Allow": allow})
+        await super().handle(scope, receive, send)
+
+
+def allow_every_method(routes: list[Any]) -> None:
+    """Tell each ``Route`` the methods of every route on its path (the same for every app: each mounts
+    the same routers)."""
+    methods: dict[str, set[str]] = {}
+    for r in routes:
+        if isinstance(r, APIRoute):
+            methods.setdefault(r.path, set()).update(r.methods or ())
+    for r in routes:
+        if isinstance(r, Route):
+            r.path_methods = frozenset(methods[r.path])
 
 
 async def get_service(request: Request) -> Service:
@@ -196,12 +224,14 @@ __all__ = [
     "MeshFormat",
     "MeshResolution",
     "Method",
+    "Route",
     "SdfResolution",
     "SensorPoseQuery",
     "ServiceDep",
     "SessionDep",
     "SessionWorkDep",
     "WorkDep",
+    "allow_every_method",
     "engine_work",
     "get_engine",
     "get_service",

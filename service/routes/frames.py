@@ -1,9 +1,10 @@
 """``/v1/sessions/{id}/frames``: push one partial point cloud into a session's window.
 
 Frames are ordered by ``frame_idx``: a new, larger index is encoded and appended (the oldest code drops
-out at T); a repeat of a frame still in the window replays its original response (``Parco-Replayed:
-true``) and changes nothing; an older index is refused with 409 and changes nothing. Without an index
-the server numbers the frame ``last + 1``.
+out at T); a repeat of a frame still in the window with the same points (a retry) replays its original
+response (``Parco-Replayed: true``) and changes nothing, with other points it is refused with 409
+``frame-conflict``; an older index is refused with 409 ``stale-frame``. Neither changes anything.
+Without an index the server numbers the frame ``last + 1``.
 
 A frame may come in a sensor's frame: its ``sensor_pose`` (JSON field, or the query parameter for any
 body) overrides the session's default. A bad pose is refused with 422 before any encoding (one in the
@@ -17,11 +18,20 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Query, Request, Response
 from parco.service.bodies import openapi_points_body, read_points
 from parco.service.errors import Problem, problem_responses, unprocessable
-from parco.service.routes.deps import SensorPoseQuery, SessionWorkDep, require_api_key, resolve_sensor_pose
+from parco.service.routes.deps import (
+    Route,
+    SensorPoseQuery,
+    SessionWorkDep,
+    require_api_key,
+    resolve_sensor_pose,
+)
+from parco.service.routes.limits import MAX_FRAME_IDX
 from parco.service.schemas import FrameAck
 from parco.service.session import Session
 
-router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Depends(require_api_key)])
+router = APIRouter(
+    prefix="/v1/sessions", tags=["frames"], dependencies=[Depends(require_api_key)], route_class=Route
+)
 
 
 @router.post(
@@ -38,7 +48,7 @@ router = APIRouter(prefix="/v1/sessions", tags=["frames"], dependencies=[Depends
                 }
             },
         },
-        **problem_responses(400, 401, 404, 409, 410, 413, 415, 422, 429, 503),
+        **problem_responses(400, 401, 404, 408, 409, 410, 413, 415, 422, 429, 503),
     },
 )
 async def push_frame(
@@ -50,6 +60,7 @@ async def push_frame(
         int | None,
         Query(
             ge=0,
+            le=MAX_FRAME_IDX,
             description="Frame index for binary bodies (JSON bodies may carry it too); default: last + 1.",
         ),
     ] = None,
@@ -65,6 +76,11 @@ async def push_frame(
                 s.max_body_bytes,
                 json_fields=("points", "frame_idx", "sensor_pose"),
             )
+            if body.frame_idx is not None and body.frame_idx > MAX_FRAME_IDX:
+                raise unprocessable(
+                    "invalid-frame-idx",
+                    f"frame_idx must be at most {MAX_FRAME_IDX} (2^53 - 1), got {body.frame_idx}",
+                )
             if body.frame_idx is not None and frame_idx is not None and body.frame_idx != frame_idx:
                 raise unprocessable(
                     "invalid-frame-idx",

@@ -22,13 +22,16 @@ from parco.service.routes.deps import (
     MeshFormat,
     MeshResolution,
     Method,
+    Route,
     SessionDep,
     SessionWorkDep,
     require_api_key,
 )
 from parco.service.session import Session
 
-router = APIRouter(prefix="/v1/sessions", tags=["mesh"], dependencies=[Depends(require_api_key)])
+router = APIRouter(
+    prefix="/v1/sessions", tags=["mesh"], dependencies=[Depends(require_api_key)], route_class=Route
+)
 
 OBSERVATION_HEADERS = {
     "Parco-Observation-Residual-Mm": "Median |SDF| (mm, 3 decimals) at the newest frame's points in the "

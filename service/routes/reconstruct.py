@@ -16,6 +16,7 @@ from parco.service.routes.deps import (
     MeshFormat,
     MeshResolution,
     Method,
+    Route,
     SensorPoseQuery,
     WorkDep,
     require_api_key,
@@ -23,7 +24,9 @@ from parco.service.routes.deps import (
 )
 from parco.service.routes.mesh import mesh_openapi, mesh_response
 
-router = APIRouter(prefix="/v1", tags=["reconstruct"], dependencies=[Depends(require_api_key)])
+router = APIRouter(
+    prefix="/v1", tags=["reconstruct"], dependencies=[Depends(require_api_key)], route_class=Route
+)
 
 
 def _reconstruct(
@@ -49,7 +52,7 @@ def _reconstruct(
     "/reconstruct",
     response_class=Response,
     openapi_extra=openapi_window_body(),
-    responses=mesh_openapi((400, 401, 413, 415, 422, 503)),
+    responses=mesh_openapi((400, 401, 408, 413, 415, 422, 503)),
 )
 async def reconstruct(
     request: Request,

@@ -19,12 +19,14 @@ from fastapi import APIRouter, Depends, Query, Request, Response
 from parco.service.bodies import openapi_points_body, read_points
 from parco.service.engine import Timings
 from parco.service.errors import problem_responses
-from parco.service.routes.deps import SdfResolution, SessionWorkDep, require_api_key
+from parco.service.routes.deps import Route, SdfResolution, SessionWorkDep, require_api_key
 from parco.service.routes.mesh import OBSERVATION_HEADERS, header_docs, observation_headers
 from parco.service.schemas import SdfGrid, SdfQuery
 from parco.service.session import Session
 
-router = APIRouter(prefix="/v1/sessions", tags=["sdf"], dependencies=[Depends(require_api_key)])
+router = APIRouter(
+    prefix="/v1/sessions", tags=["sdf"], dependencies=[Depends(require_api_key)], route_class=Route
+)
 NPY = "application/x-npy"
 ArrayFormat = Literal["npy", "json"]
 Answer = tuple[bytes, str, dict[str, str]]
@@ -136,7 +138,7 @@ def _query(session: Session, points: np.ndarray, max_points: int, fmt: str, *, t
                 }
             ),
         },
-        **problem_responses(400, 401, 404, 409, 410, 413, 415, 422, 429, 503),
+        **problem_responses(400, 401, 404, 408, 409, 410, 413, 415, 422, 429, 503),
     },
 )
 async def query_sdf(

@@ -1,22 +1,67 @@
-"""``/v1/sessions``: create, inspect and delete streaming sessions."""
+"""``/v1/sessions``: create, inspect and delete streaming sessions.
+
+The creation body is read by the route, after the API key check and bounded (``SESSION_BODY_BYTES``):
+a declared FastAPI body would be read, whole, before any dependency runs.
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Depends, Request, Response
+from fastapi.exceptions import RequestValidationError
+from parco.service.bodies import JSON, read_body, require_media_type
 from parco.service.errors import problem_responses, unprocessable
-from parco.service.routes.deps import EngineDep, ServiceDep, SessionDep, require_api_key, validate_sensor_pose
+from parco.service.routes.deps import (
+    EngineDep,
+    Route,
+    ServiceDep,
+    SessionDep,
+    require_api_key,
+    validate_sensor_pose,
+)
+from parco.service.routes.limits import SESSION_BODY_BYTES
 from parco.service.schemas import SessionCreate, SessionInfo
+from pydantic import ValidationError
 
-router = APIRouter(prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_api_key)])
+router = APIRouter(
+    prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_api_key)], route_class=Route
+)
+COMPONENTS = {"SessionCreate": SessionCreate}
+"""Models read by the route itself, not as a FastAPI body: ``create_app`` adds them to the OpenAPI
+components."""
 
 
-@router.post("", status_code=201, response_model=SessionInfo, responses=problem_responses(400, 401, 422, 503))
+async def read_session_create(request: Request, max_body_bytes: int) -> SessionCreate:
+    """The optional JSON body of ``POST /v1/sessions`` (none: every default)."""
+    raw = await read_body(request, min(SESSION_BODY_BYTES, max_body_bytes))
+    if not raw.strip():
+        return SessionCreate()
+    require_media_type(request, (JSON,))
+    try:
+        return SessionCreate.model_validate_json(raw)
+    except ValidationError as e:  # the same problems as FastAPI's own body validation
+        errors = [{**err, "loc": ("body", *err["loc"]), "input": None} for err in e.errors()]
+        raise RequestValidationError(errors) from None
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=SessionInfo,
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "description": "The session's settings, every field optional (no body: every default).",
+            "content": {JSON: {"schema": {"$ref": "#/components/schemas/SessionCreate"}}},
+        }
+    },
+    responses=problem_responses(400, 401, 408, 413, 415, 422, 503),
+)
 async def create_session(
-    service: ServiceDep, engine: EngineDep, response: Response, body: SessionCreate | None = None
+    request: Request, service: ServiceDep, engine: EngineDep, response: Response
 ) -> SessionInfo:
     """Create a session: a sliding window of the last `window` frames' codes, centred at `center`."""
-    body = body or SessionCreate()
     s = service.settings
+    body = await read_session_create(request, s.max_body_bytes)
     if body.window is not None and body.window > engine.window:
         raise unprocessable(
             "invalid-window", f"window must be in [1, {engine.window}] (the model's T), got {body.window}"

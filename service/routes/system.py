@@ -6,10 +6,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Response
 from parco.service.errors import Problem, problem_responses
 from parco.service.metrics import CONTENT_TYPE
-from parco.service.routes.deps import EngineDep, ServiceDep, require_api_key
+from parco.service.routes.deps import EngineDep, Route, ServiceDep, require_api_key
 from parco.service.schemas import Health, ModelInfo, Ready
 
-router = APIRouter(tags=["service"])
+router = APIRouter(tags=["service"], route_class=Route)
 
 
 @router.get(

@@ -28,7 +28,7 @@ def test_service_and_client_import_without_torch():
         import importlib
         for name in ["parco.service.app", "parco.service.cli", "parco.service.routes", "parco.service.bodies",
                      "parco.service.session", "parco.service.store", "parco.service.workers",
-                     "parco.service.state", "parco.service.work",
+                     "parco.service.state", "parco.service.work", "parco.service.server",
                      "parco.clients", "parco.clients.cli", "parco.clients.client"]:
             importlib.import_module(name)
         from parco.service.app import create_app
@@ -169,6 +169,75 @@ def test_openapi_documents_every_body_format_and_error(server):
         for op in ops.values():
             assert op.get("summary") and op.get("tags"), path
     assert httpx.get(f"{server.url}/docs").status_code == 200
+
+
+def test_openapi_states_the_running_limits(server, service_engine):
+    """Every limit the server enforces is in /openapi.json, from the running settings and model (issue
+    11, row 10): resolutions, window, point counts, frame indices, idle TTLs and body sizes."""
+    doc = httpx.get(f"{server.url}/openapi.json").json()
+    s, paths = server.service.settings, doc["paths"]
+
+    def query(path: str, method: str, name: str) -> dict:
+        return next(p["schema"] for p in paths[path][method]["parameters"] if p["name"] == name)
+
+    def json_body(path: str) -> dict:
+        return paths[path]["post"]["requestBody"]["content"]["application/json"]["schema"]
+
+    session = "/v1/sessions/{session_id}"
+    mesh = query(f"{session}/mesh", "get", "resolution")
+    limits = (s.min_resolution, s.max_resolution, s.default_resolution)
+    assert (mesh["minimum"], mesh["maximum"], mesh["default"]) == limits == (16, 64, 32)
+    assert query("/v1/reconstruct", "post", "resolution")["maximum"] == s.max_resolution
+    assert query(f"{session}/sdf", "get", "resolution")["maximum"] == s.max_sdf_resolution == 32
+    frame_idx = query(f"{session}/frames", "post", "frame_idx")
+    assert (frame_idx["minimum"], frame_idx["maximum"]) == (0, 2**53 - 1)
+    frames = json_body(f"{session}/frames")["properties"]
+    assert (frames["points"]["minItems"], frames["points"]["maxItems"]) == (service_engine.min_points, 4000)
+    assert frames["frame_idx"]["maximum"] == 2**53 - 1
+    points = json_body(f"{session}/sdf")["properties"]["points"]
+    assert (points["minItems"], points["maxItems"]) == (1, s.max_query_points)
+    listed, wrapped = json_body("/v1/reconstruct")["oneOf"]
+    for clouds in (listed, wrapped["properties"]["clouds"]):
+        assert (clouds["minItems"], clouds["maxItems"]) == (1, service_engine.window)
+        assert clouds["items"]["maxItems"] == 4000
+    assert json_body("/v1/sessions") == {"$ref": "#/components/schemas/SessionCreate"}
+    create = doc["components"]["schemas"]["SessionCreate"]["properties"]
+    window = next(b for b in create["window"]["anyOf"] if b.get("type") == "integer")
+    assert (window["minimum"], window["maximum"]) == (1, service_engine.window)
+    ttl = next(b for b in create["idle_ttl_s"]["anyOf"] if b.get("type") == "number")
+    assert (ttl["minimum"], ttl["maximum"]) == (1, s.max_idle_ttl_s)
+    assert "At most 1048576 bytes" in paths[f"{session}/frames"]["post"]["requestBody"]["description"]
+    assert "At most 65536 bytes" in paths["/v1/sessions"]["post"]["requestBody"]["description"]
+
+
+def test_openapi_follows_the_settings_of_each_app(service_bundle, service_engine):
+    from parco.service.app import create_app
+
+    from tests.service.conftest import test_settings
+
+    a = create_app(test_settings(service_bundle, max_resolution=48), engine=service_engine).openapi()
+    b = create_app(test_settings(service_bundle, max_resolution=40), engine=service_engine).openapi()
+    for doc, hi in ((a, 48), (b, 40)):
+        params = doc["paths"]["/v1/sessions/{session_id}/mesh"]["get"]["parameters"]
+        assert next(p for p in params if p["name"] == "resolution")["schema"]["maximum"] == hi
+
+
+def test_uvicorn_runs_with_the_connection_settings():
+    from parco.service.server import GuardedH11Protocol, uvicorn_options
+
+    s = Settings(
+        header_timeout_s=3,
+        keep_alive_timeout_s=2,
+        body_timeout_s=4,
+        body_min_rate=1000,
+        max_header_bytes=8192,
+    )
+    o = uvicorn_options(s)
+    assert (o["timeout_keep_alive"], o["h11_max_incomplete_event_size"]) == (2, 8192)
+    protocol = o["http"]
+    assert issubclass(protocol, GuardedH11Protocol)
+    assert (protocol.header_timeout_s, protocol.body_timeout_s, protocol.body_min_rate) == (3, 4, 1000)
+    assert protocol.max_drain_bytes == s.max_drain_bytes == 4 * s.max_body_bytes
 
 
 def test_metrics_exposition(server, band_clouds):

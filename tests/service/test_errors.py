@@ -541,6 +541,66 @@ def test_session_create_validation(server):
         assert (r.json()["window"], r.json()["center"], r.json()["idle_ttl_s"]) == (2, [0.1, 0, 0.1], 30)
 
 
+def test_session_create_bounds_its_body_and_its_lifetime(server):
+    """Issue 11, row 10: an idle TTL under 1 s (5e-324 made an already-expired session) is refused; the
+    creation body is bounded, JSON, and an object, before anything is made."""
+    with httpx.Client(base_url=server.url) as http:
+        for ttl in (5e-324, 0.5, 0):
+            check_problem(
+                http.post("/v1/sessions", json={"idle_ttl_s": ttl}), 422, "validation-error", "idle_ttl_s"
+            )
+        check_problem(
+            http.post("/v1/sessions", content=b'{"idle_ttl_s": 1e999}', headers={"content-type": J}),
+            422,
+            "validation-error",
+            "idle_ttl_s",
+        )
+        check_problem(
+            http.post("/v1/sessions", content=b" " * 70_000, headers={"content-type": J}),
+            413,
+            "body-too-large",
+            "at most 65536 bytes",
+        )
+        check_problem(
+            http.post("/v1/sessions", content=b"[" * 60_000, headers={"content-type": J}),
+            400,
+            "malformed-json",
+            "recursion limit",
+        )
+        check_problem(
+            http.post("/v1/sessions", content=b"window=2", headers={"content-type": "text/plain"}),
+            415,
+            "unsupported-media-type",
+            "application/json",
+        )
+        check_problem(
+            http.post("/v1/sessions", content=b"null", headers={"content-type": J}),
+            422,
+            "validation-error",
+            "body",
+        )
+        r = http.post("/v1/sessions", json={"idle_ttl_s": 1})
+        assert r.status_code == 201 and r.json()["idle_ttl_s"] == 1
+        assert http.post("/v1/sessions", headers={"content-type": J}).status_code == 201  # no body: defaults
+
+
+def test_method_not_allowed_lists_every_method_of_the_path(server):
+    """Issue 11, row 10: 405 (OPTIONS included) names in Allow every method of the path, not one route's."""
+    with httpx.Client(base_url=server.url) as http:
+        sid = http.post("/v1/sessions").json()["id"]
+        for method, path, allow in (
+            ("OPTIONS", f"/v1/sessions/{sid}", "DELETE, GET"),
+            ("PUT", f"/v1/sessions/{sid}", "DELETE, GET"),
+            ("OPTIONS", f"/v1/sessions/{sid}/sdf", "GET, POST"),
+            ("DELETE", f"/v1/sessions/{sid}/frames", "POST"),
+            ("OPTIONS", "/v1/sessions", "POST"),
+        ):
+            r = http.request(method, path)
+            check_problem(r, 405, "method-not-allowed", method)
+            assert r.headers["allow"] == allow, (method, path)
+        assert http.get(f"/v1/sessions/{sid}").json()["frames_seen"] == 0
+
+
 def test_session_create_and_reconstruct_refuse_a_bad_sensor_pose(server):
     with httpx.Client(base_url=server.url) as http:
         check_problem(
