@@ -8,6 +8,21 @@ import json
 import os
 
 
+def _at_least(low: int):
+    """An argparse type: an integer >= ``low``, refused with a message naming the minimum."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    return parse
+
+
 def _data_generate(args: argparse.Namespace) -> None:
     from parco.model.data.dataset import GenerateConfig, generate
 
@@ -84,12 +99,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--out", default="data/default", help="output folder (default: data/default)")
     g.add_argument(
         "--sequences",
-        type=int,
+        type=_at_least(2),
         default=5,
-        help="number of sequences (at least 2); the last --val-sequences are held out",
+        help="number of sequences, at least 2 (default 5); the last --val-sequences are held out",
     )
     g.add_argument(
-        "--val-sequences", type=int, default=1, help="sequences held out for validation (default 1)"
+        "--val-sequences",
+        type=_at_least(1),
+        default=1,
+        help="sequences held out for validation, at least 1 and fewer than --sequences (default 1)",
     )
     g.add_argument(
         "--scene",

@@ -25,8 +25,9 @@ from parco.clients import (
     TooLargeError,
     __version__,
 )
-from parco.clients.cli import parse_pose, read_poses, read_recording
+from parco.clients.cli import parse_pose
 from parco.clients.client import MeshInfo, pose_param
+from parco.clients.recording import read_poses, read_recording
 
 INFO = {
     "id": "abc",

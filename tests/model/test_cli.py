@@ -19,3 +19,25 @@ def test_missing_dataset_is_a_one_line_error(tmp_path):
     with pytest.raises(SystemExit, match=r"parco evaluate: error: .*parco data generate"):
         main(["evaluate", "--checkpoint", str(tmp_path / "x.pt"), "--data", str(tmp_path / "none"),
               "--out", str(tmp_path / "eval")])  # fmt: skip
+
+
+def test_data_generate_names_its_minimum_sequences(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["data", "generate", "--sequences", "1", "--out", str(tmp_path / "d")])
+    assert exc.value.code == 2 and "--sequences: must be at least 2, got 1" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+    with pytest.raises(SystemExit):
+        main(["data", "generate", "--help"])
+    assert "at least 2" in capsys.readouterr().out
+
+
+def test_parco_serve_imports_nothing_from_training_export_or_bench():
+    from tests.support import run_without_torch
+
+    out = run_without_torch("""
+        from parco.cli import build_parser
+        build_parser(["serve", "--help"])
+        bad = sorted(m for m in sys.modules if m.startswith(("parco.model", "parco.export", "parco.bench")))
+        print(bad)
+    """)
+    assert out.stdout.strip() == "[]"

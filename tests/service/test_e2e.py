@@ -13,7 +13,7 @@ import pytest
 import trimesh
 from parco.clients import ConflictError, GoneError, ParcoClient
 from parco.clients.cli import main as client_main
-from parco.clients.cli import read_recording
+from parco.clients.recording import read_recording
 from parco.core.frames import ModelFrame
 from parco.service.engine import Engine, load_bundle
 
