@@ -27,3 +27,13 @@ def test_readme_python_example_runs(live_server, band_clouds, tmp_path, monkeypa
     assert ns["glb"][:4] == b"glTF" and ns["data"].startswith(b"ply")
     assert ns["info"].frame_idx == len(band_clouds) - 1 and ns["info"].genus >= 0
     assert ns["grid"].shape == (64, 64, 64) and ns["d"].shape == (1,)
+
+
+def test_readme_settings_table_lists_every_setting():
+    from parco.service.settings import Settings
+
+    text = README.read_text()
+    missing = [
+        n for n in Settings.model_fields if f"| `PARCO_{n.upper()}` | `--{n.replace('_', '-')}` |" not in text
+    ]
+    assert not missing, f"README settings table lacks {missing}"
