@@ -7,6 +7,12 @@ service answers is counted. The report: p50 / p95 / p99 latency of pushes and me
 requests fell behind schedule, errors by status, and the server's resident memory (RSS) at the start
 and the end (when this command started the server, or was given its ``--pid``).
 
+With ``--attackers N`` the same load runs twice in one process: once alone, then again while N hostile
+clients hammer the server with the issue-11 payloads (1-byte-per-second uploads, a lying
+Content-Length, JSON nested 100,000 deep, a 904 KB .npz of 150 members inflating to 900 MB, a
+Content-Length with chunked encoding); the report gives the honest clients' p95 in both phases and
+their ratio, measured side by side.
+
     python -m parco.bench.loadtest --sessions 16 --fps 10 --duration 60 --out bench/loadtest.json
 
 Without ``--url`` it starts ``parco serve`` on a free loopback port with the bundled model and stops
@@ -153,6 +159,111 @@ def _session(url: str, cfg: LoadConfig, bodies: list[bytes], tally: Tally, stop_
         http.delete(f"/v1/sessions/{sid}")
 
 
+def _npz_bomb(members: int = 150, rows: int = 250_000) -> bytes:
+    """A small .npz whose members each inflate to ``rows`` x 3 float64 zeros (150 x 6 MB from 904 KB)."""
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        member = npy(np.zeros((rows, 3)))
+        for i in range(members):
+            z.writestr(f"arr_{i}.npy", member)
+    return buf.getvalue()
+
+
+def _raw(url: str, head: bytes, body_parts: list[bytes], pause_s: float, stop: threading.Event) -> None:
+    """One raw HTTP/1.1 request: ``head``, then each body part after ``pause_s``; the answer is read
+    and dropped (the attack is the sending)."""
+    u = urlparse(url)
+    try:
+        with socket.create_connection((u.hostname, u.port), timeout=10) as s:
+            s.sendall(head)
+            for part in body_parts:
+                if stop.is_set():
+                    return
+                time.sleep(pause_s)
+                s.sendall(part)
+            s.settimeout(10)
+            s.recv(65536)
+    except OSError:
+        pass  # the server closing a hostile connection is the expected outcome
+
+
+def _attacker(url: str, kind: int, stop: threading.Event, count: Counter, lock: threading.Lock) -> None:
+    """Send hostile requests of one kind (``kind`` modulo 5) until ``stop``."""
+    host = urlparse(url).netloc
+    deep = b'{"points": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    bomb = _npz_bomb() if kind % 5 == 3 else b""
+    with httpx.Client(base_url=url, timeout=30) as http:
+        sid = http.post("/v1/sessions", json={}).json().get("id", "none")
+        while not stop.is_set():
+            k = kind % 5
+            path = f"/v1/sessions/{sid}/frames"
+            if k == 0:  # a slow upload: 1 byte a second of a 20,000-byte body
+                head = (
+                    f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/x-npy\r\n"
+                    "Content-Length: 20000\r\n\r\n"
+                ).encode()
+                _raw(url, head, [b"\x93"] * 30, 1.0, stop)
+            elif k == 1:  # a lying Content-Length: 200 MB declared, 20 KB sent
+                head = (
+                    f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/x-npy\r\n"
+                    "Content-Length: 209715200\r\n\r\n"
+                ).encode()
+                _raw(url, head, [b"\0" * 20_000], 0.0, stop)
+            elif k == 2:
+                try:
+                    http.post(path, content=deep, headers={"Content-Type": "application/json"})
+                except httpx.HTTPError:
+                    pass
+            elif k == 3:
+                try:
+                    http.post("/v1/reconstruct", content=bomb, headers={"Content-Type": "application/x-npz"})
+                except httpx.HTTPError:
+                    pass
+            else:  # Content-Length together with chunked
+                head = (
+                    f"POST {path} HTTP/1.1\r\nHost: {host}\r\nContent-Type: application/x-npy\r\n"
+                    "Content-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\n"
+                ).encode()
+                _raw(url, head, [], 0.0, stop)
+            with lock:
+                count[k] += 1
+
+
+def run_attacked(url: str, cfg: LoadConfig, attackers: int, pid: int | None = None) -> dict[str, Any]:
+    """The load alone, then the same load with ``attackers`` hostile clients: both reports and the
+    ratio of the honest pushes' (and meshes') p95, measured one after the other in one process."""
+    idle = run_load(url, cfg, pid)
+    stop, lock, count = threading.Event(), threading.Lock(), Counter()
+    threads = [
+        threading.Thread(target=_attacker, args=(url, k, stop, count, lock), daemon=True)
+        for k in range(attackers)
+    ]
+    for t in threads:
+        t.start()
+    time.sleep(2.0)  # let the attack start before measuring
+    try:
+        attacked = run_load(url, cfg, pid)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(15)
+    names = ["slow upload", "lying length", "deep json", "npz bomb", "length+chunked"]
+
+    def ratio(kind: str) -> float | None:
+        a, b = idle[kind]["p95_ms"], attacked[kind]["p95_ms"]
+        return None if a is None or b is None else b / a
+
+    return {
+        "idle": idle,
+        "attacked": attacked,
+        "attackers": attackers,
+        "hostile_requests": {names[k]: v for k, v in sorted(count.items())},
+        "p95_ratio": {"push": ratio("push"), "mesh": ratio("mesh")},
+    }
+
+
 def _percentiles(xs: list[float]) -> dict[str, float | int | None]:
     if not xs:
         return {"n": 0, "p50_ms": None, "p95_ms": None, "p99_ms": None, "max_ms": None}
@@ -263,6 +374,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--mesh-every", type=int, default=10)
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--max-requests", type=int, default=20_000)
+    ap.add_argument(
+        "--attackers", type=int, default=0, help="also rerun the load beside this many hostile clients"
+    )
     ap.add_argument("--out", default=None, help="also write the JSON report here")
     args = ap.parse_args(argv)
     cfg = LoadConfig(
@@ -279,12 +393,20 @@ def main(argv: list[str] | None = None) -> None:
         proc, url = start_server()
         pid = proc.pid
     try:
-        report = run_load(url, cfg, pid)
+        report = run_attacked(url, cfg, args.attackers, pid) if args.attackers else run_load(url, cfg, pid)
     finally:
         if proc is not None:
             proc.terminate()
             proc.wait(timeout=30)
-    print(format_report(report))
+    if args.attackers:
+        print("alone:\n" + format_report(report["idle"]))
+        print(f"beside {args.attackers} hostile clients ({report['hostile_requests']}):")
+        print(format_report(report["attacked"]))
+        r = report["p95_ratio"]
+        push, mesh = (float("nan") if v is None else v for v in (r["push"], r["mesh"]))
+        print(f"p95 attacked / alone: push {push:.2f}x, mesh {mesh:.2f}x")
+    else:
+        print(format_report(report))
     if args.out:
         Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
         print(f"wrote {args.out}")

@@ -19,3 +19,15 @@ def test_loadtest_counts_every_request_and_reports_percentiles(server):
 def test_loadtest_refuses_a_remote_service():
     with pytest.raises(ValueError, match="only runs against loopback"):
         run_load("http://example.com:8000", LoadConfig(duration_s=0.1))
+
+
+def test_loadtest_beside_hostile_clients_reports_both_phases(server):
+    from parco.bench.loadtest import run_attacked
+
+    cfg = LoadConfig(sessions=1, fps=4, duration_s=2.0, mesh_every=0, resolution=32, max_requests=100)
+    r = run_attacked(server.url, cfg, attackers=5)
+    assert r["idle"]["push"]["n"] >= 4 and r["attacked"]["push"]["n"] >= 4
+    assert not r["idle"]["errors"] and not r["attacked"]["errors"]  # the honest client is never refused
+    kinds = {"slow upload", "lying length", "deep json", "npz bomb", "length+chunked"}
+    assert set(r["hostile_requests"]) == kinds
+    assert r["p95_ratio"]["push"] > 0
