@@ -1,7 +1,7 @@
 """The thin Python client of the ParCo-SDF inference service (``ParcoClient``) and its CLI
 (``parco-client``). Depends on httpx and numpy only (trimesh for ``as_trimesh=True``)."""
 
-from parco.clients.client import FrameAck, MeshInfo, ParcoClient, Session, SessionInfo
+from parco.clients.client import FrameAck, MeshInfo, ParcoClient, Session, SessionInfo, SessionSummary
 from parco.clients.exceptions import (
     APIConnectionError,
     APIStatusError,
@@ -13,6 +13,7 @@ from parco.clients.exceptions import (
     NotFoundError,
     OverloadedError,
     ParcoError,
+    PermissionDeniedError,
     ServerError,
     TooLargeError,
 )
@@ -34,9 +35,11 @@ __all__ = [
     "OverloadedError",
     "ParcoClient",
     "ParcoError",
+    "PermissionDeniedError",
     "ServerError",
     "Session",
     "SessionInfo",
+    "SessionSummary",
     "TooLargeError",
     "__version__",
     "read_recording",

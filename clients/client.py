@@ -88,6 +88,19 @@ class SessionInfo:
 
 
 @dataclass(frozen=True)
+class SessionSummary:
+    """A live session in ``GET /v1/sessions`` (admin keys): its id and owner, frames and times."""
+
+    id: str
+    owner: str | None
+    """Name of the API key that created it (None: made on a server without keys)."""
+    frames_seen: int
+    created_at: str
+    last_used_at: str
+    expires_at: str
+
+
+@dataclass(frozen=True)
 class FrameAck:
     """What a push did."""
 
@@ -350,6 +363,12 @@ class ParcoClient:
         """A handle on an existing session (no request is made)."""
         return Session(self, session_id)
 
+    def sessions(self) -> list[SessionSummary]:
+        """``GET /v1/sessions``: every live session, most recently used first (an admin key's call:
+        ``PermissionDeniedError`` for a client key)."""
+        doc = self._request("GET", "/v1/sessions", idempotent=True).json()
+        return [_from_dict(SessionSummary, s) for s in doc["sessions"]]
+
     def reconstruct_with_info(
         self,
         frames: Sequence[Any],
@@ -494,4 +513,13 @@ class Session:
                 raise
 
 
-__all__ = ["DEFAULT_URL", "FrameAck", "MeshInfo", "ParcoClient", "Session", "SessionInfo", "load_trimesh"]
+__all__ = [
+    "DEFAULT_URL",
+    "FrameAck",
+    "MeshInfo",
+    "ParcoClient",
+    "Session",
+    "SessionInfo",
+    "SessionSummary",
+    "load_trimesh",
+]

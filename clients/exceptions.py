@@ -6,7 +6,8 @@ ParcoError
 └── APIStatusError               the server answered 4xx / 5xx: status_code, message, request_id, problem
     ├── InvalidRequestError      400, 415, 422: the request is wrong (body, shape, NaN, resolution ...)
     ├── AuthenticationError      401
-    ├── NotFoundError            404: unknown session
+    ├── PermissionDeniedError    403: the key may not do this (listing sessions needs an admin key)
+    ├── NotFoundError            404: unknown session (or another key's)
     ├── ConflictError            409: stale frame_idx, or no frames yet
     ├── GoneError                410: the session ended (``reason``: idle_timeout, max_lifetime, ...)
     ├── TooLargeError            413: too many points or too large a body
@@ -71,8 +72,12 @@ class AuthenticationError(APIStatusError):
     """401: missing or wrong API key."""
 
 
+class PermissionDeniedError(APIStatusError):
+    """403: the API key may not do this (e.g. a client key listing sessions)."""
+
+
 class NotFoundError(APIStatusError):
-    """404: unknown session (or route)."""
+    """404: unknown session (or route); a session another API key created answers the same."""
 
 
 class ConflictError(APIStatusError):
@@ -102,6 +107,7 @@ class ServerError(APIStatusError):
 _BY_STATUS: dict[int, type[APIStatusError]] = {
     400: InvalidRequestError,
     401: AuthenticationError,
+    403: PermissionDeniedError,
     404: NotFoundError,
     409: ConflictError,
     410: GoneError,
@@ -131,6 +137,7 @@ __all__ = [
     "NotFoundError",
     "OverloadedError",
     "ParcoError",
+    "PermissionDeniedError",
     "ServerError",
     "TooLargeError",
     "error_class",

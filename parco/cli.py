@@ -18,6 +18,7 @@ COMMANDS: dict[str, str] = {
     "export": "parco.export.cli",
     "bench": "parco.bench.run",
     "serve": "parco.service.cli",
+    "keygen": "parco.service.keys",
 }
 """Subcommand -> the module whose ``add_parser(subparsers)`` registers it."""
 

@@ -7,8 +7,13 @@ holds every body to a deadline (``body_timeout_s`` plus its size over ``body_min
 its metrics, and answers anything unexpected with a logged traceback and a generic 500. An answer sent
 before its body ended (an early 401 / 404 / 413) leaves the rest to the server to read and discard, so
 a client still uploading sees it rather than a reset connection; a declared body over
-``max_drain_bytes``, or one past its deadline, gets its connection closed instead. ``/openapi.json``
-states the running limits (``parco.service.routes.limits``).
+``max_drain_bytes``, or one past its deadline, gets its connection closed instead.
+
+The middleware also writes the access log (logger ``parco.service.access``, in place of uvicorn's): one
+info line per request naming its route template (``/v1/sessions/{session_id}/frames``), never the path
+itself, so session ids, which are what lets a client at a session, stay out of logs kept at info; the
+raw path follows at debug. ``/openapi.json`` states the running limits (``parco.service.routes.limits``)
+and, on a server with API keys, the bearer security scheme.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from starlette.requests import ClientDisconnect
 from parco import __version__
 
 log = logging.getLogger("parco.service")
+access_log = logging.getLogger("parco.service.access")
 API_DESCRIPTION = """\
 Stream partial point clouds of a rubber band (N x 3, world meters) into a session and download the
 reconstructed surface (GLB / PLY / OBJ) or its signed distance field, from the last T frames.
@@ -51,6 +57,10 @@ Without a `center`, a canonical model's domain follows the observations (centred
 coordinate-wise median); `Parco-Domain-Center` says where it was. Surfaces and distances come with
 `Parco-Observation-Residual-Mm` / `-P90-Mm` (|SDF| at the newest frame's points) and
 `Parco-Observation-Fit` (false when the surface does not explain what was seen).
+
+On a server with API keys, /v1 requests send `Authorization: Bearer KEY` (401 otherwise). A session
+belongs to the key that created it: to any other client key it is 404, as an unknown id. Admin keys use
+every session and list them (`GET /v1/sessions`; 403 for client keys).
 
 Errors are RFC 9457 problem details (`application/problem+json`) whose `detail` names the problem; every
 response carries `X-Request-ID`. 429 / 503 come with `Retry-After`.
@@ -72,7 +82,8 @@ def engine_config(settings: Settings) -> EngineConfig:
 
 
 class RequestContext:
-    """Pure ASGI middleware: request id, strict framing, the body deadline, metrics, and the catch-all 500."""
+    """Pure ASGI middleware: request id, strict framing, the body deadline, metrics, the access log and
+    the catch-all 500."""
 
     def __init__(self, app: Any, service: Service):
         self.app, self.service = app, service
@@ -136,6 +147,10 @@ class RequestContext:
                 message = {**message, "headers": [*message.get("headers", []), *extra]}
             await send(message)
 
+        def route() -> str:
+            """The matched route's template (no ids), or "unmatched"."""
+            return getattr(scope.get("route"), "path", "unmatched")
+
         def problem(status: int, title: str, detail: str, slug: str | None = None, **extra: str) -> Any:
             """A problem answered by the middleware itself (``extra``: response headers)."""
             return problem_response(
@@ -156,10 +171,10 @@ class RequestContext:
                 return
             await self.app(scope, tracked_receive, tracked_send)
         except ClientDisconnect:  # the client went away mid-request: nobody to answer
-            log.info("client disconnected during %s %s (request %s)", scope["method"], scope.get("path"), rid)
+            log.info("client disconnected during %s %s (request %s)", scope["method"], route(), rid)
             status = 499
         except Exception:
-            log.exception("unhandled error in %s %s (request %s)", scope["method"], scope.get("path"), rid)
+            log.exception("unhandled error in %s %s (request %s)", scope["method"], route(), rid)
             if started:
                 raise
             response = problem(
@@ -169,11 +184,37 @@ class RequestContext:
             )
             await response(scope, tracked_receive, tracked_send)
         finally:
-            route = scope.get("route")
-            path = getattr(route, "path", "unmatched")
+            path, seconds = route(), time.perf_counter() - t0
             m = self.service.metrics
             m.requests.inc(route=path, method=scope["method"], status=str(status))
-            m.request_seconds.observe(time.perf_counter() - t0, route=path, method=scope["method"])
+            m.request_seconds.observe(seconds, route=path, method=scope["method"])
+            log_access(scope, path, status, seconds, rid)
+
+
+def log_access(scope: dict, route: str, status: int, seconds: float, rid: str) -> None:
+    """The request's access line: client, method, route template, status, time, key name, request id at
+    info; its raw path and query at debug."""
+    client = scope.get("client")
+    peer = f"{client[0]}:{client[1]}" if client else "-"
+    key = scope.get("state", {}).get("key_name") or "-"
+    method = scope["method"][:16]  # any method name reaches here (h11 checks only its characters)
+    access_log.info(
+        '%s "%s %s" %d %.1f ms key=%s request=%s', peer, method, route, status, seconds * 1e3, key, rid
+    )
+    if access_log.isEnabledFor(logging.DEBUG):
+        query = scope.get("query_string", b"").decode("latin-1")
+        target = scope.get("path", "") + ("?" + query if query else "")
+        access_log.debug("request %s: %s %s", rid, method, target)
+
+
+def without_security(schema: dict[str, Any]) -> dict[str, Any]:
+    """The schema of a server without API keys: no security scheme, and no operation requiring one."""
+    for methods in schema.get("paths", {}).values():
+        for op in methods.values():
+            op.pop("security", None)
+    components = schema.get("components", {})
+    components.pop("securitySchemes", None)
+    return schema
 
 
 def create_app(
@@ -243,6 +284,8 @@ def create_app(
             for name, model in COMPONENTS.items():
                 components[name] = model.model_json_schema(ref_template="#/components/schemas/{model}")
             schema = document_limits(schema, settings, service.engine)
+            if not service.keys:  # an open server: no key to send
+                schema = without_security(schema)
             app.openapi_schema = schema if service.engine is not None else None
             return schema
         return app.openapi_schema
@@ -252,4 +295,4 @@ def create_app(
     return app
 
 
-__all__ = ["RequestContext", "create_app", "engine_config"]
+__all__ = ["RequestContext", "create_app", "engine_config", "log_access", "without_security"]

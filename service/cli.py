@@ -3,7 +3,8 @@
 Every ``Settings`` field is a flag (``max_sessions`` -> ``--max-sessions``), made by pydantic-settings'
 CLI source on the ``serve`` subparser; flags beat ``PARCO_*`` environment variables, which beat the
 defaults. A value of the wrong type or out of range is refused as "invalid settings" when ``Settings``
-is built, before anything starts. The service is one process: sessions live in its memory, and
+is built, and a keys file that cannot be used (``parco.service.keys``) by its line, before anything
+starts. The service is one process: sessions live in its memory, and
 ``--workers`` sets its inference threads. uvicorn runs with the connection deadlines of
 ``parco.service.server`` (header, idle and body timeouts, from the same settings).
 """
@@ -69,6 +70,7 @@ def main(args: argparse.Namespace) -> None:
     import uvicorn
     from parco.service.app import create_app
     from parco.service.engine import BundleError, load_bundle
+    from parco.service.keys import KeyFileError
     from parco.service.server import uvicorn_options
 
     try:
@@ -82,7 +84,11 @@ def main(args: argparse.Namespace) -> None:
         load_bundle(settings.model_dir)  # refuse to start on a missing or tampered bundle (sha256 checked)
     except BundleError as e:
         sys.exit(f"parco serve: {e}")
-    uvicorn.run(create_app(settings), workers=None, **uvicorn_options(settings))
+    try:
+        app = create_app(settings)  # reads the API keys
+    except KeyFileError as e:
+        sys.exit(f"parco serve: invalid API keys: {e}")
+    uvicorn.run(app, workers=None, **uvicorn_options(settings))
 
 
 def _standalone(argv: list[str] | None = None) -> None:

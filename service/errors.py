@@ -208,7 +208,8 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     text = {
         400: "Malformed body (invalid JSON, .npy, .npz or PLY; raw float32 length not a multiple of 12).",
         401: "Missing or wrong API key (Authorization: Bearer KEY).",
-        404: "Unknown session id.",
+        403: "The API key may not do this (listing sessions needs an admin key).",
+        404: "Unknown session id (a session another API key created answers the same).",
         408: "The body did not arrive in time (body_timeout_s plus 1 s per body_min_rate bytes).",
         409: "Stale frame_idx (older than the session's last frame), a frame_idx already in the window "
         "with other points, or the session has no frames yet.",

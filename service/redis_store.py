@@ -14,9 +14,10 @@ Keys (``prefix`` "parco:"):
         window, idle_ttl_s, created, last_used, model, owner, center_fixed, sensor_pose   settings, times
         frames_seen (the version), last_idx, held ("4,5,6", oldest first), center, reanchors
         c:<idx> code, p:<idx> prepared points, a:<idx> the push's answer (JSON), d:<idx> points' sha256
-    parco:end:<sid>  hash reason, at, idle_ttl_s: why the session ends. Written ahead with the expiry it
-                     will have (idle_timeout or max_lifetime), outliving the session by tombstone_ttl_s;
-                     rewritten on delete and eviction. A request on an ended session answers 410 from it.
+    parco:end:<sid>  hash reason, at, idle_ttl_s, owner: why the session ends. Written ahead with the
+                     expiry it will have (idle_timeout or max_lifetime), outliving the session by
+                     tombstone_ttl_s; rewritten on delete and eviction. A request on an ended session
+                     answers 410 from it (404 to a key other than its owner, as for an unknown id).
     parco:lru        sorted set sid -> last use (ms): the live sessions, for max_sessions and the sweep
 
 Arrays are raw bytes: codes and points float32, ``center``, ``center_fixed`` and ``sensor_pose``
@@ -42,11 +43,12 @@ import redis
 from parco.service.engine import Engine, FrameStream, PreparedFrame
 from parco.service.engine.engine import WindowState
 from parco.service.errors import Problem
+from parco.service.keys import Caller, may_use
 from parco.service.metrics import Metrics
-from parco.service.schemas import FrameAck
-from parco.service.session import DELETED, EVICTED, IDLE, LIFETIME, Session, Snapshot
+from parco.service.schemas import FrameAck, SessionSummary
+from parco.service.session import DELETED, EVICTED, IDLE, LIFETIME, Session, Snapshot, summary
 from parco.service.settings import Settings
-from parco.service.store import Clock, SessionStore, gone, unknown
+from parco.service.store import Clock, SessionStore, gone, unknown, unknown_to_delete
 
 log = logging.getLogger("parco.service")
 
@@ -74,9 +76,10 @@ while redis.call('ZCARD', lru) >= tonumber(ARGV[3]) do
   redis.call('ZREM', lru, victim)
   local vh, ve = prefix .. 's:' .. victim, prefix .. 'end:' .. victim
   if redis.call('EXISTS', vh) == 1 then
-    local idle = redis.call('HGET', vh, 'idle_ttl_s')
+    local idle, owner = redis.call('HGET', vh, 'idle_ttl_s'), redis.call('HGET', vh, 'owner')
     redis.call('DEL', vh, ve)
     redis.call('HSET', ve, 'reason', 'evicted', 'at', ARGV[4], 'idle_ttl_s', idle)
+    if owner then redis.call('HSET', ve, 'owner', owner) end
     redis.call('PEXPIRE', ve, ARGV[5])
     evicted[#evicted + 1] = victim
   else
@@ -87,12 +90,15 @@ local h, e = prefix .. 's:' .. sid, prefix .. 'end:' .. sid
 redis.call('HSET', h, unpack(ARGV, 11))
 redis.call('PEXPIRE', h, ARGV[6])
 redis.call('HSET', e, 'reason', ARGV[7], 'at', ARGV[8], 'idle_ttl_s', ARGV[10])
+local owner = redis.call('HGET', h, 'owner')
+if owner then redis.call('HSET', e, 'owner', owner) end
 redis.call('PEXPIRE', e, ARGV[9])
 redis.call('ZADD', lru, ARGV[4] * 1000, sid)
 return {evicted, expired}
 """
 """A session: evict the least recently used live sessions down to max_sessions - 1 (dropping entries
-Redis already expired), then write the new one, its TTL and its ending. -> {evicted ids, expired reasons}"""
+Redis already expired), then write the new one, its TTL and its ending (with its owner, as every ending
+keeps it). -> {evicted ids, expired reasons}"""
 
 LOAD = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return false end
@@ -139,6 +145,8 @@ if tonumber(ARGV[2]) > tonumber(redis.call('HGET', KEYS[1], 'last_used')) then
 end
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 redis.call('HSET', KEYS[2], 'reason', ARGV[4], 'at', ARGV[5], 'idle_ttl_s', ARGV[7])
+local owner = redis.call('HGET', KEYS[1], 'owner')
+if owner then redis.call('HSET', KEYS[2], 'owner', owner) end
 redis.call('PEXPIRE', KEYS[2], ARGV[6])
 redis.call('ZADD', KEYS[3], ARGV[2] * 1000, ARGV[1])
 return 1
@@ -146,10 +154,14 @@ return 1
 """A successful request: last use, TTL, the ending it will have and the LRU order. -> 1, or 0 if gone."""
 
 DELETE = """
-if redis.call('EXISTS', KEYS[1]) == 1 then
+local live = redis.call('EXISTS', KEYS[1]) == 1
+local owner = redis.call('HGET', live and KEYS[1] or KEYS[2], 'owner')
+if ARGV[4] ~= '' and owner ~= ARGV[4] then return -1 end
+if live then
   local idle = redis.call('HGET', KEYS[1], 'idle_ttl_s')
   redis.call('DEL', KEYS[1], KEYS[2])
   redis.call('HSET', KEYS[2], 'reason', 'deleted', 'at', ARGV[2], 'idle_ttl_s', idle)
+  if owner then redis.call('HSET', KEYS[2], 'owner', owner) end
   redis.call('PEXPIRE', KEYS[2], ARGV[3])
   redis.call('ZREM', KEYS[3], ARGV[1])
   return 1
@@ -157,7 +169,8 @@ end
 if redis.call('EXISTS', KEYS[2]) == 1 then return 0 end
 return -1
 """
-"""End a session now. -> 1 (deleted), 0 (had already ended), -1 (never known, or long forgotten)."""
+"""End a session now, if ARGV[4] is '' or the name of its owner. -> 1 (deleted), 0 (had already ended),
+-1 (never known, long forgotten, or another key's: nothing changes)."""
 
 SWEEP = """
 local ended = {}
@@ -423,15 +436,17 @@ class RedisStore(SessionStore):
         self._remember(s)
         return s
 
-    def get(self, sid: str) -> Session:
+    def get(self, sid: str, caller: Caller = None) -> Session:
         with self.reachable():
             pipe = self.redis.pipeline(transaction=False)
             pipe.hmget(f"{self.prefix}s:{sid}", SCALARS)
             pipe.hgetall(f"{self.prefix}end:{sid}")
             values, end = pipe.execute()
+        meta = dict(zip(SCALARS, values, strict=True))
+        if not may_use(caller, _text(meta["owner"] if values[0] is not None else end.get(b"owner"))):
+            raise unknown(sid)  # another key's session, live or ended: as if it never was
         if values[0] is None:  # no window length: no live session
             raise self.ended(sid, end, mark=self._local.get(sid))
-        meta = dict(zip(SCALARS, values, strict=True))
         if (meta["model"] or b"").decode() != self.model_id:
             raise Problem(
                 409,
@@ -468,12 +483,13 @@ class RedisStore(SessionStore):
             owner=_text(meta["owner"]),
         )
 
-    def delete(self, sid: str) -> bool:
+    def delete(self, sid: str, caller: Caller = None) -> bool:
         now = self.clock()
         keys = [f"{self.prefix}s:{sid}", f"{self.prefix}end:{sid}", self.lru]
+        owner = "" if caller is None or caller.admin else caller.name  # '': any owner may delete it
         with self.reachable():
             result = self.scripts["delete"](
-                keys=keys, args=[sid, repr(now), int(self.settings.tombstone_ttl_s * 1000)]
+                keys=keys, args=[sid, repr(now), int(self.settings.tombstone_ttl_s * 1000), owner]
             )
         local = self._forget(sid)
         if result == 1:
@@ -483,7 +499,32 @@ class RedisStore(SessionStore):
             return True
         if result == 0:
             return False
-        raise Problem(404, "unknown-session", "Unknown session", f"no session {sid!r}")
+        raise unknown_to_delete(sid)
+
+    def sessions(self) -> list[SessionSummary]:
+        fields = ("owner", "frames_seen", "created", "last_used", "idle_ttl_s")
+        with self.reachable():
+            sids = self.redis.zrevrange(self.lru, 0, self.settings.max_sessions - 1)
+            pipe = self.redis.pipeline(transaction=False)
+            for sid in sids:
+                pipe.hmget(f"{self.prefix}s:{sid.decode()}", fields)
+            rows = pipe.execute()
+        out = []
+        for sid, (owner, seen, created, last_used, idle) in zip(sids, rows, strict=True):
+            if created is None:  # expired by Redis, not swept from the LRU index yet
+                continue
+            out.append(
+                summary(
+                    sid.decode(),
+                    _text(owner),
+                    int(seen or 0),
+                    float(created),
+                    float(last_used or created),
+                    float(idle or 0.0),
+                    self.settings.max_lifetime_s,
+                )
+            )
+        return out
 
     def sweep(self) -> int:
         with self.reachable():

@@ -75,6 +75,26 @@ class SessionInfo(BaseModel):
     model_id: str = Field(description="The loaded model (method and a digest of its graphs).")
 
 
+class SessionSummary(BaseModel):
+    """A live session in the list of every session (``GET /v1/sessions``)."""
+
+    id: str = Field(description="Session id.")
+    owner: str | None = Field(
+        description="Name of the API key that created it (null: created on a server without keys)."
+    )
+    frames_seen: int = Field(description="Frames accepted since creation.")
+    created_at: str = Field(description="Creation time, ISO 8601 UTC.")
+    last_used_at: str = Field(description="Last successful request on the session, ISO 8601 UTC.")
+    expires_at: str = Field(description="When it ends unless used again (idle TTL or maximum lifetime).")
+
+
+class SessionList(BaseModel):
+    """Every live session, most recently used first (at most max_sessions: the store holds no more)."""
+
+    sessions: list[SessionSummary] = Field(description="The live sessions, most recently used first.")
+    max_sessions: int = Field(description="The server's cap on live sessions (max_sessions).")
+
+
 class FrameAck(BaseModel):
     """What a push did: the frame's index and the window's fill."""
 
@@ -197,4 +217,6 @@ __all__ = [
     "SdfQuery",
     "SessionCreate",
     "SessionInfo",
+    "SessionList",
+    "SessionSummary",
 ]

@@ -15,7 +15,9 @@ held its connection forever. ``GuardedH11Protocol`` adds them:
   ``max_drain_bytes``: then the connection closes.
 
 Malformed requests (h11's 400s: bad framing, a head over ``max_header_bytes``) are answered as problem
-details too. The deadline of a body the app reads is the app's (``parco.service.app.RequestContext``).
+details too. The deadline of a body the app reads is the app's (``parco.service.app.RequestContext``),
+and so is the access log: uvicorn's own (``uvicorn.access``, the raw path with its session ids, at info)
+is off, whatever handlers that logger has.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class GuardedH11Protocol(H11Protocol):
 
     def __init__(self, *args: Any, **kwargs: Any):
         super().__init__(*args, **kwargs)
+        self.access_log = False  # uvicorn turns it on per connection if its logger has a handler
         self._guard: asyncio.TimerHandle | None = None
         self._phase = "head"
         """head: waiting for a request's line and headers; request: the app has it; drain: discarding
@@ -194,6 +197,7 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
         "timeout_keep_alive": settings.keep_alive_timeout_s,
         "h11_max_incomplete_event_size": settings.max_header_bytes,
         "timeout_graceful_shutdown": 10,
+        "access_log": False,  # the app logs each request, by route template (parco.service.access)
     }
 
 

@@ -27,7 +27,7 @@ import numpy as np
 from parco.service.engine import FrameStream, Grid, Reconstruction, Residual, SdfValues, Timings
 from parco.service.engine.engine import WindowState
 from parco.service.errors import Problem
-from parco.service.schemas import FrameAck, SessionInfo
+from parco.service.schemas import FrameAck, SessionInfo, SessionSummary
 
 IDLE, LIFETIME, EVICTED, DELETED = "idle_timeout", "max_lifetime", "evicted", "deleted"
 END_REASONS = (IDLE, LIFETIME, EVICTED, DELETED)
@@ -38,6 +38,31 @@ MAX_PUSH_ATTEMPTS = 16
 def iso(t: float) -> str:
     """Epoch seconds -> ISO 8601 UTC with milliseconds."""
     return datetime.fromtimestamp(t, UTC).isoformat(timespec="milliseconds").replace("+00:00", "Z")
+
+
+def expires_at(created: float, last_used: float, idle_ttl_s: float, max_lifetime_s: float) -> float:
+    """When a session ends unless used again: its idle TTL after its last use, or its lifetime."""
+    return min(last_used + idle_ttl_s, created + max_lifetime_s)
+
+
+def summary(
+    sid: str,
+    owner: str | None,
+    frames_seen: int,
+    created: float,
+    last_used: float,
+    idle_ttl_s: float,
+    max_lifetime_s: float,
+) -> SessionSummary:
+    """A session's line in the list of sessions (from its stored facts: no window needed)."""
+    return SessionSummary(
+        id=sid,
+        owner=owner,
+        frames_seen=frames_seen,
+        created_at=iso(created),
+        last_used_at=iso(last_used),
+        expires_at=iso(expires_at(created, last_used, idle_ttl_s, max_lifetime_s)),
+    )
 
 
 def no_frames(sid: str) -> Problem:
@@ -83,7 +108,8 @@ class Session:
         self.last_used = now
         """Last successful request (failed requests leave the session exactly as it was, expiry included)."""
         self.owner = owner
-        """Who the session belongs to: an opaque string kept with it (None: anyone with access)."""
+        """The name of the API key that created it (None: made on a server without keys); only that key
+        and admin keys may use it (``parco.service.keys.may_use``)."""
         self.queue = asyncio.Lock()
         """Orders this session's requests on the event loop."""
         self.mutex = threading.Lock()
@@ -106,7 +132,7 @@ class Session:
         return self.stream.window
 
     def expires_at(self, max_lifetime_s: float) -> float:
-        return min(self.last_used + self.idle_ttl_s, self.created_at + max_lifetime_s)
+        return expires_at(self.created_at, self.last_used, self.idle_ttl_s, max_lifetime_s)
 
     def expiry_reason(self, now: float, max_lifetime_s: float) -> str | None:
         if now >= self.created_at + max_lifetime_s:
@@ -140,6 +166,18 @@ class Session:
             last_used_at=iso(self.last_used),
             expires_at=iso(self.expires_at(max_lifetime_s)),
             model_id=model_id,
+        )
+
+    def summary(self, max_lifetime_s: float) -> SessionSummary:
+        """The session's line in the list of sessions."""
+        return summary(
+            self.id,
+            self.owner,
+            self.snapshot.frames_seen,
+            self.created_at,
+            self.last_used,
+            self.idle_ttl_s,
+            max_lifetime_s,
         )
 
     # ---- where the window is kept (worker; overridden by a shared store's sessions) -------------------
@@ -301,6 +339,8 @@ __all__ = [
     "LIFETIME",
     "Session",
     "Snapshot",
+    "expires_at",
     "iso",
     "no_frames",
+    "summary",
 ]

@@ -30,7 +30,20 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="Interface to listen on (0.0.0.0 in a container).")
     port: int = Field(8000, ge=0, le=65535, description="TCP port.")
     api_key: SecretStr | None = Field(
-        None, description="If set, /v1 requests need 'Authorization: Bearer KEY' (401 otherwise)."
+        None,
+        description="One admin key, named 'default': if set (or any of api_keys_file / api_keys), /v1 "
+        "requests need 'Authorization: Bearer KEY' (401 otherwise).",
+    )
+    api_keys_file: Path | None = Field(
+        None,
+        description="File of API keys, a line 'NAME ROLE sha256:HEX' each (role client or admin; '#' "
+        "comments), as 'parco keygen' writes them. A client key uses only the sessions it created (another "
+        "key's are 404); an admin key every session, and GET /v1/sessions. A bad file stops the start.",
+    )
+    api_keys: str | None = Field(
+        None,
+        description="More API keys, comma-separated 'NAME:ROLE:sha256:HEX' (the keys file's entries, "
+        "where a file is awkward).",
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
         "info", description="Log level."

@@ -1,6 +1,6 @@
-"""``Service``: what every request reaches through ``app.state.service``: the settings, the engine once
-loaded (and its model id), the session store (this process's memory, or Redis shared by replicas), the
-worker pool, the metrics and the clock."""
+"""``Service``: what every request reaches through ``app.state.service``: the settings, the API keys, the
+engine once loaded (and its model id), the session store (this process's memory, or Redis shared by
+replicas), the worker pool, the metrics and the clock."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import hashlib
 import time
 
 from parco.service.engine import Engine, Timings
+from parco.service.keys import KeyRing
 from parco.service.metrics import Metrics
 from parco.service.settings import Settings
 from parco.service.store import Clock, SessionStore, StoreFactory, open_store
@@ -22,7 +23,7 @@ def model_id(engine: Engine) -> str:
 
 
 class Service:
-    """Settings, the engine once loaded, sessions, workers, metrics and the clock of one app."""
+    """Settings, keys, the engine once loaded, sessions, workers, metrics and the clock of one app."""
 
     def __init__(
         self,
@@ -32,6 +33,8 @@ class Service:
         store: StoreFactory = open_store,
     ):
         self.settings = settings
+        self.keys = KeyRing.from_settings(settings)
+        """The API keys accepted (none: the service is open); a bad keys file raises ``KeyFileError``."""
         self.clock = clock
         self.engine: Engine | None = None
         self.model_id = ""

@@ -2,8 +2,9 @@
 keeps them in this process (LRU order, idle and lifetime expiry, the ``max_sessions`` cap: the least
 recently used idle session is evicted for a new one, and tombstones, so an ended session answers 410
 with its reason for a while instead of 404). ``parco.service.redis_store.RedisStore`` keeps them in Redis
-instead, shared by every replica. Time comes from an injectable ``clock`` (seconds since the epoch), so
-tests drive the in-process expiry.
+instead, shared by every replica. A session, and its tombstone, keep the name of the key that created it:
+to any other client key a lookup answers exactly as for an id never known (404). Time comes from an
+injectable ``clock`` (seconds since the epoch), so tests drive the in-process expiry.
 """
 
 from __future__ import annotations
@@ -14,11 +15,13 @@ import contextlib
 import threading
 import uuid
 from collections.abc import AsyncIterator, Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 from parco.service.engine import FrameStream
 from parco.service.errors import Problem, overloaded
+from parco.service.keys import Caller, may_use
 from parco.service.metrics import Metrics
+from parco.service.schemas import SessionSummary
 from parco.service.session import DELETED, EVICTED, IDLE, Session, iso
 from parco.service.settings import Settings
 
@@ -31,8 +34,8 @@ StoreFactory = Callable[[Settings, Clock, Metrics], "SessionStore"]
 
 
 class SessionStore(abc.ABC):
-    """Sessions by id: create, look up (404 never known, 410 ended), delete, expire, and the queue a
-    request waits in before it runs on its session (``use``)."""
+    """Sessions by id: create, look up (404 never known or another key's, 410 ended), delete, list,
+    expire, and the queue a request waits in before it runs on its session (``use``)."""
 
     def __init__(self, settings: Settings, clock: Clock, metrics: Metrics):
         self.settings, self.clock, self.metrics = settings, clock, metrics
@@ -43,16 +46,22 @@ class SessionStore(abc.ABC):
 
     @abc.abstractmethod
     def create(self, stream: FrameStream, idle_ttl_s: float, owner: str | None = None) -> Session:
-        """A new session on an empty ``stream`` (its window length, centre and pose are the session's)."""
+        """A new session on an empty ``stream`` (its window length, centre and pose are the session's),
+        owned by the key named ``owner``."""
 
     @abc.abstractmethod
-    def get(self, sid: str) -> Session:
-        """The live session ``sid``; 404 if never known, 410 with the reason if it ended."""
+    def get(self, sid: str, caller: Caller = None) -> Session:
+        """The live session ``sid``; 404 if never known or ``caller`` may not use it (``may_use``: the
+        same answer, so another key's session does not show), 410 with the reason if it ended."""
 
     @abc.abstractmethod
-    def delete(self, sid: str) -> bool:
+    def delete(self, sid: str, caller: Caller = None) -> bool:
         """End ``sid`` (reason "deleted"); False if it had already ended (DELETE is idempotent), 404 if
-        it was never known."""
+        it was never known or ``caller`` may not use it (then nothing changes)."""
+
+    @abc.abstractmethod
+    def sessions(self) -> list[SessionSummary]:
+        """Every live session (at most max_sessions), most recently used first."""
 
     @abc.abstractmethod
     def sweep(self) -> int:
@@ -103,6 +112,15 @@ class SessionStore(abc.ABC):
         )
 
 
+class Tomb(NamedTuple):
+    """What an ended session leaves behind for its 410s."""
+
+    reason: str
+    detail: str
+    at: float
+    owner: str | None
+
+
 class MemoryStore(SessionStore):
     """Live sessions of this process in LRU order, with idle / lifetime expiry, a global cap and
     tombstones for 410s. Nothing is serialised: a session is the object the requests work on."""
@@ -110,7 +128,7 @@ class MemoryStore(SessionStore):
     def __init__(self, settings: Settings, clock: Clock, metrics: Metrics):
         super().__init__(settings, clock, metrics)
         self._live: collections.OrderedDict[str, Session] = collections.OrderedDict()
-        self._tombs: collections.OrderedDict[str, tuple[str, str, float]] = collections.OrderedDict()
+        self._tombs: collections.OrderedDict[str, Tomb] = collections.OrderedDict()
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -119,7 +137,7 @@ class MemoryStore(SessionStore):
     def _end(self, s: Session, reason: str, detail: str, now: float) -> None:
         self._live.pop(s.id, None)
         s.ended = (reason, detail)
-        self._tombs[s.id] = (reason, detail, now)
+        self._tombs[s.id] = Tomb(reason, detail, now, s.owner)
         self._tombs.move_to_end(s.id)
         while len(self._tombs) > self.settings.max_tombstones:
             self._tombs.popitem(last=False)
@@ -135,7 +153,7 @@ class MemoryStore(SessionStore):
                     self._end(s, reason, self.expiry_detail(s.id, reason, s.idle_ttl_s), now)
                     ended += 1
             horizon = now - self.settings.tombstone_ttl_s
-            while self._tombs and next(iter(self._tombs.values()))[2] < horizon:
+            while self._tombs and next(iter(self._tombs.values())).at < horizon:
                 self._tombs.popitem(last=False)
         return ended
 
@@ -159,26 +177,33 @@ class MemoryStore(SessionStore):
         self.metrics.sessions_created.inc()
         return s
 
-    def get(self, sid: str) -> Session:
+    def get(self, sid: str, caller: Caller = None) -> Session:
         self.sweep()
         with self._lock:
             s = self._live.get(sid)
-            if s is not None:
+            if s is not None and may_use(caller, s.owner):
                 return s
             tomb = self._tombs.get(sid)
-        if tomb is not None:
-            raise gone(sid, tomb[0], tomb[1], tomb[2])
+        if tomb is not None and may_use(caller, tomb.owner):
+            raise gone(sid, tomb.reason, tomb.detail, tomb.at)
         raise unknown(sid)
 
-    def delete(self, sid: str) -> bool:
+    def delete(self, sid: str, caller: Caller = None) -> bool:
         with self._lock:
             s = self._live.get(sid)
-            if s is not None:
+            if s is not None and may_use(caller, s.owner):
                 self._end(s, DELETED, f"session {sid} was deleted", self.clock())
                 return True
-            if sid in self._tombs:
+            tomb = self._tombs.get(sid)
+            if tomb is not None and may_use(caller, tomb.owner):
                 return False
-        raise Problem(404, "unknown-session", "Unknown session", f"no session {sid!r}")
+        raise unknown_to_delete(sid)
+
+    def sessions(self) -> list[SessionSummary]:
+        self.sweep()
+        with self._lock:
+            live = list(reversed(self._live.values()))
+        return [s.summary(self.settings.max_lifetime_s) for s in live]
 
     def _used(self, s: Session) -> None:
         with self._lock:
@@ -200,6 +225,11 @@ def unknown(sid: str) -> Problem:
     )
 
 
+def unknown_to_delete(sid: str) -> Problem:
+    """The 404 of deleting an id never known (or another key's session)."""
+    return Problem(404, "unknown-session", "Unknown session", f"no session {sid!r}")
+
+
 def open_store(settings: Settings, clock: Clock, metrics: Metrics) -> SessionStore:
     """The store the settings ask for: Redis at ``redis_url`` (shared by every replica that points
     there), else this process's memory."""
@@ -210,4 +240,14 @@ def open_store(settings: Settings, clock: Clock, metrics: Metrics) -> SessionSto
     return RedisStore(settings.redis_url.get_secret_value(), settings, clock, metrics)
 
 
-__all__ = ["Clock", "MemoryStore", "SessionStore", "StoreFactory", "gone", "open_store", "unknown"]
+__all__ = [
+    "Clock",
+    "MemoryStore",
+    "SessionStore",
+    "StoreFactory",
+    "Tomb",
+    "gone",
+    "open_store",
+    "unknown",
+    "unknown_to_delete",
+]

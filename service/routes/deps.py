@@ -1,19 +1,21 @@
 """Dependencies shared by the routes, as ``Annotated`` aliases: the service, the loaded engine (503 until
-it is), a session by id (404 / 410), the request's ``Work`` (the one way a route runs work, on a
-session or without one), the API key check, validated resolutions and the ``sensor_pose`` query
-parameter (validated before the body is read). They are ``async`` so they run on the event loop, which
-owns the session store, instead of FastAPI's thread pool."""
+it is), the request's API key (``require_api_key``: 401, before any body is read), a session by id that
+the key may use (404 / 410), the request's ``Work`` (the one way a route runs work, on a session or
+without one), validated resolutions and the ``sensor_pose`` query parameter (validated before the body
+is read). They are ``async`` so they run on the event loop, which owns the session store, instead of
+FastAPI's thread pool."""
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import Depends, Query, Request
 from fastapi.routing import APIRoute
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from parco.service.engine import Engine, InvalidSensorPoseError
 from parco.service.errors import Problem, unprocessable
+from parco.service.keys import Caller
 from parco.service.session import Session
 from parco.service.state import Service
 from parco.service.work import Work
@@ -77,8 +79,45 @@ async def get_engine(service: ServiceDep) -> Engine:
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 
-async def get_session(session_id: str, service: ServiceDep, _: EngineDep) -> Session:
-    return service.store.get(session_id)
+BEARER = HTTPBearer(
+    scheme_name="apiKey",
+    description="An API key: 'Authorization: Bearer KEY' (on a server with keys). A client key uses the "
+    "sessions it created (another key's answer 404); an admin key every session, and GET /v1/sessions.",
+    auto_error=False,
+)
+"""The OpenAPI security scheme of the /v1 routes; reads only the header (the check is ours)."""
+
+
+async def require_api_key(
+    request: Request,
+    service: ServiceDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)],
+) -> Caller:
+    """With keys configured, every /v1 request carries ``Authorization: Bearer KEY`` of one of them
+    (401 otherwise); its key, or None on an open service. A router dependency: it runs before any body
+    is read, and once per request (the routes and ``get_session`` share its answer)."""
+    keys = service.keys
+    if not keys:
+        return None
+    key = None if credentials is None else keys.identify(credentials.credentials.strip())
+    if key is None:
+        raise Problem(
+            401,
+            "unauthorized",
+            "Unauthorized",
+            "missing or wrong API key; send 'Authorization: Bearer KEY'",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    request.state.key_name = key.name  # for the access log
+    return key
+
+
+CallerDep = Annotated[Caller, Depends(require_api_key)]
+
+
+async def get_session(session_id: str, service: ServiceDep, caller: CallerDep, _: EngineDep) -> Session:
+    """The session, if the request's key may use it (another key's session is 404, as an unknown id)."""
+    return service.store.get(session_id, caller)
 
 
 SessionDep = Annotated[Session, Depends(get_session)]
@@ -96,24 +135,6 @@ async def engine_work(service: ServiceDep, _: EngineDep) -> Work:
 
 SessionWorkDep = Annotated[Work, Depends(session_work)]
 WorkDep = Annotated[Work, Depends(engine_work)]
-
-
-async def require_api_key(request: Request, service: ServiceDep) -> None:
-    """With ``api_key`` set, every /v1 request carries ``Authorization: Bearer KEY``."""
-    key = service.settings.api_key
-    if key is None:
-        return
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(
-        token.strip().encode(), key.get_secret_value().encode()
-    ):
-        raise Problem(
-            401,
-            "unauthorized",
-            "Unauthorized",
-            "missing or wrong API key; send 'Authorization: Bearer KEY'",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
 
 
 def _check(name: str, value: int, lo: int, hi: int) -> int:
@@ -219,7 +240,9 @@ async def sensor_pose_query(
 SensorPoseQuery = Annotated[np.ndarray | None, Depends(sensor_pose_query)]
 
 __all__ = [
+    "BEARER",
     "MESH_TYPES",
+    "CallerDep",
     "EngineDep",
     "MeshFormat",
     "MeshResolution",

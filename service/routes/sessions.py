@@ -1,7 +1,9 @@
-"""``/v1/sessions``: create, inspect and delete streaming sessions.
+"""``/v1/sessions``: create, inspect, delete and (admin keys) list streaming sessions.
 
-The creation body is read by the route, after the API key check and bounded (``SESSION_BODY_BYTES``):
-a declared FastAPI body would be read, whole, before any dependency runs.
+A session belongs to the API key that created it: to another client key it is 404, exactly as an
+unknown id, on every route (``get_session``); admin keys use and list every session. The creation body
+is read by the route, after the API key check and bounded (``SESSION_BODY_BYTES``): a declared FastAPI
+body would be read, whole, before any dependency runs.
 """
 
 from __future__ import annotations
@@ -9,8 +11,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.exceptions import RequestValidationError
 from parco.service.bodies import JSON, read_body, require_media_type
-from parco.service.errors import problem_responses, unprocessable
+from parco.service.errors import Problem, problem_responses, unprocessable
+from parco.service.keys import may_list
 from parco.service.routes.deps import (
+    CallerDep,
     EngineDep,
     Route,
     ServiceDep,
@@ -19,7 +23,7 @@ from parco.service.routes.deps import (
     validate_sensor_pose,
 )
 from parco.service.routes.limits import SESSION_BODY_BYTES
-from parco.service.schemas import SessionCreate, SessionInfo
+from parco.service.schemas import SessionCreate, SessionInfo, SessionList
 from pydantic import ValidationError
 
 router = APIRouter(
@@ -57,7 +61,7 @@ async def read_session_create(request: Request, max_body_bytes: int) -> SessionC
     responses=problem_responses(400, 401, 408, 413, 415, 422, 503),
 )
 async def create_session(
-    request: Request, service: ServiceDep, engine: EngineDep, response: Response
+    request: Request, service: ServiceDep, engine: EngineDep, caller: CallerDep, response: Response
 ) -> SessionInfo:
     """Create a session: a sliding window of the last `window` frames' codes, centred at `center`."""
     s = service.settings
@@ -74,7 +78,7 @@ async def create_session(
         )
     pose = validate_sensor_pose(body.sensor_pose, "body field 'sensor_pose'")
     stream = engine.stream(body.center, body.window, pose)  # validates the centre (422 via the engine)
-    session = service.store.create(stream, ttl)
+    session = service.store.create(stream, ttl, owner=None if caller is None else caller.name)
     response.headers["Location"] = f"/v1/sessions/{session.id}"
     return session.info(s.max_lifetime_s, service.model_id)
 
@@ -88,7 +92,21 @@ async def get_session_info(service: ServiceDep, session: SessionDep) -> SessionI
 @router.delete(
     "/{session_id}", status_code=204, response_class=Response, responses=problem_responses(401, 404, 503)
 )
-async def delete_session(service: ServiceDep, session_id: str) -> Response:
+async def delete_session(service: ServiceDep, caller: CallerDep, session_id: str) -> Response:
     """End a session now (idempotent: deleting an ended session is 204 too; it then answers 410)."""
-    service.store.delete(session_id)
+    service.store.delete(session_id, caller)
     return Response(status_code=204)
+
+
+@router.get("", response_model=SessionList, responses=problem_responses(401, 403, 503))
+async def list_sessions(service: ServiceDep, caller: CallerDep) -> SessionList:
+    """Every live session with its owner, most recently used first (admin keys only: 403 otherwise)."""
+    if not may_list(caller):
+        assert caller is not None
+        raise Problem(
+            403,
+            "forbidden",
+            "Forbidden",
+            f"listing sessions needs an admin key; {caller.name!r} is a {caller.role} key",
+        )
+    return SessionList(sessions=service.store.sessions(), max_sessions=service.settings.max_sessions)

@@ -593,7 +593,7 @@ def test_method_not_allowed_lists_every_method_of_the_path(server):
             ("PUT", f"/v1/sessions/{sid}", "DELETE, GET"),
             ("OPTIONS", f"/v1/sessions/{sid}/sdf", "GET, POST"),
             ("DELETE", f"/v1/sessions/{sid}/frames", "POST"),
-            ("OPTIONS", "/v1/sessions", "POST"),
+            ("OPTIONS", "/v1/sessions", "GET, POST"),  # GET: the admin list
         ):
             r = http.request(method, path)
             check_problem(r, 405, "method-not-allowed", method)
