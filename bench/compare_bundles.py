@@ -17,6 +17,7 @@ import json
 import time
 
 import numpy as np
+
 from parco.model.data.dataset import BandDataset
 from parco.service.engine import Engine, EngineConfig
 from parco.service.engine.refine import RefineConfig

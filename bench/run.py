@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from parco.core.frames import ModelFrame
 from parco.core.metrics import chamfer_distance
 
@@ -59,6 +60,7 @@ def fallback_bundle(out: Path, steps: int = 300) -> str:
     decoder (FiLM shifts 0) fitted to the rest band's exact SDF by L1 regression, so the field has the
     band's size and genus-1 shape and the meshing figures are representative."""
     import torch
+
     from parco.export.onnx_export import export_model
     from parco.model.config import cpu
     from parco.model.data.band import rest_tube
@@ -146,6 +148,7 @@ def bench_decoder(engine, field, n_queries: int, repeats: int) -> dict:
     import threading
 
     import torch
+
     from parco.model.config import ParcoConfig
     from parco.model.network import build_model
     from parco.service.engine import Engine, EngineConfig

@@ -22,13 +22,14 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from tqdm import tqdm
+
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
 from parco.model.data.actions import ActionKind
 from parco.model.data.dataset import BandDataset, Sequence
 from parco.model.data.observe import mask_augment
 from parco.model.scoring import scene_tilt_deg, score_mesh, summarise, world_truth
-from tqdm import tqdm
 
 TILT_BINS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
 
@@ -144,6 +145,7 @@ class HttpBackend:
 
     def reconstruct(self, clouds: list[np.ndarray], resolution: int) -> Served:
         import trimesh
+
         from parco.clients import InvalidRequestError
 
         while True:

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import torch
+
 from parco.model.config import apply_overrides, get_preset
 from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowDataset

@@ -1,6 +1,7 @@
 """The thin Python client of the ParCo-SDF inference service (``ParcoClient``) and its CLI
 (``parco-client``). Depends on httpx and numpy only (trimesh for ``as_trimesh=True``)."""
 
+from parco import __version__
 from parco.clients.client import FrameAck, MeshInfo, ParcoClient, Session, SessionInfo, SessionSummary
 from parco.clients.exceptions import (
     APIConnectionError,
@@ -18,8 +19,6 @@ from parco.clients.exceptions import (
     TooLargeError,
 )
 from parco.clients.recording import read_recording, write_recording
-
-from parco import __version__
 
 __all__ = [
     "APIConnectionError",

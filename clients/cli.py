@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from parco.clients.client import ParcoClient
 from parco.clients.exceptions import ParcoError
 from parco.clients.recording import read_poses, read_recording

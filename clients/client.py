@@ -34,6 +34,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+
 from parco.clients.exceptions import (
     APIConnectionError,
     APIStatusError,

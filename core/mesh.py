@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import trimesh
+
 from parco.core.topology import TopologyFacts, topology_facts
 
 FORMATS = ("glb", "ply", "obj")

@@ -15,9 +15,10 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from skimage.measure import marching_cubes
+
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
-from skimage.measure import marching_cubes
 
 SDFFn = Callable[[np.ndarray], np.ndarray]
 NormalsFn = Callable[[np.ndarray], np.ndarray]

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn as nn
+
 from parco.core.frames import ModelFrame
 from parco.core.manifest import (
     AGGREGATOR,

@@ -14,6 +14,7 @@ from typing import Any
 
 import torch
 import torch.nn as nn
+
 from parco.core.frames import ModelFrame
 from parco.model.config import ParcoConfig
 from parco.model.network import build_model

@@ -14,6 +14,7 @@ from collections.abc import Iterable, Iterator
 
 import torch
 import torch.nn as nn
+
 from parco.core.frames import DEFAULT_FRAME
 from parco.model.config import DecoderConfig
 

@@ -17,6 +17,7 @@ from itertools import pairwise
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
 from parco.model.config import AggregatorConfig, EncoderConfig
 
 

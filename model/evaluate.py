@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
+
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
 from parco.core.meshing import MeshingStats, mesh_sdf
@@ -39,7 +41,6 @@ from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowDataset
 from parco.model.scoring import item_truth, scene_tilt_deg, score_mesh, summarise
 from parco.model.train import window_config
-from tqdm import tqdm
 
 OBSERVATIONS = ("masking", "camera")
 METHOD_LABELS = {"parco": "ParCo-SDF", "parco_no_temporal": "ParCo-SDF$^{-T}$", "inr_dom": "INR-DOM (ours)"}

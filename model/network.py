@@ -13,6 +13,7 @@ import abc
 import numpy as np
 import torch
 import torch.nn as nn
+
 from parco.core.frames import DEFAULT_FRAME, ModelFrame
 from parco.core.manifest import SirenLayout
 from parco.model.config import ParcoConfig

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
 from parco.core.metrics import chamfer_distance, fscore

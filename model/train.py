@@ -32,6 +32,9 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from tqdm import tqdm
+
 from parco.core.frames import ModelFrame
 from parco.core.tube import Tube
 from parco.model.checkpoint import read_checkpoint, save_checkpoint
@@ -40,8 +43,6 @@ from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowConfig, WindowDataset
 from parco.model.losses import sample_chords, sample_offsurface, sdf_losses
 from parco.model.network import build_model, count_parameters
-from torch.nn.parallel import DistributedDataParallel as DDP
-from tqdm import tqdm
 
 # Settings a resumed run may change: how long it runs, how often it reports, where it runs.
 RESUMABLE = ("steps", "val_interval", "ckpt_interval", "log_interval", "device", "num_threads")

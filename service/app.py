@@ -29,6 +29,9 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
+from starlette.requests import ClientDisconnect
+
+from parco import __version__
 from parco.service.engine import Engine, EngineConfig
 from parco.service.errors import Problem, install_handlers, problem_response
 from parco.service.routes import COMPONENTS, ROUTERS
@@ -36,9 +39,6 @@ from parco.service.routes.limits import document_limits
 from parco.service.settings import Settings
 from parco.service.state import Service
 from parco.service.store import Clock
-from starlette.requests import ClientDisconnect
-
-from parco import __version__
 
 log = logging.getLogger("parco.service")
 access_log = logging.getLogger("parco.service.access")

@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 from fastapi import Request
+
 from parco.service.errors import bad_request, too_large, unprocessable, unsupported_media_type
 
 NPY = "application/x-npy"

@@ -17,10 +17,11 @@ import sys
 import typing
 from typing import Any, Literal
 
-from parco.service.engine import BACKENDS
-from parco.service.settings import Settings
 from pydantic import ValidationError
 from pydantic_settings import CliSettingsSource
+
+from parco.service.engine import BACKENDS
+from parco.service.settings import Settings
 
 
 def _add_argument(parser: argparse.ArgumentParser, *names: str, **kwargs: Any) -> argparse.Action:
@@ -68,6 +69,7 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 def main(args: argparse.Namespace) -> None:
     """Validate the settings and the bundle, then serve until interrupted."""
     import uvicorn
+
     from parco.service.app import create_app
     from parco.service.engine import BundleError, load_bundle
     from parco.service.keys import KeyFileError

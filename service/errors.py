@@ -16,6 +16,9 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
 from parco.service.engine.errors import (
     InvalidCenterError,
     InvalidInputError,
@@ -29,8 +32,6 @@ from parco.service.engine.errors import (
     TooFewPointsError,
     TooManyPointsError,
 )
-from pydantic import BaseModel, Field
-from starlette.exceptions import HTTPException as StarletteHTTPException
 
 PROBLEM_JSON = "application/problem+json"
 TYPE_PREFIX = "urn:parco:problem:"

@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 import redis
+
 from parco.service.engine import Engine, FrameStream, PreparedFrame
 from parco.service.engine.engine import WindowState
 from parco.service.errors import Problem

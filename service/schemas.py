@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from parco.service.settings import MIN_IDLE_TTL_S
 from pydantic import BaseModel, ConfigDict, Field
+
+from parco.service.settings import MIN_IDLE_TTL_S
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[Finite], Field(min_length=3, max_length=3)]

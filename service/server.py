@@ -28,9 +28,10 @@ import logging
 from typing import Any
 
 import h11
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
 from parco.service.errors import PROBLEM_JSON, TYPE_PREFIX
 from parco.service.settings import Settings
-from uvicorn.protocols.http.h11_impl import H11Protocol
 
 log = logging.getLogger("parco.service")
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 
 import numpy as np
+
 from parco.service.engine import FrameStream, Grid, Reconstruction, Residual, SdfValues, Timings
 from parco.service.engine.engine import WindowState
 from parco.service.errors import Problem

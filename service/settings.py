@@ -9,10 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from parco.service.engine import BACKENDS, MAX_POINTS, MAX_RESOLUTION, MIN_POINTS, MIN_RESOLUTION
-from parco.service.engine.bundle import DEFAULT_MODEL_DIR
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from parco.service.engine import BACKENDS, MAX_POINTS, MAX_RESOLUTION, MIN_POINTS, MIN_RESOLUTION
+from parco.service.engine.bundle import DEFAULT_MODEL_DIR
 
 MIN_IDLE_TTL_S = 1.0
 """The shortest idle time-to-live of a session (a shorter one would end before its first frame)."""

@@ -15,6 +15,7 @@ from itertools import pairwise
 
 import torch
 import torch.nn as nn
+
 from parco.model.config import InrDomConfig, ParcoConfig
 from parco.model.decoder import siren_sdf, siren_sdf_and_grad
 from parco.model.encoder import FrameEncoder

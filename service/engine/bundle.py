@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import onnxruntime as ort
+
 from parco.core.frames import ModelFrame
 from parco.core.manifest import GRAPHS, MANIFEST_NAME, Manifest
 from parco.service.engine.errors import BundleError, BundleIntegrityError

@@ -18,6 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+
 from parco.service.engine import blas
 
 DEFAULT_BLOCK = 1024

@@ -13,13 +13,14 @@ import numpy as np
 from fastapi import Depends, Query, Request
 from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException
+
 from parco.service.engine import Engine, InvalidSensorPoseError
 from parco.service.errors import Problem, unprocessable
 from parco.service.keys import Caller
 from parco.service.session import Session
 from parco.service.state import Service
 from parco.service.work import Work
-from starlette.exceptions import HTTPException
 
 MESH_TYPES = {"glb": "model/gltf-binary", "ply": "application/ply", "obj": "model/obj"}
 MeshFormat = Literal["glb", "ply", "obj"]

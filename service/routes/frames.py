@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
+
 from parco.service.bodies import openapi_points_body, read_points
 from parco.service.errors import Problem, problem_responses, unprocessable
 from parco.service.routes.deps import (

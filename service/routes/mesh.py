@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response
+
 from parco.service.engine import Reconstruction, Residual, Timings
 from parco.service.errors import problem_responses
 from parco.service.routes.deps import (

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, Response
+
 from parco.service.bodies import openapi_window_body, read_window
 from parco.service.engine import Engine, Reconstruction, Timings
 from parco.service.routes.deps import (

@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
+
 from parco.service.bodies import openapi_points_body, read_points
 from parco.service.engine import Timings
 from parco.service.errors import problem_responses

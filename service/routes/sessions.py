@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request, Response
 from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+
 from parco.service.bodies import JSON, read_body, require_media_type
 from parco.service.errors import Problem, problem_responses, unprocessable
 from parco.service.keys import may_list
@@ -24,7 +26,6 @@ from parco.service.routes.deps import (
 )
 from parco.service.routes.limits import SESSION_BODY_BYTES
 from parco.service.schemas import SessionCreate, SessionInfo, SessionList
-from pydantic import ValidationError
 
 router = APIRouter(
     prefix="/v1/sessions", tags=["sessions"], dependencies=[Depends(require_api_key)], route_class=Route

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Response
+
 from parco.service.errors import Problem, problem_responses
 from parco.service.metrics import CONTENT_TYPE
 from parco.service.routes.deps import EngineDep, Route, ServiceDep, require_api_key

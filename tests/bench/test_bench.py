@@ -3,12 +3,12 @@
 import json
 
 import torch
+
 from parco.bench.run import format_table, run_bench
 from parco.core.frames import ModelFrame
 from parco.export.onnx_export import export_model
 from parco.model.config import apply_overrides, cpu
 from parco.model.network import build_model
-
 from tests.support import SMALL_MODEL
 
 SMALL = [*SMALL_MODEL, "decoder.init=sphere", "decoder.sphere_fit_steps=100"]

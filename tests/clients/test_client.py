@@ -9,6 +9,7 @@ import json
 import httpx
 import numpy as np
 import pytest
+
 from parco.clients import (
     APIConnectionError,
     APIStatusError,

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from parco.core.frames import DEFAULT_FRAME, ModelFrame
 from parco.core.sampling import fixed_count
 

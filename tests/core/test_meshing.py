@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 import trimesh
+from skimage.measure import marching_cubes
+
 from parco.core.frames import ModelFrame
 from parco.core.mesh import EmptyMeshError, Mesh, error_colors
 from parco.core.meshing import dense_grid, extract_mesh, mesh_sdf, sparse_grid
 from parco.core.metrics import chamfer_distance
-from skimage.measure import marching_cubes
 
 FRAME = ModelFrame()  # domain [-1.6, 1.6]^3
 

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from parco.core.metrics import ChamferParts, FScore, chamfer_distance, fscore
 
 

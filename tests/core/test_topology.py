@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 import trimesh
+
 from parco.core.frames import ModelFrame
 from parco.core.meshing import dense_grid, extract_mesh
 from parco.core.topology import (

@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+
 from parco.core.tube import Tube, round_cone_sdf
 from parco.model.data.band import DEFAULT_BAND as BAND
 

@@ -9,6 +9,7 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+
 from parco.core.frames import ModelFrame
 from parco.core.manifest import GRAPHS, Manifest, sha256_file
 from parco.export.cli import add_parser
@@ -18,7 +19,6 @@ from parco.model.config import apply_overrides, cpu
 from parco.model.data.dataset import BandDataset, GenerateConfig, generate
 from parco.model.data.windows import WindowConfig, WindowDataset
 from parco.model.network import build_model
-
 from tests.support import SMALL_MODEL
 
 TOL = 1e-4  # model units

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from parco.model.config import RETIRED, ParcoConfig, apply_overrides, cpu, paper
 
 WEIGHTS = sorted((Path(__file__).resolve().parents[2] / "model" / "weights").glob("*.pt"))

@@ -3,6 +3,7 @@
 import dataclasses
 
 import torch
+
 from parco.model.config import DecoderConfig, LossConfig
 from parco.model.decoder import FiLMSiren, fit_sphere_
 from parco.model.losses import autograd_field, sample_offsurface, sdf_losses

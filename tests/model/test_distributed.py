@@ -8,11 +8,11 @@ import subprocess
 import sys
 
 import pytest
+
 from parco.model.checkpoint import load_model, read_checkpoint
 from parco.model.config import apply_overrides, get_preset
 from parco.model.data.dataset import GenerateConfig, generate
 from parco.model.train import train, weights_digest
-
 from tests.support import SMALL_MODEL
 
 TINY_RUN = [

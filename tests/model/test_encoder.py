@@ -6,6 +6,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+
 from parco.core.frames import ModelFrame
 from parco.model.config import AggregatorConfig, EncoderConfig, ParcoConfig, apply_overrides, get_preset
 from parco.model.decoder import siren_sdf, siren_sdf_and_grad

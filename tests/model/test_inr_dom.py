@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+
 from parco.model.baselines.inr_dom import HyperSiren, InrDom
 from parco.model.config import InrDomConfig, LossConfig, apply_overrides, get_preset
 from parco.model.losses import autograd_field, sdf_losses

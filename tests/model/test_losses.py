@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+
 from parco.model.config import LossConfig, apply_overrides, get_preset
 from parco.model.losses import autograd_field, focal, sample_offsurface, sdf_losses, skeleton_loss
 from parco.model.network import build_model

@@ -5,6 +5,7 @@ import json
 
 import pytest
 import torch
+
 from parco.model.checkpoint import load_model, read_checkpoint
 from parco.model.config import apply_overrides, get_preset
 from parco.model.data.dataset import GenerateConfig, generate

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import uvicorn
+
 from parco.service.app import create_app
 from parco.service.engine import Engine, EngineConfig
 from parco.service.settings import Settings
-
 from tests.support import SMALL_MODEL
 
 # A small random-init model whose field has a surface (sphere init) and depends visibly on its frames
@@ -40,6 +40,7 @@ SMALL = [
 def service_bundle(tmp_path_factory) -> Path:
     """An exported bundle of the small model (window T = 4)."""
     import torch
+
     from parco.core.frames import ModelFrame
     from parco.export.onnx_export import export_model
     from parco.model.config import apply_overrides, cpu

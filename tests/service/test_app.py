@@ -14,12 +14,12 @@ import time
 import httpx
 import numpy as np
 import pytest
-from parco.clients import ParcoClient
-from parco.service.cli import add_parser, settings_from_args
-from parco.service.settings import Settings
 from prometheus_client.parser import text_string_to_metric_families
 from pydantic import ValidationError
 
+from parco.clients import ParcoClient
+from parco.service.cli import add_parser, settings_from_args
+from parco.service.settings import Settings
 from tests.support import BLOCK_TORCH, run_without_torch
 
 
@@ -212,7 +212,6 @@ def test_openapi_states_the_running_limits(server, service_engine):
 
 def test_openapi_follows_the_settings_of_each_app(service_bundle, service_engine):
     from parco.service.app import create_app
-
     from tests.service.conftest import test_settings
 
     a = create_app(test_settings(service_bundle, max_resolution=48), engine=service_engine).openapi()

@@ -11,6 +11,7 @@ import zipfile
 
 import numpy as np
 import pytest
+
 from parco.service.bodies import NpyHeaderGuard, parse_npy, parse_window, read_body, read_json, read_points
 from parco.service.errors import Problem
 

@@ -3,6 +3,7 @@ checked, reconstructs the band from partial views, and sparse meshing equals den
 
 import numpy as np
 import pytest
+
 from parco.core.frames import DEFAULT_FRAME as FRAME
 from parco.core.frames import ModelFrame
 from parco.core.metrics import chamfer_distance

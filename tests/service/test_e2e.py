@@ -11,6 +11,7 @@ import httpx
 import numpy as np
 import pytest
 import trimesh
+
 from parco.clients import ConflictError, GoneError, ParcoClient
 from parco.clients.cli import main as client_main
 from parco.clients.recording import read_recording

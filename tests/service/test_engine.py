@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
 from parco.core.metrics import chamfer_distance
@@ -31,7 +32,6 @@ from parco.service.engine import (
     TooManyPointsError,
     load_bundle,
 )
-
 from tests.support import SMALL_MODEL, run_without_torch
 
 FRAME = ModelFrame()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from parco.core.frames import observation_anchor
 from parco.service.engine import Engine, EngineConfig, InvalidSensorPoseError
 

@@ -10,6 +10,7 @@ import logging
 import httpx
 import numpy as np
 import pytest
+
 from parco.clients import InvalidRequestError, ParcoClient, ServerError, TooLargeError
 from parco.service.engine import Engine, load_bundle
 

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 import schemathesis
 from hypothesis import strategies as st
-from parco.service.app import create_app
-from parco.service.bodies import JSON, NPY, NPZ, PLY, RAW
 from schemathesis.engine import events
 from schemathesis.python import asgi
 from scipy.spatial.transform import Rotation
 
+from parco.service.app import create_app
+from parco.service.bodies import JSON, NPY, NPZ, PLY, RAW
 from tests.service.conftest import FakeClock, test_settings
 
 MAX_POINTS = 1000

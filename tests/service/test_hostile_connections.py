@@ -18,11 +18,11 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
+
 from parco.clients import ParcoClient
 from parco.service.app import create_app
 from parco.service.routes.limits import MAX_FRAME_IDX
 from parco.service.server import uvicorn_options
-
 from tests.service.conftest import FakeClock, LiveServer, test_settings
 
 PROBLEM = "application/problem+json"

@@ -21,6 +21,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
+
 from parco.clients import AuthenticationError, NotFoundError, ParcoClient, PermissionDeniedError
 from parco.clients.client import npy_bytes
 from parco.service import keys as keys_module
@@ -30,7 +31,6 @@ from parco.service.engine import Engine, EngineConfig
 from parco.service.keys import DEFAULT_NAME, KeyFileError, KeyRing, entry, new_key
 from parco.service.server import uvicorn_options
 from parco.service.settings import Settings
-
 from tests.service.conftest import FakeClock, LiveServer, test_settings
 
 NPY = "application/x-npy"

@@ -1,6 +1,7 @@
 """``make loadtest`` against a live service: it counts every request and refuses anything but loopback."""
 
 import pytest
+
 from parco.bench.loadtest import LoadConfig, format_report, run_load
 
 

@@ -10,6 +10,7 @@ import io
 import httpx
 import numpy as np
 import pytest
+
 from parco.clients import InvalidRequestError, MeshInfo, ParcoClient
 from parco.service.app import engine_config
 from parco.service.engine import Engine, EngineConfig

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+
 from parco.clients import write_recording
 
 README = Path(__file__).resolve().parents[2] / "README.md"

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from parco.service.engine import Engine, EngineConfig
 from parco.service.engine.refine import RefineConfig, _bias_grads, _forward, refine
 

@@ -16,11 +16,11 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
+
 from parco.clients import APIConnectionError, ParcoClient
 from parco.service.app import engine_config
 from parco.service.engine import Engine
 from parco.service.settings import Settings
-
 from tests.support import BLOCK_TORCH
 
 SETTINGS = dict(

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+
 from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served, tilt_bin
 
 

@@ -11,6 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import numpy as np
 import pytest
+
 from parco.clients import ConflictError, GoneError, NotFoundError, OverloadedError, ParcoClient
 from parco.service.engine import Engine, load_bundle
 

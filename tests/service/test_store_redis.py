@@ -13,12 +13,12 @@ import httpx
 import numpy as np
 import pytest
 import redis
+
 from parco.clients import ConflictError, GoneError, NotFoundError, ParcoClient
 from parco.clients.client import npy_bytes
 from parco.service.app import create_app
 from parco.service.engine import Engine, EngineConfig
 from parco.service.store import MemoryStore
-
 from tests.service.conftest import LiveServer, test_settings
 
 Q = (np.random.default_rng(5).uniform(-0.2, 0.2, (200, 3)) + np.array([0.0, 0.0, 0.12])).astype(np.float32)

@@ -7,6 +7,7 @@ import re
 
 import httpx
 import numpy as np
+
 from parco.clients import ParcoClient
 from parco.service.engine import Engine, Timings
 
