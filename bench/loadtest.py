@@ -189,14 +189,18 @@ def _raw(url: str, head: bytes, body_parts: list[bytes], pause_s: float, stop: t
         pass  # the server closing a hostile connection is the expected outcome
 
 
-def _attacker(url: str, kind: int, stop: threading.Event, count: Counter, lock: threading.Lock) -> None:
-    """Send hostile requests of one kind (``kind`` modulo 5) until ``stop``."""
+def _attacker(
+    url: str, kind: int, stop: threading.Event, count: Counter, lock: threading.Lock, rate: float = 1.0
+) -> None:
+    """Send hostile requests of one kind (``kind`` modulo 5), ``rate`` a second at most, until ``stop``
+    (a persistent attacker, not a flood: flooding is for a rate limiter in front of the service)."""
     host = urlparse(url).netloc
     deep = b'{"points": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
     bomb = _npz_bomb() if kind % 5 == 3 else b""
     with httpx.Client(base_url=url, timeout=30) as http:
         sid = http.post("/v1/sessions", json={}).json().get("id", "none")
         while not stop.is_set():
+            t0 = time.monotonic()
             k = kind % 5
             path = f"/v1/sessions/{sid}/frames"
             if k == 0:  # a slow upload: 1 byte a second of a 20,000-byte body
@@ -229,15 +233,18 @@ def _attacker(url: str, kind: int, stop: threading.Event, count: Counter, lock: 
                 _raw(url, head, [], 0.0, stop)
             with lock:
                 count[k] += 1
+            stop.wait(max(0.0, 1.0 / rate - (time.monotonic() - t0)))
 
 
-def run_attacked(url: str, cfg: LoadConfig, attackers: int, pid: int | None = None) -> dict[str, Any]:
+def run_attacked(
+    url: str, cfg: LoadConfig, attackers: int, pid: int | None = None, rate: float = 1.0
+) -> dict[str, Any]:
     """The load alone, then the same load with ``attackers`` hostile clients: both reports and the
     ratio of the honest pushes' (and meshes') p95, measured one after the other in one process."""
     idle = run_load(url, cfg, pid)
     stop, lock, count = threading.Event(), threading.Lock(), Counter()
     threads = [
-        threading.Thread(target=_attacker, args=(url, k, stop, count, lock), daemon=True)
+        threading.Thread(target=_attacker, args=(url, k, stop, count, lock, rate), daemon=True)
         for k in range(attackers)
     ]
     for t in threads:
@@ -259,6 +266,7 @@ def run_attacked(url: str, cfg: LoadConfig, attackers: int, pid: int | None = No
         "idle": idle,
         "attacked": attacked,
         "attackers": attackers,
+        "attack_rate_per_s": rate,
         "hostile_requests": {names[k]: v for k, v in sorted(count.items())},
         "p95_ratio": {"push": ratio("push"), "mesh": ratio("mesh")},
     }
@@ -377,6 +385,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument(
         "--attackers", type=int, default=0, help="also rerun the load beside this many hostile clients"
     )
+    ap.add_argument("--attack-rate", type=float, default=1.0, help="hostile requests/s of each attacker")
     ap.add_argument("--out", default=None, help="also write the JSON report here")
     args = ap.parse_args(argv)
     cfg = LoadConfig(
@@ -393,7 +402,11 @@ def main(argv: list[str] | None = None) -> None:
         proc, url = start_server()
         pid = proc.pid
     try:
-        report = run_attacked(url, cfg, args.attackers, pid) if args.attackers else run_load(url, cfg, pid)
+        report = (
+            run_attacked(url, cfg, args.attackers, pid, args.attack_rate)
+            if args.attackers
+            else run_load(url, cfg, pid)
+        )
     finally:
         if proc is not None:
             proc.terminate()
