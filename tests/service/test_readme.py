@@ -38,3 +38,28 @@ def test_readme_settings_table_lists_every_setting():
         n for n in Settings.model_fields if f"| `PARCO_{n.upper()}` | `--{n.replace('_', '-')}` |" not in text
     ]
     assert not missing, f"README settings table lacks {missing}"
+
+
+def test_readme_curl_examples_run(live_server, tmp_path):
+    """The Endpoints (curl) block as written: every command succeeds against a live service."""
+    import shutil
+    import subprocess
+    import sys
+
+    import pytest
+
+    if shutil.which("curl") is None:
+        pytest.skip("curl is not installed")
+    block = README.read_text().split("### Endpoints (curl)", 1)[1].split("```bash\n", 1)[1].split("```", 1)[0]
+    assert block.startswith("B=localhost:8000\n")
+    with live_server(max_resolution=128, max_sdf_resolution=64) as server:
+        script = f"set -euo pipefail\nB={server.url}\n" + block.split("\n", 1)[1]
+        script = script.replace("python -c", f"{sys.executable} -c")
+        script = script.replace("curl -s", "curl -sf")  # an HTTP error fails the command
+        out = subprocess.run(
+            ["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300
+        )
+    assert out.returncode == 0, out.stderr[-2000:]
+    for name in ("cloud.ply", "band.glb", "sdf.npy", "recon.glb"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert (tmp_path / "band.glb").read_bytes()[:4] == b"glTF"
