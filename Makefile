@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 HOST   ?=
 PORT   ?=
 
-.PHONY: serve test lint format data data-broad preview bench loadtest clean
+.PHONY: serve test lint format data data-broad preview bench loadtest fuzz clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -60,6 +60,11 @@ bench: $(VENV)/.dev-stamp
 # 16 sessions x 10 fps for 60 s against a fresh `parco serve` on loopback (bench/loadtest.py).
 loadtest: $(VENV)/.serve-stamp
 	$(BIN)/python -m parco.bench.loadtest --sessions 16 --fps 10 --duration 60 --out bench/loadtest.json
+
+# A longer schemathesis campaign than the one in `make test` (tests/service/test_fuzz.py).
+fuzz: $(VENV)/.dev-stamp
+	PARCO_FUZZ_EXAMPLES=$${PARCO_FUZZ_EXAMPLES:-150} PARCO_FUZZ_SEED=$${PARCO_FUZZ_SEED:-1} \
+		$(BIN)/python -m pytest -q -p no:cacheprovider tests/service/test_fuzz.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

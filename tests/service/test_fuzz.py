@@ -14,6 +14,7 @@ bounded number of examples, so CI sees the same run every time.
 from __future__ import annotations
 
 import io
+import os
 
 import hypothesis
 import numpy as np
@@ -41,8 +42,10 @@ CHECKS = (
     "unsupported_method",
     "allow_header_conformance",
 )
-EXAMPLES = 12
-"""Fuzzed cases per operation and mode (the coverage phase adds its own, a few dozen per operation)."""
+EXAMPLES = int(os.environ.get("PARCO_FUZZ_EXAMPLES", "12"))
+"""Fuzzed cases per operation and mode (the coverage phase adds its own, a few dozen per operation);
+``make fuzz`` runs a longer campaign with ``PARCO_FUZZ_EXAMPLES`` and ``PARCO_FUZZ_SEED``."""
+SEED = int(os.environ.get("PARCO_FUZZ_SEED", "11"))
 
 
 def torus(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -131,7 +134,7 @@ def fuzz_schema(service_bundle, service_engine):
     register_media_types(window)
     config = schemathesis.Config.from_dict(
         {
-            "seed": 11,
+            "seed": SEED,
             "generation": {
                 "mode": "all",
                 "max-examples": EXAMPLES,
