@@ -11,7 +11,6 @@ import pytest
 
 from parco.model.checkpoint import load_model, read_checkpoint
 from parco.model.config import apply_overrides, get_preset
-from parco.model.data.dataset import GenerateConfig, generate
 from parco.model.train import train, weights_digest
 from tests.support import SMALL_MODEL
 
@@ -27,17 +26,6 @@ TINY_RUN = [
     "train.log_interval=1",
     "train.num_threads=1",
 ]
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    generate(
-        out,
-        GenerateConfig(sequences=2, frames=16, seed=3, surface_points=512, workers=1, chunk=8),
-        progress=False,
-    )
-    return out
 
 
 def torchrun(data, out, *args: str) -> str:

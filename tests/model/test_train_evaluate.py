@@ -36,17 +36,6 @@ TINY = [
 ]
 
 
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    generate(
-        out,
-        GenerateConfig(sequences=2, frames=16, seed=3, surface_points=512, workers=1, chunk=8),
-        progress=False,
-    )
-    return out
-
-
 def rows(path):
     return [json.loads(line) for line in path.read_text().splitlines()]
 
