@@ -38,7 +38,7 @@ components."""
 async def read_session_create(request: Request, max_body_bytes: int) -> SessionCreate:
     """The optional JSON body of ``POST /v1/sessions`` (none: every default)."""
     raw = await read_body(request, min(SESSION_BODY_BYTES, max_body_bytes))
-    if not raw.strip():
+    if not raw.strip(b" \t\r\n"):  # JSON's whitespace only: other bytes are not an empty body
         return SessionCreate()
     require_media_type(request, (JSON,))
     try:

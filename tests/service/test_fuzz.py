@@ -46,6 +46,8 @@ EXAMPLES = int(os.environ.get("PARCO_FUZZ_EXAMPLES", "12"))
 """Fuzzed cases per operation and mode (the coverage phase adds its own, a few dozen per operation);
 ``make fuzz`` runs a longer campaign with ``PARCO_FUZZ_EXAMPLES`` and ``PARCO_FUZZ_SEED``."""
 SEED = int(os.environ.get("PARCO_FUZZ_SEED", "11"))
+NEGATIVE_STATUSES = [400, 401, 403, 404, 405, 406, 409, 410, 413, 415, 422, 428, 429, "5xx"]
+"""Statuses that count as rejecting a schema-violating request (a 5xx still fails not_a_server_error)."""
 
 
 def torus(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -142,7 +144,13 @@ def fuzz_schema(service_bundle, service_engine):
                 "database": "none",
             },
             "phases": {"stateful": {"enabled": False}},
-            "checks": {"enabled": False, **{name: {"enabled": True} for name in CHECKS}},
+            "checks": {
+                "enabled": False,
+                **{name: {"enabled": True} for name in CHECKS},
+                # rejections of invalid data: schemathesis' list plus 410 (the session ended: said before
+                # its parameters are looked at) and 413 (more points than the limit the schema states)
+                "negative_data_rejection": {"enabled": True, "expected-statuses": NEGATIVE_STATUSES},
+            },
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
@@ -185,7 +193,7 @@ def fuzz_schema(service_bundle, service_engine):
 
 def test_openapi_conformance_under_fuzzing(fuzz_schema):
     """Every check passes on every case, and every operation succeeded (2xx) at least once."""
-    failures, errors, ok, statuses = [], [], set(), {}
+    failures, errors, ok, statuses, requests = [], [], set(), {}, 0
     for event in schemathesis.engine.from_schema(fuzz_schema).execute():
         if isinstance(event, events.NonFatalError | events.FatalError):
             errors.append(
@@ -194,19 +202,24 @@ def test_openapi_conformance_under_fuzzing(fuzz_schema):
         if not isinstance(event, events.ScenarioFinished):
             continue
         rec = event.recorder
-        for checks in rec.checks.values():
+        for case_id, checks in rec.checks.items():
+            reply = getattr(rec.interactions.get(case_id), "response", None)
             for check in checks:
                 if check.failure_info is not None:
                     failures.append(
-                        f"{rec.label} [{check.name}] {check.failure_info.failure.title}: "
+                        f"{rec.label} [{check.name}] -> {getattr(reply, 'status_code', None)} "
+                        f"{check.failure_info.failure.title}: "
                         f"{check.failure_info.failure.message[:300]}\n  {check.failure_info.code_sample}"
                     )
         for interaction in rec.interactions.values():
             if interaction.response is not None:
+                requests += 1
                 code = interaction.response.status_code
                 statuses.setdefault(rec.label, set()).add(code)
                 if 200 <= code < 300:
                     ok.add(rec.label)
+    codes = sorted({c for s in statuses.values() for c in s})
+    print(f"schemathesis: {requests} requests over {len(statuses)} operations, statuses {codes}")
     assert not errors, "\n".join(errors)
     assert not failures, f"{len(failures)} failures:\n" + "\n".join(sorted(set(failures))[:30])
     labels = {op.ok().label for op in fuzz_schema.get_all_operations()}

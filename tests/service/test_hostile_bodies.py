@@ -425,3 +425,16 @@ def test_a_giant_unauthenticated_upload_gets_401_before_its_body(live_server, pa
     with live_server(api_key="right", max_body_bytes=64 << 20) as srv, rss_growth() as g:
         status, seconds = raw_post(srv.url, path, head, b"[" * 4096, timeout=5)
     assert (status, g.mb < MAX_RSS_GROWTH_MB) == (401, True) and seconds < 5
+
+
+def test_session_create_body_of_non_json_whitespace_is_refused(server):
+    """Found by the longer schemathesis run: a body of b"\\x0b" was taken for an empty body (201)."""
+    for body in (b"\x0b", b"\x0c", b"\xa0"):
+        r = httpx.post(
+            f"{server.url}/v1/sessions", content=body, headers={"Content-Type": "application/json"}
+        )
+        assert 400 <= r.status_code < 500 and r.headers["content-type"].startswith("application/problem+json")
+    r = httpx.post(
+        f"{server.url}/v1/sessions", content=b" \r\n\t", headers={"Content-Type": "application/json"}
+    )
+    assert r.status_code == 201  # JSON's own whitespace is still an empty body: every default
