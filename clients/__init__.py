@@ -18,7 +18,7 @@ from parco.clients.exceptions import (
     ServerError,
     TooLargeError,
 )
-from parco.clients.recording import read_recording, write_recording
+from parco.core.recording import read_recording, write_recording
 
 __all__ = [
     "APIConnectionError",

@@ -1,6 +1,7 @@
 """``parco-client``: replay a recorded sequence into a session and save its meshes; show the model.
 
-Recordings (an ``.npz`` of clouds, or a dataset folder) are described in ``parco.clients.recording``.
+Recordings (an ``.npz`` of clouds) are described in ``parco.core.recording``; ``parco data recording``
+makes one from a dataset folder.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from parco.clients.client import ParcoClient
 from parco.clients.exceptions import ParcoError
-from parco.clients.recording import read_poses, read_recording
+from parco.core.recording import read_poses, read_recording
 
 
 def parse_pose(text: str) -> np.ndarray:
@@ -32,7 +33,7 @@ def parse_pose(text: str) -> np.ndarray:
 def stream(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
-    idx, clouds, center, n = read_recording(args.file, args.sequence, args.start, args.stop)
+    idx, clouds, center, n = read_recording(args.file, args.start, args.stop)
     if n == 0:
         raise ValueError(f"{args.file}: no frames to replay")
     poses = read_poses(args.file, args.start, args.stop)
@@ -114,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    s.add_argument("file", help="recording: an .npz of frame arrays, or a dataset folder")
+    s.add_argument(
+        "file", help="recording: an .npz of frame arrays (`parco data recording` makes one from a dataset)"
+    )
     s.add_argument("--out", required=True, help="folder for the meshes and stream.json (timings, topology)")
     s.add_argument("--format", choices=["glb", "ply", "obj"], default="glb", help="mesh format (default glb)")
     s.add_argument("--resolution", type=int, default=128, help="mesh resolution (default 128)")
@@ -128,7 +131,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="world-from-sensor transform of every cloud: 16 comma-separated numbers, row-major 4x4 "
         "(default: the recording's sensor_pose array, else world coordinates)",
     )
-    s.add_argument("--sequence", type=int, default=-1, help="dataset folder: sequence index (default -1)")
     s.add_argument("--start", type=int, default=0, help="first frame to replay")
     s.add_argument("--stop", type=int, default=None, help="stop before this frame")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

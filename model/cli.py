@@ -59,6 +59,21 @@ def _data_preview(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}")
 
 
+def _data_recording(args: argparse.Namespace) -> None:
+    from parco.core.recording import write_recording
+    from parco.model.data.dataset import BandDataset
+
+    seq = BandDataset(args.data).sequences[args.sequence]
+    if not seq.has_camera:
+        raise ValueError(
+            f"{seq.directory} has no camera observations; generate with --camera all, or pick "
+            "the held-out sequence (--sequence -1)"
+        )
+    idx = list(range(len(seq)))[args.start : args.stop]
+    write_recording(args.out, [seq.camera_points(f) for f in idx], frame_idx=idx)
+    print(f"wrote {args.out}: {len(idx)} depth-camera frames of {seq.directory}")
+
+
 def _data_stats(args: argparse.Namespace) -> None:
     from parco.model.data.stats import dataset_stats
 
@@ -143,6 +158,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--episodes", type=int, default=0, help="instead: the middle frame of this many episodes (v2 breadth)"
     )
     v.set_defaults(func=_data_preview)
+
+    r = dsub.add_parser(
+        "recording", help="write a sequence's depth-camera frames as a recording .npz (parco-client stream)"
+    )
+    r.add_argument("--data", default="data/default", help="dataset folder")
+    r.add_argument("--sequence", type=int, default=-1, help="sequence index (default: the held-out one)")
+    r.add_argument("--start", type=int, default=0, help="first frame")
+    r.add_argument("--stop", type=int, default=None, help="stop before this frame")
+    r.add_argument("--out", required=True, help="the .npz to write")
+    r.set_defaults(func=_data_recording)
 
     s = dsub.add_parser("stats", help="statistics of a dataset (deformation, genus, visibility)")
     s.add_argument("--data", default="data/default", help="dataset folder")

@@ -35,10 +35,6 @@ ALLOWED: dict[str, set[str]] = {
 }
 """Which of our packages each package may import (``parco`` itself, the version, is open to all)."""
 
-LAZY_ONLY: dict[str, set[str]] = {"clients": {"parco.model.data"}}
-"""Imports allowed only inside a function: ``parco-client stream DATASET`` reads a dataset folder
-through the (torch-free) data engine when it is given one."""
-
 NO_TRAINING: set[str] = {"core", "service", "clients"}
 """Packages that must run on the runtime install: no torch, onnx or matplotlib, not even lazily."""
 TRAINING_ONLY = ("torch", "onnx", "matplotlib")
@@ -47,18 +43,11 @@ OLD_TOP_LEVEL = {"model", "service", "export", "clients", "bench", "core"}
 """Top-level names the packages had before the ``parco`` namespace; nothing may import them."""
 
 
-def imports(folder: str) -> list[tuple[str, int, str, bool]]:
-    """(file, line, imported module, inside a function) for every import under a package folder."""
+def imports(folder: str) -> list[tuple[str, int, str]]:
+    """(file, line, imported module) for every import under a package folder, at any depth."""
     found = []
     for path in sorted((ROOT / folder).rglob("*.py")):
         tree = ast.parse(path.read_text(), str(path))
-        lazy_lines = {
-            n.lineno
-            for f in ast.walk(tree)
-            if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
-            for n in ast.walk(f)
-            if isinstance(n, (ast.Import, ast.ImportFrom))
-        }
         for node in ast.walk(tree):
             if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
@@ -70,7 +59,7 @@ def imports(folder: str) -> list[tuple[str, int, str, bool]]:
             else:
                 continue
             rel = str(path.relative_to(ROOT))
-            found += [(rel, node.lineno, name, node.lineno in lazy_lines) for name in names]
+            found += [(rel, node.lineno, name) for name in names]
     return found
 
 
@@ -87,7 +76,7 @@ def package_of(module: str) -> str | None:
 @pytest.mark.parametrize("package", sorted(PACKAGES))
 def test_package_imports_only_the_layers_below_it(package):
     bad = []
-    for file, line, module, lazy in imports(PACKAGES[package]):
+    for file, line, module in imports(PACKAGES[package]):
         top = module.split(".")[0]
         if top in OLD_TOP_LEVEL:
             bad.append(f"{file}:{line}: imports {module} (write parco.{module})")
@@ -98,8 +87,6 @@ def test_package_imports_only_the_layers_below_it(package):
         if target is None or target == package or module in ("parco", "parco.__version__"):
             continue
         if target in ALLOWED[package]:
-            continue
-        if lazy and any(module == m or module.startswith(m + ".") for m in LAZY_ONLY.get(package, ())):
             continue
         bad.append(f"{file}:{line}: parco.{package} may not import {module}")
     assert not bad, "\n".join(bad)

@@ -28,7 +28,7 @@ from parco.clients import (
 )
 from parco.clients.cli import parse_pose
 from parco.clients.client import MeshInfo, pose_param
-from parco.clients.recording import read_poses, read_recording
+from parco.core.recording import read_poses, read_recording
 
 INFO = {
     "id": "abc",
@@ -374,7 +374,9 @@ def test_read_recording_sensor_poses(tmp_path):
     with pytest.raises(ValueError, match=r"\(4, 4\) or \(2, 4, 4\), got \(3, 4, 4\)"):
         read_poses(path)
     np.savez(path, frame_0=clouds[0])
-    assert read_poses(path) is None and read_poses(tmp_path) is None
+    assert read_poses(path) is None
+    with pytest.raises(ValueError, match="is a folder, not a recording"):
+        read_poses(tmp_path)  # a folder is not a recording: it names `parco data recording`
     np.testing.assert_array_equal(parse_pose(pose_param(rigid())), rigid())
     with pytest.raises(ValueError, match="16 comma-separated numbers, got 2"):
         parse_pose("1,2")

@@ -1,5 +1,6 @@
 """``parco`` reports bad input in one line (exit status 1 with the message), not a traceback."""
 
+import numpy as np
 import pytest
 
 from parco.cli import main
@@ -41,3 +42,19 @@ def test_parco_serve_imports_nothing_from_training_export_or_bench():
         print(bad)
     """)
     assert out.stdout.strip() == "[]"
+
+
+def test_data_recording_writes_what_the_client_streams(tiny_data, tmp_path, capsys):
+    from parco.core.recording import read_recording
+    from parco.model.data.dataset import BandDataset
+
+    out = tmp_path / "rec.npz"
+    main(["data", "recording", "--data", str(tiny_data), "--start", "2", "--stop", "7", "--out", str(out)])
+    assert "5 depth-camera frames" in capsys.readouterr().out
+    idx, clouds, center, n = read_recording(out)
+    seq = BandDataset(tiny_data).sequences[-1]
+    assert idx == [2, 3, 4, 5, 6] and n == 5 and center is None
+    for f, cloud in zip(idx, clouds, strict=True):
+        np.testing.assert_array_equal(cloud, seq.camera_points(f))
+    with pytest.raises(ValueError, match=r"is a folder, not a recording.*parco data recording"):
+        read_recording(tiny_data)

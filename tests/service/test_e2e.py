@@ -14,8 +14,8 @@ import trimesh
 
 from parco.clients import ConflictError, GoneError, ParcoClient
 from parco.clients.cli import main as client_main
-from parco.clients.recording import read_recording
 from parco.core.frames import ModelFrame
+from parco.core.recording import read_recording
 from parco.service.engine import Engine, load_bundle
 
 FRAME = ModelFrame()

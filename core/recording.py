@@ -1,15 +1,11 @@
 """Recordings: the point-cloud sequences ``parco-client stream`` replays, and how to read one in Python.
 
-A recording is either
-
-* an ``.npz`` file of clouds in world meters, one array per frame, shape (N_i, 3), named so that
-  sorting the names gives the time order (``frame_0000``, ``frame_0001``, ...). Optional arrays:
-  ``center`` (3,) meters, the session's centre; ``frame_idx`` (F,) int, the frames' indices (default
-  0, 1, ...); ``sensor_pose`` (4, 4) or (F, 4, 4), the world-from-sensor transform of every cloud or of
-  each (the clouds are then in the sensor's frame). ``write_recording`` writes one;
-* or a dataset folder written by ``parco data generate`` (it holds dataset.json): the depth camera's
-  partial clouds of one sequence (default the held-out one), frames ``start``..``stop``. Reading one
-  needs the data engine (``parco.model.data``, torch-free), imported only then.
+A recording is an ``.npz`` file of clouds in world meters, one array per frame, shape (N_i, 3), named
+so that sorting the names gives the time order (``frame_000000``, ``frame_000001``, ...). Optional
+arrays: ``center`` (3,) meters, the session's centre; ``frame_idx`` (F,) int, the frames' indices
+(default 0, 1, ...); ``sensor_pose`` (4, 4) or (F, 4, 4), the world-from-sensor transform of every
+cloud or of each (the clouds are then in the sensor's frame). ``write_recording`` writes one; ``parco
+data recording`` writes one from a dataset folder's depth-camera frames.
 """
 
 from __future__ import annotations
@@ -23,22 +19,22 @@ META = ("center", "frame_idx", "sensor_pose")
 """Arrays of a recording .npz that are not clouds."""
 
 
-def read_recording(
-    path: str | Path, sequence: int = -1, start: int = 0, stop: int | None = None
-) -> tuple[list[int], Iterator[np.ndarray], list[float] | None, int]:
-    """(frame indices, clouds (lazily), centre or None, frame count) of an .npz or a dataset folder."""
+def _recording_file(path: str | Path) -> Path:
+    """``path``, refused with directions when it is a folder (a dataset is not a recording)."""
     path = Path(path)
     if path.is_dir():
-        from parco.model.data.dataset import BandDataset
+        raise ValueError(
+            f"{path} is a folder, not a recording; a dataset's camera frames become one with "
+            f"`parco data recording --data {path} --out recording.npz`"
+        )
+    return path
 
-        seq = BandDataset(path).sequences[sequence]
-        if not seq.has_camera:
-            raise ValueError(
-                f"{seq.directory} has no camera observations; generate with --camera all, or pick "
-                "the held-out sequence (--sequence -1)"
-            )
-        idx = list(range(len(seq)))[start:stop]
-        return idx, (seq.camera_points(f) for f in idx), None, len(idx)
+
+def read_recording(
+    path: str | Path, start: int = 0, stop: int | None = None
+) -> tuple[list[int], Iterator[np.ndarray], list[float] | None, int]:
+    """(frame indices, clouds, centre or None, frame count) of a recording's frames ``start``..``stop``."""
+    path = _recording_file(path)
     with np.load(path, allow_pickle=False) as z:
         names = sorted(n for n in z.files if n not in META)
         clouds = [np.asarray(z[n]) for n in names][start:stop]
@@ -56,10 +52,7 @@ def read_recording(
 def read_poses(path: str | Path, start: int = 0, stop: int | None = None) -> np.ndarray | None:
     """A recording's ``sensor_pose``: None, one (4, 4) for every cloud, or (F', 4, 4) for frames
     ``start``..``stop``."""
-    path = Path(path)
-    if path.is_dir():
-        return None
-    with np.load(path, allow_pickle=False) as z:
+    with np.load(_recording_file(path), allow_pickle=False) as z:
         if "sensor_pose" not in z.files:
             return None
         pose = np.asarray(z["sensor_pose"], np.float64)
