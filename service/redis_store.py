@@ -232,7 +232,7 @@ class RedisSession(Session):
         if reply != 1:
             self._adopt(dict(zip(reply[::2], reply[1::2], strict=True)))
 
-    def commit(self, idx: int, numbered: bool, digest: str | None, state: WindowState, ack: FrameAck) -> bool:
+    def commit(self, idx: int, numbered: bool, digest: str, state: WindowState, ack: FrameAck) -> bool:
         before = self.stream.state
         new_held = [*self.held, idx][-self.window :]
         dropped = [i for i in self.held if i not in new_held]
@@ -266,7 +266,7 @@ class RedisSession(Session):
             return False  # another replica changed the window: classified again against it
         return super().commit(idx, numbered, digest, state, ack)
 
-    def record(self, idx: int, digest: str | None, state: WindowState, ack: FrameAck) -> None:
+    def record(self, idx: int, digest: str, state: WindowState, ack: FrameAck) -> None:
         with self._snap_lock:
             super().record(idx, digest, state, ack)
 

@@ -125,7 +125,7 @@ class Session:
         self.acks: dict[int, FrameAck] = {}
         """The answer to each held frame's push, replayed on a repeated frame_idx."""
         self.digests: dict[int, str] = {}
-        """Each held frame's ``digest`` (empty here: this session replays any repeat of an index)."""
+        """Each held frame's ``digest``: a repeat of its index replays only with the same points."""
         self.snapshot = Snapshot((), None, 0, _point(stream.center), 0)
 
     @property
@@ -190,7 +190,7 @@ class Session:
         """What identifies a frame's points, so that only an identical repeat replays."""
         return points_digest(world)
 
-    def commit(self, idx: int, numbered: bool, digest: str | None, state: WindowState, ack: FrameAck) -> bool:
+    def commit(self, idx: int, numbered: bool, digest: str, state: WindowState, ack: FrameAck) -> bool:
         """Keep an accepted frame ``idx`` (``numbered``: the server chose the index) whose window is now
         ``state``; False when the kept window changed since ``refresh`` and the push must be classified
         again (never, in this process: the session's lock orders its pushes)."""
@@ -198,7 +198,7 @@ class Session:
         self.record(idx, digest, state, ack)
         return True
 
-    def record(self, idx: int, digest: str | None, state: WindowState, ack: FrameAck) -> None:
+    def record(self, idx: int, digest: str, state: WindowState, ack: FrameAck) -> None:
         """This copy's bookkeeping of an accepted frame (the stream already holds ``state``)."""
         if len(self.held) == self.held.maxlen:
             dropped = self.held[0]
@@ -207,21 +207,20 @@ class Session:
         self.held.append(idx)
         self.last_frame_idx = idx
         self.acks[idx] = ack
-        if digest is not None:
-            self.digests[idx] = digest
+        self.digests[idx] = digest
         self.snapshot = Snapshot(
             tuple(self.held), idx, state.frames_seen, _point(state.center), state.reanchors
         )
 
     # ---- frames (worker) -----------------------------------------------------------------------------
 
-    def classify(self, frame_idx: int | None, digest: str | None = None) -> tuple[str, int]:
+    def classify(self, frame_idx: int | None, digest: str) -> tuple[str, int]:
         """("new" | "replay" | "stale" | "conflict", the index the frame gets); "conflict": a repeat of
-        a held index with other points (only where frames have a ``digest``)."""
+        a held index with other points (another ``digest``)."""
         if frame_idx is None:
             return "new", 0 if self.last_frame_idx is None else self.last_frame_idx + 1
         if frame_idx in self.acks:
-            if digest is not None and self.digests.get(frame_idx) != digest:
+            if self.digests.get(frame_idx) != digest:
                 return "conflict", frame_idx
             return "replay", frame_idx
         if self.last_frame_idx is not None and frame_idx <= self.last_frame_idx:
@@ -256,7 +255,7 @@ class Session:
                     "Frame out of order",
                     f"frame_idx {idx} is older than the session's last frame {self.last_frame_idx}; "
                     "frames must arrive in increasing frame_idx order (a repeat of a frame still in "
-                    "the window is replayed)",
+                    "the window with the same points is replayed)",
                     last_frame_idx=self.last_frame_idx,
                 )
             if kind == "conflict":
