@@ -26,7 +26,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from parco.service.engine import FrameStream, Grid, Reconstruction, Residual, SdfValues, Timings
-from parco.service.engine.engine import WindowState
+from parco.service.engine.engine import WindowState, as_point
 from parco.service.errors import Problem
 from parco.service.schemas import FrameAck, SessionInfo, SessionSummary
 
@@ -126,7 +126,7 @@ class Session:
         """The answer to each held frame's push, replayed on a repeated frame_idx."""
         self.digests: dict[int, str] = {}
         """Each held frame's ``digest``: a repeat of its index replays only with the same points."""
-        self.snapshot = Snapshot((), None, 0, _point(stream.center), 0)
+        self.snapshot = Snapshot((), None, 0, as_point(stream.center), 0)
 
     @property
     def window(self) -> int:
@@ -209,7 +209,7 @@ class Session:
         self.acks[idx] = ack
         self.digests[idx] = digest
         self.snapshot = Snapshot(
-            tuple(self.held), idx, state.frames_seen, _point(state.center), state.reanchors
+            tuple(self.held), idx, state.frames_seen, as_point(state.center), state.reanchors
         )
 
     # ---- frames (worker) -----------------------------------------------------------------------------
@@ -324,11 +324,6 @@ class Session:
         with timings.stage("query"):
             values = self.stream.field().query(points, max_points)
         return values, idx, self.stream.residual()
-
-
-def _point(c: np.ndarray) -> tuple[float, float, float]:
-    x, y, z = (float(v) for v in c)
-    return x, y, z
 
 
 __all__ = [

@@ -75,7 +75,8 @@ def _check_resolution(resolution: Any) -> None:
         )
 
 
-def _point(c: Any) -> tuple[float, float, float]:
+def as_point(c: Any) -> tuple[float, float, float]:
+    """A world point (3 numbers) as a tuple of Python floats, for answers and snapshots."""
     x, y, z = (float(v) for v in c)
     return x, y, z
 
@@ -298,7 +299,7 @@ class SDFField:
         e = self.engine
         x = e.frame.to_model(e.validate_points(points_world, "query points", max_points), self.center)
         outside = int((~e.frame.contains(x)).sum())
-        return SdfValues(self.sdf(x) * np.float32(e.frame.scale), outside, _point(self.center))
+        return SdfValues(self.sdf(x) * np.float32(e.frame.scale), outside, as_point(self.center))
 
     def sdf_world(self, points_world: Any, center: np.ndarray | None = None) -> np.ndarray:
         """(Q, 3) meters -> (Q,) signed distance in meters (``center``: another model origin, m)."""
@@ -314,7 +315,7 @@ class SDFField:
         f = e.frame
         grid = dense_grid(self.sdf, f, int(resolution), chunk=e.cfg.chunk) * np.float32(f.scale)  # (R, R, R)
         lo, _ = f.world_bounds(self.center)
-        return Grid(grid, lo, f.world_voxel_size(int(resolution)), _point(self.center))
+        return Grid(grid, lo, f.world_voxel_size(int(resolution)), as_point(self.center))
 
 
 class Engine:
@@ -573,7 +574,7 @@ class Engine:
                 chunk=self.cfg.chunk,
             )
             world = mesh.transformed(self.frame.scale, c)  # normals are unchanged by a similarity transform
-        return Reconstruction(mesh=world, stats=stats, timings=timings, center=_point(c))
+        return Reconstruction(mesh=world, stats=stats, timings=timings, center=as_point(c))
 
     def reconstruct(
         self,
