@@ -40,6 +40,8 @@ from urllib.parse import urlparse
 import httpx
 import numpy as np
 
+from parco.clients.client import npy_bytes
+
 
 @dataclass
 class LoadConfig:
@@ -91,12 +93,6 @@ def band_clouds(frames: int = 24, seed: int = 7) -> list[np.ndarray]:
         )
         seq = BandDataset(tmp).split("val")[0]
         return [seq.camera_points(f).astype(np.float32) for f in range(len(seq))]
-
-
-def npy(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, a, allow_pickle=False)
-    return buf.getvalue()
 
 
 def rss_mb(pid: int | None) -> float | None:
@@ -165,7 +161,7 @@ def _npz_bomb(members: int = 150, rows: int = 250_000) -> bytes:
 
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        member = npy(np.zeros((rows, 3)))
+        member = npy_bytes(np.zeros((rows, 3)))
         for i in range(members):
             z.writestr(f"arr_{i}.npy", member)
     return buf.getvalue()
@@ -285,7 +281,7 @@ def run_load(url: str, cfg: LoadConfig, pid: int | None = None) -> dict[str, Any
     host = urlparse(url).hostname
     if host not in ("127.0.0.1", "localhost", "::1"):
         raise ValueError(f"the load test only runs against loopback, not {host!r}")
-    bodies = [npy(c) for c in band_clouds()]
+    bodies = [npy_bytes(c) for c in band_clouds()]
     tally = Tally()
     rss0 = rss_mb(pid)
     t0 = time.monotonic()
