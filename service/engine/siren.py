@@ -121,6 +121,19 @@ class BlockPool:
         self._pool = ThreadPoolExecutor(
             self.workers, thread_name_prefix="parco-sdf", initializer=blas.set_local_threads, initargs=(1,)
         )
+        if self.workers > 1:
+            self._start_all()
+
+    def _start_all(self) -> None:
+        """Start every thread now, each through its initializer. The thread-local BLAS call also changes
+        the count the library reports process-wide on the OpenBLAS numpy ships (0.3.27+, measured:
+        ``blas.set_local_threads`` in one thread and the main thread's count drops to 1), and sgemm's
+        rounding depends on it; started lazily, the threads would change other threads' BLAS (and so
+        the low bits of a refined field) at the first large evaluation, making an answer depend on the
+        requests before it. Started here, every evaluation after the engine loads sees the same state."""
+        ready = threading.Barrier(self.workers)
+        for f in [self._pool.submit(ready.wait, 30) for _ in range(self.workers)]:
+            f.result()
 
     def map(self, fn: Callable[[int, int], None], n: int, block: int) -> None:
         """Run ``fn(start, stop)`` over [0, n) in blocks of ``block`` rows; returns when all are done."""

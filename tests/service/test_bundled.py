@@ -50,6 +50,13 @@ def test_sparse_equals_dense_on_the_bundled_model(engine, rest_window):
     field = engine.window_field(views)
     sparse, dense = engine.mesh(field, 64, "sparse"), engine.mesh(field, 64, "dense")
     assert sparse.stats.n_evaluations * 5 < dense.stats.n_evaluations
-    assert sparse.topology == dense.topology
+    # The same surface: topology exactly (genus, components, watertightness, Euler characteristic) and
+    # the vertices within half a voxel. The triangle counts may differ by a few slivers: the network is
+    # evaluated in different batches by the two methods, and on some CPUs OpenBLAS's sgemm gives a row a
+    # result that depends on its place in the batch (~1e-7 apart; seen on an AMD EPYC, where 4,044 vs
+    # 4,040 faces came out), which marching cubes turns into a sliver where a value is that close to 0.
+    s, d = sparse.topology, dense.topology
+    assert (s.genus, s.components, s.watertight, s.euler) == (d.genus, d.components, d.watertight, d.euler)
+    assert abs(s.n_faces - d.n_faces) <= 0.005 * d.n_faces
     voxel_m = FRAME.voxel_size(64) * FRAME.scale
     assert chamfer_distance(sparse.mesh.vertices, dense.mesh.vertices) < 0.5 * voxel_m

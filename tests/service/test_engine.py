@@ -309,3 +309,41 @@ def test_engine_runs_with_torch_blocked(bundle):
         print(rec.topology.genus, len(glb) > 1000)
     """)
     assert out.stdout.split() == ["1", "True"]
+
+
+HISTORY = """
+import hashlib, sys
+import numpy as np
+from parco.service.engine import Engine, EngineConfig
+
+rng = np.random.default_rng(0)
+t = np.linspace(0, 2 * np.pi, 600)
+ring = np.stack([0.05 * np.cos(t), 0.04 * np.sin(t), 0.01 + 0 * t], 1) + rng.normal(0, 0.001, (600, 3))
+engine = Engine.load(sys.argv[1], EngineConfig(workers=2))
+
+def digest():
+    stream = engine.stream()
+    stream.add_frame(ring)
+    return hashlib.sha256(stream.mesh(32).to_bytes("ply")).hexdigest()
+
+first = digest()
+engine.reconstruct([ring], resolution=96)  # large evaluations on the SIREN pool's threads
+print(first == digest())
+"""
+
+
+def test_an_answer_does_not_depend_on_the_requests_before_it():
+    """The same window gives the same bytes as a fresh engine's first answer and after others: the SIREN
+    pool starts its threads at load, since their BLAS set-up changes every thread's (``BlockPool``).
+    Before that fix the first mesh of a fresh process differed from every later one. A fresh process,
+    as a replica is (this one has run other engines)."""
+    import subprocess
+    import sys
+
+    from parco.service.engine.bundle import DEFAULT_MODEL_DIR
+
+    r = subprocess.run(
+        [sys.executable, "-c", HISTORY, str(DEFAULT_MODEL_DIR)], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "True"
