@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 HOST   ?=
 PORT   ?=
 
-.PHONY: serve test lint format data data-broad preview bench loadtest fuzz clean
+.PHONY: serve test lint format data data-broad preview bench loadtest fuzz clean proto demo
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -61,10 +61,20 @@ bench: $(VENV)/.dev-stamp
 loadtest: $(VENV)/.serve-stamp
 	$(BIN)/python -m parco.bench.loadtest --sessions 16 --fps 10 --duration 60 --out bench/loadtest.json
 
+# The bundled model serving a simulated held-out sequence, streamed into a session: open the URL it prints
+# (the live viewer). `make demo PORT=9000`; Ctrl-C stops it.
+demo: $(VENV)/.serve-stamp
+	$(BIN)/parco demo $(if $(HOST),--host $(HOST)) $(if $(PORT),--port $(PORT)) --loop
+
 # A longer schemathesis campaign than the one in `make test` (tests/service/test_fuzz.py).
 fuzz: $(VENV)/.dev-stamp
 	PARCO_FUZZ_EXAMPLES=$${PARCO_FUZZ_EXAMPLES:-150} PARCO_FUZZ_SEED=$${PARCO_FUZZ_SEED:-1} \
 		$(BIN)/python -m pytest -q -p no:cacheprovider tests/service/test_fuzz.py
+
+# Regenerate the committed gRPC stubs of proto/parco/v1/*.proto (tests/service/test_grpc_stubs.py fails
+# when they are stale).
+proto: $(VENV)/.dev-stamp
+	$(BIN)/python proto/generate.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache *.egg-info

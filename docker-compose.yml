@@ -17,6 +17,7 @@ x-replica: &replica
     PARCO_REDIS_URL: redis://redis:6379/0
     PARCO_HOST: 0.0.0.0
     PARCO_PORT: "8000"
+    PARCO_GRPC_PORT: "50051"
     PARCO_MAX_SESSIONS: "256"           # across all replicas: the cap is kept in Redis
     PARCO_MAX_BODY_BYTES: "67108864"    # 64 MiB, as client_max_body_size in deploy/nginx.conf
   depends_on:
@@ -49,6 +50,7 @@ services:
     image: nginx:1.28-alpine   # 1.27.3+: upstream servers re-resolved at run time ("resolve")
     ports:
       - "8000:80"
+      - "50051:50051"                   # gRPC (grpc_pass to the replicas' 50051)
     volumes:
       - ./deploy/nginx.conf:/etc/nginx/nginx.conf:ro
     depends_on:

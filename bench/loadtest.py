@@ -322,6 +322,7 @@ def start_server(extra_env: dict[str, str] | None = None) -> tuple[subprocess.Po
     """``parco serve`` on a free loopback port; returns (process, base URL) once it is ready."""
     port = _free_port()
     env = {**os.environ, "PARCO_HOST": "127.0.0.1", "PARCO_PORT": str(port), "PARCO_LOG_LEVEL": "warning"}
+    env["PARCO_GRPC_PORT"] = str(_free_port())  # beside a `make serve` already on 50051
     proc = subprocess.Popen(
         [sys.executable, "-m", "parco.cli", "serve"],
         env={**env, **(extra_env or {})},

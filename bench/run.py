@@ -7,7 +7,9 @@
     float32 matmul of the decoder's (block, H) x (H, H) shape, the best of the engine's two threading
     set-ups);
 (c) streaming: adding one frame to a window of cached codes vs re-encoding the whole window, per T';
-(d) end to end: a window of world-frame clouds -> GLB bytes at 128.
+(d) end to end: a window of world-frame clouds -> GLB bytes at 128;
+(e) transport: per-frame push latency and frames/s of one stream over HTTP, gRPC unary calls and one
+    gRPC StreamFrames call, against a fresh ``parco serve`` (``parco.bench.transport``).
 
 Targets (ratios within the run): sparse >= 10x faster than dense at 128 and >= 30x at 256 with a mesh
 difference < 0.5 voxel; frame ingest independent of T'; decoder >= 50% of the sgemm peak.
@@ -312,8 +314,10 @@ def run_bench(
     n_queries: int = 131072,
     repeats: int = 3,
     out: str | Path | None = DEFAULT_OUT,
+    transport_frames: int = 48,
 ) -> dict:
-    """Run every part on one engine and return (and write) the results."""
+    """Run every part on one engine and return (and write) the results (``transport_frames`` 0 skips
+    part (e), which starts a server of its own)."""
     from parco.service.engine import DEFAULT_MODEL_DIR, Engine
 
     t_start = time.perf_counter()
@@ -347,6 +351,10 @@ def run_bench(
         "end_to_end": lambda: bench_end_to_end(engine, clouds, repeats),
         "meshing": lambda: bench_meshing(engine, field, list(resolutions), max(1, repeats - 1)),
     }
+    if transport_frames:
+        from parco.bench.transport import bench_transport
+
+        parts["transport"] = lambda: bench_transport(str(model_dir), transport_frames, repeats)
     results["part_seconds"] = {}
     for name, part in parts.items():
         t0 = time.perf_counter()
@@ -428,9 +436,12 @@ def format_table(r: dict) -> str:
         f"(d) end to end: {e['frames']} clouds -> GLB at {e['resolution']}: "
         f"{1e3 * e['seconds']:.0f} ms "
         f"({stages} ms; {e['glb_bytes'] / 1e3:.0f} kB, {e['vertices']:,} vertices)",
-        "",
-        "targets:",
     ]
+    if "transport" in r:
+        from parco.bench.transport import format_transport
+
+        lines += ["", *format_transport(r["transport"])]
+    lines += ["", "targets:"]
     for k, v in r["targets"].items():
         lines.append(f"    {k:32s} {v['value']:8.2f}  ({v['target']})  {'met' if v['met'] else 'MISSED'}")
     lines.append(f"\nbench took {r['seconds']:.0f} s")
@@ -453,12 +464,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--resolutions", type=int, nargs="+", default=[128, 256], help="meshing resolutions")
     p.add_argument("--queries", type=int, default=131072, help="queries per decoder timing")
     p.add_argument("--repeats", type=int, default=3, help="timed rounds per figure (best is kept)")
+    p.add_argument(
+        "--transport-frames",
+        type=int,
+        default=48,
+        help="frames per transport round in part (e), HTTP vs gRPC pushes (0: skip it)",
+    )
     p.set_defaults(func=main)
     return p
 
 
 def main(args: argparse.Namespace) -> None:
-    r = run_bench(args.model, tuple(args.resolutions), args.queries, args.repeats, args.out)
+    r = run_bench(
+        args.model, tuple(args.resolutions), args.queries, args.repeats, args.out, args.transport_frames
+    )
     print(format_table(r))
     if args.out:
         print(f"wrote {args.out}")

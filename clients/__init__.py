@@ -1,5 +1,6 @@
-"""The thin Python client of the ParCo-SDF inference service (``ParcoClient``) and its CLI
-(``parco-client``). Depends on httpx and numpy only (trimesh for ``as_trimesh=True``)."""
+"""The thin Python client of the ParCo-SDF inference service: ``ParcoClient`` over HTTP,
+``ParcoGrpcClient`` over gRPC (the same methods, results and exceptions), and the CLI
+(``parco-client``). Depends on httpx, grpcio and numpy (trimesh for ``as_trimesh=True``)."""
 
 from parco import __version__
 from parco.clients.client import FrameAck, MeshInfo, ParcoClient, Session, SessionInfo, SessionSummary
@@ -18,6 +19,7 @@ from parco.clients.exceptions import (
     ServerError,
     TooLargeError,
 )
+from parco.clients.grpc_client import GrpcSession, ParcoGrpcClient
 from parco.core.recording import read_recording, write_recording
 
 __all__ = [
@@ -28,12 +30,14 @@ __all__ = [
     "ConflictError",
     "FrameAck",
     "GoneError",
+    "GrpcSession",
     "InvalidRequestError",
     "MeshInfo",
     "NotFoundError",
     "OverloadedError",
     "ParcoClient",
     "ParcoError",
+    "ParcoGrpcClient",
     "PermissionDeniedError",
     "ServerError",
     "Session",

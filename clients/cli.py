@@ -1,16 +1,19 @@
 """``parco-client``: replay a recorded sequence into a session and save its meshes; show the model.
 
 Recordings (an ``.npz`` of clouds) are described in ``parco.core.recording``; ``parco data recording``
-makes one from a dataset folder.
+makes one from a dataset folder. ``stream --grpc`` replays it over gRPC instead of HTTP: one
+bidirectional ``StreamFrames`` call carries every frame and mesh request (``--grpc-target``).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,16 +46,17 @@ def stream(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     records = []
-    with ParcoClient(args.url, timeout=args.timeout, api_key=args.api_key) as client:
+    with connect(args) as client:
         client.wait_ready(timeout=args.timeout)
         with (
             client.create_session(window=args.window, center=center, sensor_pose=default_pose) as session,
+            session.stream() if args.grpc else contextlib.nullcontext(session) as channel,
             tqdm(total=n, unit="frame", desc="stream", disable=args.quiet) as bar,
         ):
             for k, (f, cloud) in enumerate(zip(idx, clouds, strict=True)):
                 t0 = time.perf_counter()
                 pose = poses[k] if poses is not None and poses.ndim == 3 else None
-                ack = session.push(cloud, frame_idx=f, sensor_pose=pose)
+                ack = channel.push(cloud, frame_idx=f, sensor_pose=pose)
                 rec = {
                     "frame_idx": f,
                     "points": len(cloud),
@@ -61,7 +65,7 @@ def stream(args: argparse.Namespace) -> dict:
                 }
                 if k % args.every == args.every - 1 or k == n - 1:
                     t0 = time.perf_counter()
-                    data, info = session.mesh_with_info(args.format, args.resolution)
+                    data, info = channel.mesh_with_info(args.format, args.resolution)
                     rec["mesh_s"] = time.perf_counter() - t0
                     name = out / f"mesh_{f:06d}.{args.format}"
                     name.write_bytes(data)
@@ -97,15 +101,30 @@ def stream(args: argparse.Namespace) -> dict:
         "mesh_ms": {"median": float(np.median(mesh) * 1e3), "p90": float(np.percentile(mesh, 90) * 1e3)},
         "resolution": args.resolution,
         "format": args.format,
+        "transport": "grpc" if args.grpc else "http",
         "records": records,
     }
     (out / "stream.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
+def connect(args: argparse.Namespace) -> Any:
+    """The client the flags ask for: gRPC (``--grpc``, at ``--grpc-target``) or HTTP (``--url``)."""
+    if getattr(args, "grpc", False):
+        from parco.clients.grpc_client import ParcoGrpcClient
+
+        return ParcoGrpcClient(args.grpc_target, timeout=args.timeout, api_key=args.api_key)
+    return ParcoClient(args.url, timeout=args.timeout, api_key=args.api_key)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="parco-client", description="Client of the ParCo-SDF inference service.")
     p.add_argument("--url", default=None, help="service URL (default: $PARCO_URL or http://127.0.0.1:8000)")
+    p.add_argument(
+        "--grpc-target",
+        default=None,
+        help="gRPC host:port for --grpc (default: $PARCO_GRPC_TARGET or 127.0.0.1:50051)",
+    )
     p.add_argument("--api-key", default=None, help="API key (default: $PARCO_API_KEY)")
     p.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
     sub = p.add_subparsers(dest="command", required=True)
@@ -134,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--start", type=int, default=0, help="first frame to replay")
     s.add_argument("--stop", type=int, default=None, help="stop before this frame")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument(
+        "--grpc", action="store_true", help="stream over gRPC (one StreamFrames call) instead of HTTP"
+    )
     m = sub.add_parser("model", help="print the loaded model and the service's limits")
     m.set_defaults(command="model")
     return p
@@ -158,4 +180,4 @@ if __name__ == "__main__":
     main(sys.argv[1:])
 
 
-__all__ = ["build_parser", "main", "parse_pose", "stream"]
+__all__ = ["build_parser", "connect", "main", "parse_pose", "stream"]

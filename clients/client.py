@@ -229,7 +229,87 @@ def _retry_after(r: httpx.Response) -> float | None:
     return max(0.0, when.timestamp() - time.time())
 
 
-class ParcoClient:
+class Conveniences:
+    """What both transports' clients make of their calls (``ParcoClient``, ``ParcoGrpcClient``):
+    a subclass gives ``ready`` and ``reconstruct_with_info``."""
+
+    target: str
+    _sleep: Callable[[float], None]
+
+    def ready(self) -> bool:  # pragma: no cover - every subclass has its own
+        raise NotImplementedError
+
+    def reconstruct_with_info(self, frames: Sequence[Any], **kwargs: Any) -> tuple[bytes, MeshInfo]:
+        raise NotImplementedError  # pragma: no cover
+
+    def wait_ready(self, timeout: float = 60.0, interval: float = 0.2) -> None:
+        """Poll ``ready`` until the model is loaded; ``APITimeoutError`` after ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while not self.ready():
+            if time.monotonic() > deadline:
+                raise APITimeoutError(f"{self.target} not ready after {timeout:g} s")
+            self._sleep(interval)
+
+    def reconstruct(
+        self,
+        frames: Sequence[Any],
+        *,
+        format: str = "glb",
+        resolution: int | None = None,
+        method: str = "sparse",
+        center: Sequence[float] | None = None,
+        as_trimesh: bool = False,
+        sensor_pose: Any = None,
+    ) -> Any:
+        """The newest frame's surface from a whole window of clouds: bytes, or a trimesh if ``as_trimesh``."""
+        data, _ = self.reconstruct_with_info(
+            frames,
+            format=format,
+            resolution=resolution,
+            method=method,
+            center=center,
+            sensor_pose=sensor_pose,
+        )
+        return load_trimesh(data, format) if as_trimesh else data
+
+
+class SessionConveniences:
+    """What both transports' sessions make of their calls (``Session``, ``GrpcSession``): a subclass
+    gives ``mesh_with_info`` and ``close``; a session is a context manager that deletes it on exit."""
+
+    def mesh_with_info(
+        self, format: str = "glb", resolution: int | None = None, method: str = "sparse"
+    ) -> tuple[bytes, MeshInfo]:
+        raise NotImplementedError  # pragma: no cover
+
+    def close(self) -> None:
+        raise NotImplementedError  # pragma: no cover
+
+    def mesh(
+        self,
+        format: str = "glb",
+        resolution: int | None = None,
+        as_trimesh: bool = False,
+        method: str = "sparse",
+    ) -> Any:
+        """The current window's surface: GLB / PLY / OBJ bytes, or a ``trimesh.Trimesh`` if ``as_trimesh``.
+
+        ``resolution`` None: the server's default (128)."""
+        data, _ = self.mesh_with_info(format, resolution, method)
+        return load_trimesh(data, format) if as_trimesh else data
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        try:
+            self.close()
+        except (APIStatusError, APIConnectionError):
+            if exc_type is None:  # do not hide the error that ended the block
+                raise
+
+
+class ParcoClient(Conveniences):
     """A connection to one ParCo-SDF service.
 
     ``base_url`` defaults to ``$PARCO_URL`` (else http://127.0.0.1:8000), ``api_key`` to ``$PARCO_API_KEY``.
@@ -246,6 +326,7 @@ class ParcoClient:
         transport: httpx.BaseTransport | None = None,
     ):
         self.base_url = (base_url or os.environ.get("PARCO_URL") or DEFAULT_URL).rstrip("/")
+        self.target = self.base_url
         api_key = api_key if api_key is not None else os.environ.get("PARCO_API_KEY")
         self.max_retries = int(max_retries)
         self.user_agent = (
@@ -325,14 +406,6 @@ class ParcoClient:
             return False
         return r.status_code == 200
 
-    def wait_ready(self, timeout: float = 60.0, interval: float = 0.2) -> None:
-        """Poll ``/readyz`` until the model is loaded; ``APITimeoutError`` after ``timeout`` seconds."""
-        deadline = time.monotonic() + timeout
-        while not self.ready():
-            if time.monotonic() > deadline:
-                raise APITimeoutError(f"{self.base_url} not ready after {timeout:g} s")
-            self._sleep(interval)
-
     def model(self) -> dict[str, Any]:
         """``GET /v1/model``: the loaded model and the service's limits."""
         return self._request("GET", "/v1/model", idempotent=True).json()
@@ -401,30 +474,8 @@ class ParcoClient:
         )
         return r.content, MeshInfo.from_headers(r.headers)
 
-    def reconstruct(
-        self,
-        frames: Sequence[Any],
-        *,
-        format: str = "glb",
-        resolution: int | None = None,
-        method: str = "sparse",
-        center: Sequence[float] | None = None,
-        as_trimesh: bool = False,
-        sensor_pose: Any = None,
-    ) -> Any:
-        """The newest frame's surface from a whole window of clouds: bytes, or a trimesh if ``as_trimesh``."""
-        data, _ = self.reconstruct_with_info(
-            frames,
-            format=format,
-            resolution=resolution,
-            method=method,
-            center=center,
-            sensor_pose=sensor_pose,
-        )
-        return load_trimesh(data, format) if as_trimesh else data
 
-
-class Session:
+class Session(SessionConveniences):
     """One streaming session; a context manager that deletes it on exit."""
 
     def __init__(self, client: ParcoClient, session_id: str):
@@ -463,19 +514,6 @@ class Session:
         r = self.client._request("GET", f"{self.path}/mesh", idempotent=True, params=params)
         return r.content, MeshInfo.from_headers(r.headers)
 
-    def mesh(
-        self,
-        format: str = "glb",
-        resolution: int | None = None,
-        as_trimesh: bool = False,
-        method: str = "sparse",
-    ) -> Any:
-        """The current window's surface: GLB / PLY / OBJ bytes, or a ``trimesh.Trimesh`` if ``as_trimesh``.
-
-        ``resolution`` None: the server's default (128)."""
-        data, _ = self.mesh_with_info(format, resolution, method)
-        return load_trimesh(data, format) if as_trimesh else data
-
     def sdf_grid(self, resolution: int = 64) -> tuple[np.ndarray, np.ndarray, float]:
         """(grid (R, R, R) float32 meters indexed [ix, iy, iz], origin (3,) meters, voxel size meters)."""
         r = self.client._request(
@@ -503,23 +541,15 @@ class Session:
         except GoneError:
             pass
 
-    def __enter__(self) -> Session:
-        return self
-
-    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
-        try:
-            self.close()
-        except (APIStatusError, APIConnectionError):
-            if exc_type is None:  # do not hide the error that ended the block
-                raise
-
 
 __all__ = [
     "DEFAULT_URL",
+    "Conveniences",
     "FrameAck",
     "MeshInfo",
     "ParcoClient",
     "Session",
+    "SessionConveniences",
     "SessionInfo",
     "SessionSummary",
     "load_trimesh",

@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "bench": "parco.bench.run",
     "serve": "parco.service.cli",
     "keygen": "parco.service.keys",
+    "demo": "parco.demo",
 }
 """Subcommand -> the module whose ``add_parser(subparsers)`` registers it."""
 

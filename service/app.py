@@ -1,7 +1,9 @@
 """The app factory: ``create_app(settings, engine, clock)`` builds the FastAPI application.
 
 The model loads in the lifespan on a background thread (``/readyz`` is 503 until it is; an injected
-engine makes the app ready at once), a sweeper ends idle sessions, and one ASGI middleware gives every
+engine makes the app ready at once), a sweeper ends idle sessions, the gRPC front-end
+(``parco.service.grpc``, with ``settings.grpc``) serves the same service on ``grpc_port`` from the same
+event loop, and one ASGI middleware gives every
 request an id (``X-Request-ID``), refuses ambiguous framing (Content-Length with Transfer-Encoding: 400),
 holds every body to a deadline (``body_timeout_s`` plus its size over ``body_min_rate``: 408), records
 its metrics, and answers anything unexpected with a logged traceback and a generic 500. An answer sent
@@ -36,6 +38,7 @@ from parco.service.engine import Engine, EngineConfig
 from parco.service.errors import Problem, install_handlers, problem_response
 from parco.service.routes import COMPONENTS, ROUTERS
 from parco.service.routes.limits import document_limits
+from parco.service.routes.pages import STATIC_URL, static_files
 from parco.service.settings import Settings
 from parco.service.state import Service
 from parco.service.store import Clock
@@ -224,6 +227,11 @@ def create_app(
     bundle (tests, embedding) and ``clock`` (epoch seconds) to control session expiry."""
     settings = settings or Settings()
     service = Service(settings, clock, engine)
+    front = None
+    if settings.grpc:
+        from parco.service.grpc import GrpcFrontEnd
+
+        front = GrpcFrontEnd(service)
 
     async def load() -> None:
         try:
@@ -234,6 +242,8 @@ def create_app(
             return
         service.set_engine(e)
         log.info("model %s loaded from %s", service.model_id, settings.model_dir)
+        if front is not None:
+            await front.mark_ready()
 
     async def sweep() -> None:
         while True:
@@ -245,12 +255,18 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if front is not None:
+            await front.start()
+            if service.engine is not None:
+                await front.mark_ready()
         tasks = [asyncio.create_task(sweep())]
         if service.engine is None:
             tasks.append(asyncio.create_task(load()))
         try:
             yield
         finally:
+            if front is not None:
+                await front.stop(settings.grpc_grace_s)
             for t in tasks:
                 t.cancel()
             for t in tasks:
@@ -266,14 +282,19 @@ def create_app(
         version=__version__,
         description=API_DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # /docs is parco.service.routes.pages's, from vendored assets (no CDN)
+        redoc_url=None,
     )
     app.state.service = service
+    app.state.grpc = front
+    """The gRPC front-end (None with ``grpc`` off); ``app.state.grpc.port`` once the app started."""
     install_handlers(app)
     for router in ROUTERS:
         for route in router.routes:  # each docstring's first line is its OpenAPI summary
             if isinstance(route, APIRoute) and not route.summary and route.description:
                 route.summary = route.description.strip().splitlines()[0]
         app.include_router(router)
+    app.mount(STATIC_URL, static_files(), name="static")
     generated = app.openapi
 
     def openapi() -> dict[str, Any]:

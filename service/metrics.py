@@ -30,8 +30,10 @@ from prometheus_client.registry import Collector
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0)
 """Histogram bucket upper bounds, seconds (+Inf is added)."""
-METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
-"""HTTP methods counted by name; any other becomes ``method="other"``, so a client cannot grow the series."""
+METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "GRPC"})
+"""HTTP methods counted by name, and ``GRPC`` for the gRPC front-end's calls (whose ``route`` is the
+full method name and ``status`` the status code's name); any other becomes ``method="other"``, so a
+client cannot grow the series."""
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 """The media type of what ``generate_latest`` writes (prometheus-client 0.22+ calls it
 ``CONTENT_TYPE_PLAIN_0_0_4``; its ``CONTENT_TYPE_LATEST`` has moved on to 1.0.0)."""

@@ -325,6 +325,15 @@ class Session:
             values = self.stream.field().query(points, max_points)
         return values, idx, self.stream.residual()
 
+    def observed_points(self, *, timings: Timings) -> tuple[np.ndarray, int]:
+        """The newest frame's points as the model saw them (inside the domain, at its trained count),
+        mapped back to world meters, (N, 3) float32, and that frame's index."""
+        idx = self._newest()
+        with timings.stage("points"):
+            state = self.stream.state
+            world = self.stream.engine.frame.to_world(state.frames[-1].points, state.center)
+        return world, idx
+
 
 __all__ = [
     "DELETED",

@@ -50,16 +50,51 @@ class Settings(BaseSettings):
         "info", description="Log level."
     )
 
+    # ---- gRPC front-end (parco.service.grpc), beside HTTP on the same engine, sessions and limits
+    grpc: bool = Field(
+        True, description="Serve gRPC (parco.v1, health, reflection) on grpc_port too (false: HTTP only)."
+    )
+    grpc_port: int = Field(
+        50051, ge=0, le=65535, description="gRPC TCP port, on the same host (0: any free one)."
+    )
+    grpc_max_concurrent_rpcs: int = Field(
+        64,
+        ge=1,
+        description="gRPC calls open at once, streams included; more are refused RESOURCE_EXHAUSTED.",
+    )
+    grpc_max_send_bytes: int = Field(
+        256 * 2**20, ge=1024, description="Largest gRPC message sent (a mesh or SDF grid), in bytes."
+    )
+    grpc_max_connection_idle_s: float = Field(
+        300.0, gt=0, description="Seconds a gRPC connection without calls is kept open."
+    )
+    grpc_grace_s: float = Field(
+        5.0, ge=0, description="Seconds gRPC calls in progress get to end when the service stops."
+    )
+
     # ---- threads and admission
     workers: int = Field(
         2,
         ge=1,
         le=64,
-        description="Inference threads: requests computing at once. Sessions live in memory, so the service "
-        "is one process.",
+        description="Threads that answer meshes, SDF grids and queries and reconstructions (pushed frames "
+        "have frame_workers of their own).",
     )
     max_in_flight: int = Field(
-        16, ge=1, description="Requests admitted at once (computing or waiting); more get 503 + Retry-After."
+        16,
+        ge=1,
+        description="Mesh, SDF and reconstruction requests admitted at once (computing or waiting); more "
+        "get 503 + Retry-After.",
+    )
+    frame_workers: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="Threads that parse and encode pushed frames, apart from the workers that answer "
+        "meshes, SDF and reconstructions: a push never waits behind a mesh.",
+    )
+    max_frames_in_flight: int = Field(
+        16, ge=1, description="Frame pushes admitted at once; more get 503 + Retry-After."
     )
     max_pending_per_session: int = Field(
         4, ge=1, description="Requests one session may have waiting or running; more get 429 + Retry-After."
@@ -124,6 +159,14 @@ class Settings(BaseSettings):
         None,
         description="Redis URL (redis://[:password@]host:6379/0) of a session store shared by replicas, "
         "so sessions outlive a process; unset: sessions live in this process's memory.",
+    )
+
+    # ---- session events (the live viewer)
+    max_event_streams: int = Field(
+        32,
+        ge=1,
+        description="Open GET /v1/sessions/{id}/events streams this process serves at once; more get 503 "
+        "+ Retry-After (streams hold no max_in_flight slot).",
     )
 
     # ---- request limits

@@ -46,7 +46,14 @@ class Service:
         )
         self.store: SessionStore = store(settings, clock, self.metrics)
         """Where sessions live (``open_store``: Redis with ``redis_url``, else this process's memory)."""
-        self.pool = WorkerPool(settings.workers, settings.max_in_flight, settings.retry_after_s, self.metrics)
+        self.pool = WorkerPool(
+            settings.workers,
+            settings.max_in_flight,
+            settings.retry_after_s,
+            self.metrics,
+            frame_threads=settings.frame_workers,
+            max_frames_in_flight=settings.max_frames_in_flight,
+        )
         if engine is not None:
             self.set_engine(engine)
 

@@ -3,7 +3,8 @@
 
     rec, data, idx = await work.run(Session.mesh, resolution, method, format)
 
-``run`` admits the request (503 past ``max_in_flight``), queues it on its session (429 past
+``run`` admits the request to its worker lane (``frames`` for pushes, ``answers`` for the rest; 503
+past the lane's limit, ``parco.service.workers``), queues it on its session (429 past
 ``max_pending_per_session``, 410 if the session ended meanwhile; a success marks the session used),
 runs ``fn(session, *args, timings=...)`` on a worker thread under the session's lock (``fn(*args,
 timings=...)`` for work without a session), and maps the engine's typed input errors to problems
@@ -18,19 +19,27 @@ the whole body is handed to a worker to parse; the admission lasts until the blo
 So slow uploads hold no admission slot: ``max_in_flight`` counts requests whose bodies are in.
 Every stage lands in ``work.timings``, the request's one timing record (``Server-Timing``, the stage
 metrics).
+
+A ``deadline`` (``time.monotonic()``; gRPC calls carry one) is honoured where work starts: work whose
+deadline has passed by the time it is admitted or reaches its worker is not started (408
+``deadline-exceeded``, gRPC DEADLINE_EXCEEDED), so the session is left as it was. Work already running
+when the deadline passes runs to its end: a push may then have landed, and a retry with the same
+``frame_idx`` replays its answer.
 """
 
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
 
 from parco.service.engine import Engine, InvalidInputError
-from parco.service.errors import from_engine
+from parco.service.errors import Problem, from_engine
 from parco.service.session import Session
 from parco.service.settings import Settings
 from parco.service.state import Service
+from parco.service.workers import Lane
 
 T = TypeVar("T")
 
@@ -38,10 +47,21 @@ T = TypeVar("T")
 class Work:
     """One request's way through admission, its session's queue and lock, and the worker pool."""
 
-    def __init__(self, service: Service, session: Session | None = None):
+    def __init__(
+        self,
+        service: Service,
+        session: Session | None = None,
+        deadline: float | None = None,
+        lane: Lane = "answers",
+    ):
         self.service = service
         self.session = session
         """The session the work runs on (None: stateless work, e.g. ``/v1/reconstruct``)."""
+        self.lane: Lane = lane
+        """The worker lane it is admitted to and runs on: "frames" for pushes, "answers" for the rest
+        (``parco.service.workers``)."""
+        self.deadline = deadline
+        """``time.monotonic()`` after which work not yet started is refused (None: no deadline)."""
         self.timings = service.timings()
         """The request's timing record."""
         self._admission: contextlib.AsyncExitStack | None = None
@@ -69,11 +89,22 @@ class Work:
         if stack is not None:
             await stack.aclose()
 
+    def _check_deadline(self) -> None:
+        """408 ``deadline-exceeded`` once the work's deadline has passed (nothing has been done)."""
+        if self.deadline is not None and time.monotonic() >= self.deadline:
+            raise Problem(
+                408,
+                "deadline-exceeded",
+                "Deadline exceeded",
+                "the call's deadline passed before its work started; nothing was done",
+            )
+
     async def _admit(self) -> None:
         """Take one of ``max_in_flight`` slots for the rest of the block (503 when none is free)."""
         assert self._admission is not None
+        self._check_deadline()
         if not self._admitted:
-            await self._admission.enter_async_context(self.service.pool.admit())
+            await self._admission.enter_async_context(self.service.pool.admit(self.lane))
             self._admitted = True
 
     async def parse(self, read: Callable[..., Awaitable[T]], *args: Any, **kwargs: Any) -> T:
@@ -86,7 +117,7 @@ class Work:
 
     async def _parse_on_worker(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         await self._admit()  # the body is in: from here on the request holds a slot
-        return await self.service.pool.run(fn, *args, **kwargs)
+        return await self.service.pool.run(fn, *args, lane=self.lane, **kwargs)
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         """``fn([session,] *args, timings=self.timings)`` admitted, queued on the session, under its lock,
@@ -105,9 +136,14 @@ class Work:
         with self.session.mutex:
             return fn(self.session, *args, **kwargs)
 
+    def _in_time(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """``fn(*args, **kwargs)`` unless the deadline passed while the work waited (worker thread)."""
+        self._check_deadline()
+        return fn(*args, **kwargs)
+
     async def _on_worker(self, fn: Callable[..., T], *args: Any) -> T:
         try:
-            return await self.service.pool.run(fn, *args, timings=self.timings)
+            return await self.service.pool.run(self._in_time, fn, *args, lane=self.lane, timings=self.timings)
         except InvalidInputError as e:
             raise from_engine(e) from None
 

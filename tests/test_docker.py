@@ -5,6 +5,7 @@ virtual environment, give a ``parco serve`` that answers ``/readyz`` without tor
 from __future__ import annotations
 
 import fnmatch
+import json
 import os
 import re
 import shutil
@@ -15,6 +16,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -79,7 +81,7 @@ def test_the_ignore_matcher_follows_docker_rules():
 
 def test_every_copy_source_exists_and_is_in_the_build_context():
     sources = copy_sources()
-    assert {"pyproject.toml", "parco", "core", "service", "clients"} <= set(sources)
+    assert {"pyproject.toml", "parco", "core", "service", "clients", "proto"} <= set(sources)
     patterns = ignore_patterns()
     for source in sources:
         assert (ROOT / source).exists(), f"Dockerfile copies {source}, which does not exist"
@@ -100,7 +102,9 @@ def _free_port() -> int:
 @pytest.mark.slow
 def test_the_image_install_serves_without_torch(tmp_path):
     """``pip install .`` of exactly the build context into a clean venv, run from elsewhere (as the image
-    does after ``rm -rf /app``): ``parco serve`` starts and reports ready; torch is not even installed."""
+    does after ``rm -rf /app``): ``parco serve`` starts and reports ready, on HTTP and on gRPC (one
+    process, one session store: a session made over HTTP takes frames over gRPC); torch is not even
+    installed."""
     app = tmp_path / "app"
     for source in copy_sources():
         for f in context_files(source):
@@ -123,11 +127,11 @@ def test_the_image_install_serves_without_torch(tmp_path):
     assert check.returncode == 0 and check.stdout.strip() == "True", check.stderr
     top = {p.name for p in (venv / "lib").glob("python3*/site-packages/*")}
     assert "parco" in top and not top & {"model", "service", "export", "clients", "bench", "core"}
-    port = _free_port()
+    port, grpc_port = _free_port(), _free_port()
     proc = subprocess.Popen(
         [str(venv / "bin" / "parco"), "serve"],
         cwd=tmp_path,
-        env={**env, "PARCO_PORT": str(port), "PARCO_HOST": "127.0.0.1"},
+        env={**env, "PARCO_PORT": str(port), "PARCO_HOST": "127.0.0.1", "PARCO_GRPC_PORT": str(grpc_port)},
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -145,6 +149,24 @@ def test_the_image_install_serves_without_torch(tmp_path):
             time.sleep(0.5)
         info = httpx.get(f"http://127.0.0.1:{port}/v1/model", timeout=5).json()
         assert info["method"] == "parco" and info["window"] >= 1
+        # the pages' static files are package data: every vendored file, and the viewer's own
+        installed = next((venv / "lib").glob("python3*/site-packages/parco/service/static"))
+        vendor = json.loads((installed / "vendor" / "VENDOR.json").read_text())
+        files = [f"vendor/{p['folder']}/{rel}" for p in vendor["packages"] for rel in p["files"]]
+        for rel in [*files, "viewer/index.html", "viewer/viewer.js"]:
+            assert (installed / rel).is_file(), f"{rel} is not installed"
+            assert httpx.get(f"http://127.0.0.1:{port}/static/{rel}", timeout=5).status_code == 200, rel
+        assert httpx.get(f"http://127.0.0.1:{port}/viewer", timeout=5).status_code == 200
+        assert httpx.get(f"http://127.0.0.1:{port}/docs", timeout=5).status_code == 200
+        from parco.clients import ParcoClient, ParcoGrpcClient
+
+        with ParcoClient(f"http://127.0.0.1:{port}") as h, ParcoGrpcClient(f"127.0.0.1:{grpc_port}") as g:
+            assert g.health() == {"status": "SERVING"} and g.model()["model_id"] == info["model_id"]
+            session = h.create_session()
+            t = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+            ring = np.stack([0.04 * np.cos(t), 0.03 * np.sin(t), np.full_like(t, 0.01)], axis=1)
+            assert g.session(session.id).push(ring, frame_idx=0).frames_held == 1
+            assert h.session(session.id).info().last_frame_idx == 0
     finally:
         proc.terminate()
         proc.wait(timeout=30)

@@ -21,21 +21,24 @@ PACKAGES = {
     "service": "service",
     "clients": "clients",
     "bench": "bench",
+    "v1": "proto/parco/v1",
 }
-"""Package (``parco.<name>``; ``parco`` itself is the command line) -> its folder in the repository."""
+"""Package (``parco.<name>``; ``parco`` itself is the command line) -> its folder in the repository
+(``parco.v1``: the protocol's generated messages and stubs)."""
 
 ALLOWED: dict[str, set[str]] = {
     "core": set(),
+    "v1": set(),
     "model": {"core"},
-    "service": {"core"},
-    "clients": {"core"},
+    "service": {"core", "v1"},
+    "clients": {"core", "v1"},
     "export": {"core", "model"},
-    "bench": {"core", "model", "export", "service", "clients"},
-    "parco": {"core", "model", "export", "service", "clients", "bench"},
+    "bench": {"core", "model", "export", "service", "clients", "v1"},
+    "parco": {"core", "model", "export", "service", "clients", "bench", "v1"},
 }
 """Which of our packages each package may import (``parco`` itself, the version, is open to all)."""
 
-NO_TRAINING: set[str] = {"core", "service", "clients"}
+NO_TRAINING: set[str] = {"core", "v1", "service", "clients"}
 """Packages that must run on the runtime install: no torch, onnx or matplotlib, not even lazily."""
 TRAINING_ONLY = ("torch", "onnx", "matplotlib")
 

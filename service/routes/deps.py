@@ -15,8 +15,9 @@ from fastapi.routing import APIRoute
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
 
-from parco.service.engine import Engine, InvalidSensorPoseError
-from parco.service.errors import Problem, unprocessable
+from parco.service import api
+from parco.service.engine import Engine
+from parco.service.errors import unprocessable
 from parco.service.keys import Caller
 from parco.service.session import Session
 from parco.service.state import Service
@@ -61,20 +62,7 @@ ServiceDep = Annotated[Service, Depends(get_service)]
 
 
 async def get_engine(service: ServiceDep) -> Engine:
-    if service.engine is None:
-        detail = (
-            "the model is still loading"
-            if service.load_error is None
-            else f"the model failed to load: {service.load_error}"
-        )
-        raise Problem(
-            503,
-            "not-ready",
-            "Service not ready",
-            detail,
-            headers={"Retry-After": str(service.settings.retry_after_s)},
-        )
-    return service.engine
+    return api.require_engine(service)
 
 
 EngineDep = Annotated[Engine, Depends(get_engine)]
@@ -97,19 +85,9 @@ async def require_api_key(
     """With keys configured, every /v1 request carries ``Authorization: Bearer KEY`` of one of them
     (401 otherwise); its key, or None on an open service. A router dependency: it runs before any body
     is read, and once per request (the routes and ``get_session`` share its answer)."""
-    keys = service.keys
-    if not keys:
-        return None
-    key = None if credentials is None else keys.identify(credentials.credentials.strip())
-    if key is None:
-        raise Problem(
-            401,
-            "unauthorized",
-            "Unauthorized",
-            "missing or wrong API key; send 'Authorization: Bearer KEY'",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
-    request.state.key_name = key.name  # for the access log
+    key = api.authenticate(service, None if credentials is None else credentials.credentials)
+    if key is not None:
+        request.state.key_name = key.name  # for the access log
     return key
 
 
@@ -129,19 +107,19 @@ async def session_work(service: ServiceDep, session: SessionDep) -> Work:
     return Work(service, session)
 
 
+async def frame_work(service: ServiceDep, session: SessionDep) -> Work:
+    """The request's way to push a frame into its session (``Work`` on the frames lane)."""
+    return Work(service, session, lane="frames")
+
+
 async def engine_work(service: ServiceDep, _: EngineDep) -> Work:
     """The request's way to run stateless work on the engine (``Work`` without a session)."""
     return Work(service)
 
 
 SessionWorkDep = Annotated[Work, Depends(session_work)]
+FrameWorkDep = Annotated[Work, Depends(frame_work)]
 WorkDep = Annotated[Work, Depends(engine_work)]
-
-
-def _check(name: str, value: int, lo: int, hi: int) -> int:
-    if not lo <= value <= hi:
-        raise unprocessable("invalid-resolution", f"{name} must be in [{lo}, {hi}], got {value}")
-    return value
 
 
 async def mesh_resolution(
@@ -154,13 +132,7 @@ async def mesh_resolution(
         ),
     ] = None,
 ) -> int:
-    s = service.settings
-    return _check(
-        "resolution",
-        s.default_resolution if resolution is None else resolution,
-        s.min_resolution,
-        s.max_resolution,
-    )
+    return api.mesh_resolution(service.settings, resolution)
 
 
 async def sdf_resolution(
@@ -173,9 +145,7 @@ async def sdf_resolution(
         ),
     ] = None,
 ) -> int:
-    s = service.settings
-    r = min(64, s.max_sdf_resolution) if resolution is None else resolution
-    return _check("resolution", r, s.min_resolution, s.max_sdf_resolution)
+    return api.sdf_resolution(service.settings, resolution)
 
 
 MeshResolution = Annotated[int, Depends(mesh_resolution)]
@@ -202,12 +172,7 @@ def parse_sensor_pose(text: str | None, where: str = "query parameter 'sensor_po
     return validate_sensor_pose(np.reshape(values, (4, 4)), where)
 
 
-def validate_sensor_pose(pose: Any, where: str) -> np.ndarray | None:
-    """``Engine.sensor_pose`` (a 422 naming ``where`` and the problem) of a pose as it came, or None."""
-    try:
-        return Engine.sensor_pose(pose)
-    except InvalidSensorPoseError as e:
-        raise unprocessable("invalid-sensor-pose", f"{where}: {e}") from None
+validate_sensor_pose = api.sensor_pose
 
 
 def resolve_sensor_pose(query: np.ndarray | None, body: Any) -> np.ndarray | None:
@@ -245,6 +210,7 @@ __all__ = [
     "MESH_TYPES",
     "CallerDep",
     "EngineDep",
+    "FrameWorkDep",
     "MeshFormat",
     "MeshResolution",
     "Method",
@@ -257,6 +223,7 @@ __all__ = [
     "WorkDep",
     "allow_every_method",
     "engine_work",
+    "frame_work",
     "get_engine",
     "get_service",
     "get_session",

@@ -17,18 +17,18 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 
+from parco.service import api
+from parco.service.api import MAX_FRAME_IDX
 from parco.service.bodies import openapi_points_body, read_points
 from parco.service.errors import Problem, problem_responses, unprocessable
 from parco.service.routes.deps import (
+    FrameWorkDep,
     Route,
     SensorPoseQuery,
-    SessionWorkDep,
     require_api_key,
     resolve_sensor_pose,
 )
-from parco.service.routes.limits import MAX_FRAME_IDX
 from parco.service.schemas import FrameAck
-from parco.service.session import Session
 
 router = APIRouter(
     prefix="/v1/sessions", tags=["frames"], dependencies=[Depends(require_api_key)], route_class=Route
@@ -55,7 +55,7 @@ router = APIRouter(
 async def push_frame(
     request: Request,
     response: Response,
-    work: SessionWorkDep,
+    work: FrameWorkDep,
     sensor_pose: SensorPoseQuery,
     frame_idx: Annotated[
         int | None,
@@ -67,9 +67,9 @@ async def push_frame(
     ] = None,
 ) -> FrameAck:
     """Push one partial point cloud (N x 3, world meters) into the session's window."""
-    s, frames = work.settings, work.service.metrics.frames
-    try:
-        async with work:
+    s = work.settings
+    async with work:
+        try:
             body = await work.parse(
                 read_points,
                 request,
@@ -77,22 +77,17 @@ async def push_frame(
                 s.max_body_bytes,
                 json_fields=("points", "frame_idx", "sensor_pose"),
             )
-            if body.frame_idx is not None and body.frame_idx > MAX_FRAME_IDX:
-                raise unprocessable(
-                    "invalid-frame-idx",
-                    f"frame_idx must be at most {MAX_FRAME_IDX} (2^53 - 1), got {body.frame_idx}",
-                )
+            api.check_frame_idx(body.frame_idx)
             if body.frame_idx is not None and frame_idx is not None and body.frame_idx != frame_idx:
                 raise unprocessable(
                     "invalid-frame-idx",
                     f"frame_idx is {body.frame_idx} in the body but {frame_idx} in the query string",
                 )
             pose = resolve_sensor_pose(sensor_pose, body.sensor_pose)
-            idx = body.frame_idx if body.frame_idx is not None else frame_idx
-            ack, replayed = await work.run(Session.push, body.points, idx, pose, s.max_points)
-    except Problem as e:
-        frames.inc(result="stale" if e.status == 409 else "rejected")
-        raise
-    frames.inc(result="replayed" if replayed else "accepted")
+        except Problem:
+            work.service.metrics.frames.inc(result="rejected")
+            raise
+        idx = body.frame_idx if body.frame_idx is not None else frame_idx
+        ack, replayed = await api.push_frame(work, body.points, idx, pose)
     response.headers["Parco-Replayed"] = "true" if replayed else "false"
     return ack

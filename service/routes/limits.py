@@ -9,13 +9,10 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+from parco.service.api import MAX_FRAME_IDX
 from parco.service.bodies import JSON
 from parco.service.engine import Engine
 from parco.service.settings import Settings
-
-MAX_FRAME_IDX = 2**53 - 1
-"""The largest frame index: every JSON number of a client (a JavaScript double too) holds it exactly, and
-at 1,000 frames a second it lasts 285,000 years. Larger ones would make every later real index stale."""
 
 SESSION_BODY_BYTES = 64 * 1024
 """The largest ``POST /v1/sessions`` body: a session's settings (a centre, a pose, two numbers) take

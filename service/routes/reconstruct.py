@@ -7,12 +7,12 @@ residual and the domain centre included.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 
+from parco.service import api
 from parco.service.bodies import openapi_window_body, read_window
-from parco.service.engine import Engine, Reconstruction, Timings
 from parco.service.routes.deps import (
     MeshFormat,
     MeshResolution,
@@ -28,25 +28,6 @@ from parco.service.routes.mesh import mesh_openapi, mesh_response
 router = APIRouter(
     prefix="/v1", tags=["reconstruct"], dependencies=[Depends(require_api_key)], route_class=Route
 )
-
-
-def _reconstruct(
-    engine: Engine,
-    clouds: list[Any],
-    center: Any,
-    sensor_pose: Any,
-    resolution: int,
-    method: str,
-    fmt: str,
-    max_points: int,
-    *,
-    timings: Timings,
-) -> tuple[Reconstruction, bytes]:
-    """The window's surface and its file (on the worker)."""
-    rec = engine.reconstruct(
-        clouds, center, resolution, method, sensor_pose=sensor_pose, max_points=max_points, timings=timings
-    )
-    return rec, rec.file(fmt, timings)
 
 
 @router.post(
@@ -69,6 +50,6 @@ async def reconstruct(
         body = await work.parse(read_window, request, engine.window, s.max_points, s.max_body_bytes)
         pose = resolve_sensor_pose(sensor_pose, body.sensor_pose)
         rec, data = await work.run(
-            _reconstruct, engine, body.clouds, body.center, pose, resolution, method, format, s.max_points
+            api.reconstruct, engine, body.clouds, body.center, pose, resolution, method, format, s.max_points
         )
     return mesh_response(rec, data, format, work.timings, "reconstruction")

@@ -12,9 +12,9 @@ from fastapi import APIRouter, Depends, Request, Response
 from fastapi.exceptions import RequestValidationError
 from pydantic import ValidationError
 
+from parco.service import api
 from parco.service.bodies import JSON, read_body, require_media_type
-from parco.service.errors import Problem, problem_responses, unprocessable
-from parco.service.keys import may_list
+from parco.service.errors import problem_responses
 from parco.service.routes.deps import (
     CallerDep,
     EngineDep,
@@ -22,7 +22,6 @@ from parco.service.routes.deps import (
     ServiceDep,
     SessionDep,
     require_api_key,
-    validate_sensor_pose,
 )
 from parco.service.routes.limits import SESSION_BODY_BYTES
 from parco.service.schemas import SessionCreate, SessionInfo, SessionList
@@ -67,19 +66,7 @@ async def create_session(
     """Create a session: a sliding window of the last `window` frames' codes, centred at `center`."""
     s = service.settings
     body = await read_session_create(request, s.max_body_bytes)
-    if body.window is not None and body.window > engine.window:
-        raise unprocessable(
-            "invalid-window", f"window must be in [1, {engine.window}] (the model's T), got {body.window}"
-        )
-    ttl = s.idle_ttl_s if body.idle_ttl_s is None else body.idle_ttl_s
-    if ttl > s.max_idle_ttl_s:
-        raise unprocessable(
-            "invalid-idle-ttl",
-            f"idle_ttl_s must be at most {s.max_idle_ttl_s:g} (max_idle_ttl_s), got {ttl:g}",
-        )
-    pose = validate_sensor_pose(body.sensor_pose, "body field 'sensor_pose'")
-    stream = engine.stream(body.center, body.window, pose)  # validates the centre (422 via the engine)
-    session = service.store.create(stream, ttl, owner=None if caller is None else caller.name)
+    session = api.create_session(service, engine, caller, body)
     response.headers["Location"] = f"/v1/sessions/{session.id}"
     return session.info(s.max_lifetime_s, service.model_id)
 
@@ -102,12 +89,4 @@ async def delete_session(service: ServiceDep, caller: CallerDep, session_id: str
 @router.get("", response_model=SessionList, responses=problem_responses(401, 403, 503))
 async def list_sessions(service: ServiceDep, caller: CallerDep) -> SessionList:
     """Every live session with its owner, most recently used first (admin keys only: 403 otherwise)."""
-    if not may_list(caller):
-        assert caller is not None
-        raise Problem(
-            403,
-            "forbidden",
-            "Forbidden",
-            f"listing sessions needs an admin key; {caller.name!r} is a {caller.role} key",
-        )
-    return SessionList(sessions=service.store.sessions(), max_sessions=service.settings.max_sessions)
+    return api.list_sessions(service, caller)

@@ -21,7 +21,12 @@ def test_bench_reports_every_part(tmp_path):
         cfg = apply_overrides(cpu(), SMALL)
         export_model(build_model(cfg).eval(), cfg, ModelFrame(), tmp_path / "bundle")
         r = run_bench(
-            tmp_path / "bundle", resolutions=(24, 33), n_queries=8192, repeats=1, out=tmp_path / "r.json"
+            tmp_path / "bundle",
+            resolutions=(24, 33),
+            n_queries=8192,
+            repeats=1,
+            out=tmp_path / "r.json",
+            transport_frames=6,
         )
     finally:
         torch.set_num_threads(threads)
@@ -42,3 +47,9 @@ def test_bench_reports_every_part(tmp_path):
     table = format_table(r)
     for heading in ("(a) mesh extraction", "(b) decoder", "(c) streaming", "(d) end to end", "targets:"):
         assert heading in table
+    # (e): the same frames pushed over each transport into a real server, every push acknowledged
+    t = r["transport"]
+    for kind in ("http", "grpc_unary", "grpc_stream"):
+        assert t[kind]["pushes"] == 6 and 0 < t[kind]["p50_ms"] <= t[kind]["p95_ms"]
+        assert t[kind]["frames_per_s"] > 0
+    assert t["http_over_grpc_stream_p50"] > 0 and "(e) transport" in table

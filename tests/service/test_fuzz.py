@@ -46,6 +46,8 @@ EXAMPLES = int(os.environ.get("PARCO_FUZZ_EXAMPLES", "12"))
 """Fuzzed cases per operation and mode (the coverage phase adds its own, a few dozen per operation);
 ``make fuzz`` runs a longer campaign with ``PARCO_FUZZ_EXAMPLES`` and ``PARCO_FUZZ_SEED``."""
 SEED = int(os.environ.get("PARCO_FUZZ_SEED", "11"))
+STREAMING = ["/v1/sessions/{session_id}/events"]
+"""Operations left out of the run: endless streams (every other operation is fuzzed)."""
 NEGATIVE_STATUSES = [400, 401, 403, 404, 405, 406, 409, 410, 413, 415, 422, 428, 429, "5xx"]
 """Statuses that count as rejecting a schema-violating request (a 5xx still fails not_a_server_error)."""
 
@@ -154,6 +156,9 @@ def fuzz_schema(service_bundle, service_engine):
         }
     )
     schema = schemathesis.openapi.from_asgi("/openapi.json", app, config=config)
+    # The session event stream (text/event-stream) is endless while its session lives, and the in-process
+    # client reads whole responses: it is tested on a live server instead (tests/service/test_viewer.py).
+    schema = schema.exclude(path=STREAMING)
     client = asgi.get_client(app)
 
     def fresh_session(frames: int, seed: int) -> str:

@@ -18,8 +18,6 @@ import numpy as np
 import pytest
 
 from parco.clients import APIConnectionError, ParcoClient
-from parco.service.app import engine_config
-from parco.service.engine import Engine
 from parco.service.settings import Settings
 from tests.support import BLOCK_TORCH
 
@@ -65,9 +63,9 @@ class Replica:
     """One service process on a fixed port (so a restart is the same address), sessions in Redis."""
 
     def __init__(self, name: str, env: dict[str, str], log_dir):
-        self.name, self.port = name, free_port()
+        self.name, self.port, self.grpc_port = name, free_port(), free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.env = {**env, "PARCO_PORT": str(self.port)}
+        self.env = {**env, "PARCO_PORT": str(self.port), "PARCO_GRPC_PORT": str(self.grpc_port)}
         self.log = log_dir / f"replica-{name}.log"
         self.proc: subprocess.Popen | None = None
 
@@ -117,28 +115,53 @@ def replica(redis_url, service_bundle, tmp_path):
         r.stop()
 
 
-@pytest.fixture(scope="module")
-def reference_engine(service_bundle):
-    """A single process's engine, configured as the replicas' are."""
-    e = Engine.load(service_bundle, engine_config(Settings(model_dir=service_bundle, **SETTINGS)))
-    yield e
-    e.close()
+REFERENCE = (
+    BLOCK_TORCH
+    + """
+import numpy as np
+from parco.service.app import engine_config
+from parco.service.engine import Engine
+from parco.service.settings import Settings
+
+bundle, settings, clouds, out = sys.argv[1], eval(sys.argv[2]), np.load(sys.argv[3]), sys.argv[4]
+engine = Engine.load(bundle, engine_config(Settings(model_dir=bundle, **settings)))
+stream = engine.stream()
+for k in sorted(clouds.files):
+    stream.add_frame(clouds[k])
+rec = stream.mesh(32)
+for fmt in ("ply", "glb"):
+    open(f"{out}.{fmt}", "wb").write(rec.to_bytes(fmt))
+"""
+)
+"""A single process's meshes of a window: the same engine and settings as a replica's, in a process of
+its own (a fresh one, as a replica is: the test process has run other engines and tests before)."""
 
 
-def single_process_mesh(engine: Engine, clouds, fmt: str = "ply") -> bytes:
-    stream = engine.stream()
-    for c in clouds:
-        stream.add_frame(c)
-    return stream.mesh(32).to_bytes(fmt)
+@pytest.fixture
+def reference(service_bundle, tmp_path):
+    """``reference(clouds, fmt="ply")``: the mesh one service process makes of these frames."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PARCO_")}
+
+    def mesh(clouds, fmt: str = "ply") -> bytes:
+        key = f"ref-{len(clouds)}"
+        out = tmp_path / key
+        if not out.with_suffix(".ply").exists():
+            frames = tmp_path / f"{key}.npz"
+            np.savez(frames, **{f"frame_{i:04d}": c for i, c in enumerate(clouds)})
+            args = [str(service_bundle), repr(SETTINGS), str(frames), str(out)]
+            subprocess.run([sys.executable, "-c", REFERENCE, *args], env=env, check=True, timeout=120)
+        return out.with_suffix(f".{fmt}").read_bytes()
+
+    return mesh
 
 
-def test_a_replica_killed_mid_stream_loses_no_acknowledged_frame(replica, reference_engine, band_clouds):
+def test_a_replica_killed_mid_stream_loses_no_acknowledged_frame(replica, reference, band_clouds):
     clouds = [np.asarray(c, np.float32) for c in band_clouds]  # as the client sends them
     a, b = replica("a"), replica("b")
     with ParcoClient(a.url, max_retries=0) as ca, ParcoClient(b.url) as cb:
         sid = ca.create_session().id  # window T = 4
         acked = [ca.session(sid).push(clouds[f], frame_idx=f).frame_idx for f in range(5)]
-        assert cb.session(sid).mesh("ply", 32) == single_process_mesh(reference_engine, clouds[:5])
+        assert cb.session(sid).mesh("ply", 32) == reference(clouds[:5])
 
         with ThreadPoolExecutor(1) as pool:  # frame 5 is on its way to A when A dies
             in_flight = pool.submit(ca.session(sid).push, clouds[5], frame_idx=5)
@@ -157,11 +180,11 @@ def test_a_replica_killed_mid_stream_loses_no_acknowledged_frame(replica, refere
         assert info.frames_seen == 7 and info.last_frame_idx == 6 and info.frame_indices == [3, 4, 5, 6]
         assert set(acked) <= set(range(7))
         # frames 3 and 4, acknowledged by A alone, are in B's window: the same mesh as one process's
-        assert sb.mesh("ply", 32) == single_process_mesh(reference_engine, clouds[:7])
-        assert sb.mesh("glb", 32) == single_process_mesh(reference_engine, clouds[:7], "glb")
+        assert sb.mesh("ply", 32) == reference(clouds[:7])
+        assert sb.mesh("glb", 32) == reference(clouds[:7], "glb")
 
 
-def test_a_restarted_replica_keeps_its_sessions(replica, reference_engine, band_clouds):
+def test_a_restarted_replica_keeps_its_sessions(replica, reference, band_clouds):
     clouds = [np.asarray(c, np.float32) for c in band_clouds]
     a = replica("a")
     with ParcoClient(a.url) as c:
@@ -172,7 +195,25 @@ def test_a_restarted_replica_keeps_its_sessions(replica, reference_engine, band_
         a.stop()
         a.start()  # the same address, a new process: nothing of the old one but what Redis holds
         assert s.info() == before  # reading is not activity: the times are the same too
-        assert s.mesh("ply", 32) == single_process_mesh(reference_engine, clouds[:3])
+        assert s.mesh("ply", 32) == reference(clouds[:3])
         assert s.push(clouds[2], frame_idx=12).replayed  # a held frame is still replayed
         assert s.push(clouds[3], frame_idx=13).frames_seen == 4
         assert s.info().frame_indices == [11, 12, 13]
+
+
+def test_grpc_on_one_replica_serves_a_session_made_over_http_on_another(replica, reference, band_clouds):
+    """Each replica serves gRPC too, over the same shared store: a session made over HTTP on A takes
+    frames over a gRPC stream on B, and either answers the same mesh as one process."""
+    from parco.clients import ParcoGrpcClient
+
+    clouds = [np.asarray(c, np.float32) for c in band_clouds]
+    a, b = replica("a"), replica("b")
+    with ParcoClient(a.url) as ca, ParcoGrpcClient(f"127.0.0.1:{b.grpc_port}") as gb:
+        sid = ca.create_session().id
+        ca.session(sid).push(clouds[0], frame_idx=0)
+        with gb.session(sid).stream() as stream:
+            assert stream.opened.frames_seen == 1
+            assert [stream.push(clouds[f], frame_idx=f).frames_seen for f in (1, 2)] == [2, 3]
+        assert ca.session(sid).info().frame_indices == [0, 1, 2]
+        want = reference(clouds[:3])
+        assert gb.session(sid).mesh("ply", 32) == want == ca.session(sid).mesh("ply", 32)

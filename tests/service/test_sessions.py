@@ -153,6 +153,19 @@ class GatedEngine(Engine):
         self.entered.clear()
 
 
+class GatedMeshEngine(Engine):
+    """Holds every mesh until ``gate`` opens; pushes (encodes) go through."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.gate, self.entered = threading.Event(), threading.Event()
+
+    def mesh(self, *args, **kwargs):
+        self.entered.set()
+        assert self.gate.wait(20), "the test never opened the gate"
+        return super().mesh(*args, **kwargs)
+
+
 @pytest.fixture(scope="module")
 def gated_engine(service_bundle):
     e = GatedEngine(load_bundle(service_bundle))
@@ -171,7 +184,7 @@ def wait_until(cond, timeout: float = 10.0) -> None:
 def test_saturation_answers_503_and_429_with_retry_after(live_server, gated_engine, band_clouds):
     cloud, eng = band_clouds[0], gated_engine
     with (
-        live_server(engine=eng, max_in_flight=1, retry_after_s=2) as srv,
+        live_server(engine=eng, max_frames_in_flight=1, retry_after_s=2) as srv,
         ParcoClient(srv.url, max_retries=0) as c,
         ThreadPoolExecutor(2) as pool,
     ):
@@ -184,7 +197,7 @@ def test_saturation_answers_503_and_429_with_retry_after(live_server, gated_engi
         eng.gate.set()
         assert fut.result().frame_idx == 0
         assert e.value.status_code == 503 and e.value.retry_after == 2.0
-        assert "max_in_flight=1" in e.value.message
+        assert "max_frames_in_flight=1" in e.value.message
         assert b.info().frames_held == 0 and b.push(cloud).frame_idx == 0  # free again
         assert metric(srv.url, 'parco_rejected_total{reason="busy"}') == 1
 
@@ -243,3 +256,32 @@ def test_api_key(live_server):
             assert c.create_session().info().frames_held == 0
         assert httpx.get(f"{srv.url}/healthz").status_code == 200  # probes stay open
         assert httpx.get(f"{srv.url}/v1/model").status_code == 401
+
+
+def test_meshes_that_fill_every_answer_slot_do_not_hold_back_pushes(live_server, service_bundle, band_clouds):
+    """Two lanes: a mesh holding the one answer slot (and a worker) leaves pushes their own slots and
+    threads, so other sessions' frames still go in at once, while another mesh is refused 503."""
+    eng = GatedMeshEngine(load_bundle(service_bundle))
+    try:
+        with (
+            live_server(engine=eng, max_in_flight=1, workers=1, retry_after_s=1) as srv,
+            ParcoClient(srv.url, max_retries=0) as c,
+            ThreadPoolExecutor(1) as pool,
+        ):
+            a, b = c.create_session(), c.create_session()
+            a.push(band_clouds[0])
+            b.push(band_clouds[0])
+            fut = pool.submit(a.mesh, "ply", 16)
+            assert eng.entered.wait(10)  # a's mesh holds the answers lane
+            t0 = time.monotonic()
+            assert [b.push(band_clouds[k]).frame_idx for k in (1, 2, 3)] == [1, 2, 3]
+            assert time.monotonic() - t0 < 5  # not behind the held mesh (it waits up to 20 s)
+            with pytest.raises(OverloadedError) as e:
+                b.mesh("ply", 16)
+            assert e.value.status_code == 503 and "max_in_flight=1" in e.value.message
+            eng.gate.set()
+            assert fut.result()[:3] == b"ply"
+            assert b.info().frames_seen == 4 and b.mesh("ply", 16)[:3] == b"ply"
+    finally:
+        eng.gate.set()
+        eng.close()
