@@ -94,7 +94,10 @@ class Settings(BaseSettings):
         "meshes, SDF and reconstructions: a push never waits behind a mesh.",
     )
     max_frames_in_flight: int = Field(
-        16, ge=1, description="Frame pushes admitted at once; more get 503 + Retry-After."
+        32,
+        ge=1,
+        description="Frame pushes admitted at once (parsed, waiting for or on a frame worker); more get 503 "
+        "+ Retry-After.",
     )
     max_pending_per_session: int = Field(
         4, ge=1, description="Requests one session may have waiting or running; more get 429 + Retry-After."
