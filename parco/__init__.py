@@ -5,8 +5,9 @@ One import namespace over the repository's folders (see the README's architectur
 - ``parco.core``: the torch-free frame contract, geometry, meshing, topology, metrics and bundle format;
 - ``parco.model``: the data engine, the networks, training and evaluation (torch);
 - ``parco.export``: checkpoints -> ONNX bundles;
-- ``parco.service``: the torch-free inference engine and the HTTP service;
-- ``parco.clients``: the thin Python client;
+- ``parco.service``: the torch-free inference engine and the HTTP and gRPC service;
+- ``parco.clients``: the thin Python clients (HTTP and gRPC);
+- ``parco.v1``: the gRPC protocol's generated messages and stubs;
 - ``parco.bench``: benchmarks and the served-path evaluation;
 - ``parco.cli``: the ``parco`` command line.
 
