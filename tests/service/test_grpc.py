@@ -365,6 +365,16 @@ def test_api_keys_and_ownership_hold_over_grpc(live_server, tmp_path, band_cloud
             alice.sessions()
         listed = ops.sessions()
         assert [(x.id, x.owner, x.frames_seen) for x in listed] == [(s.id, "alice", 1)]
+        channel, stub = raw_stub(srv)
+        opening = pb.StreamFramesRequest(open=pb.StreamOpen(session_id=s.id))
+        with pytest.raises(grpc.RpcError) as e:  # a stream without a key ends at once
+            list(stub.StreamFrames(iter([opening]), timeout=30))
+        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        with pytest.raises(grpc.RpcError) as e:  # another client's session: as if it did not exist
+            meta = (("authorization", f"Bearer {plain['bob']}"),)
+            list(stub.StreamFrames(iter([opening]), timeout=30, metadata=meta))
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+        channel.close()
         # the HTTP side sees the owner the gRPC side recorded
         r = httpx.get(f"{srv.url}/v1/sessions/{s.id}", headers={"Authorization": f"Bearer {plain['bob']}"})
         assert r.status_code == 404
@@ -462,3 +472,24 @@ def test_readme_grpc_example_runs(both, band_clouds):
     exec(compile(code, "README.md", "exec"), ns)
     assert ns["glb"][:4] == b"glTF" and ns["info"].frame_idx == 2
     assert [info.frame_idx for _, info in ns["stream"].meshes] == [4, 6]
+
+
+def test_calls_past_grpc_max_concurrent_rpcs_are_refused(live_server, band_clouds):
+    """An open stream counts as a call: with one allowed, a second call is RESOURCE_EXHAUSTED while the
+    stream lasts, and goes through once it ends."""
+    with live_server(grpc=True, grpc_port=0, grpc_max_concurrent_rpcs=1) as srv:
+        with ParcoGrpcClient(target(srv), max_retries=0) as c:
+            session = c.create_session()
+            with session.stream() as stream:
+                stream.push(band_clouds[0])
+                with pytest.raises(OverloadedError) as e:
+                    c.session(session.id).info()
+                assert e.value.problem["grpc_code"] == "RESOURCE_EXHAUSTED"
+            deadline = time.monotonic() + 10
+            while True:  # the server sees the stream end a moment after the client does
+                try:
+                    assert c.session(session.id).info().frames_seen == 1
+                    break
+                except OverloadedError:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.05)
