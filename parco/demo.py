@@ -46,43 +46,10 @@ def demo_sequence(folder: Path, frames: int, seed: int = DEMO_SEED) -> list[Any]
     return [seq.camera_points(f) for f in range(len(seq))]
 
 
-class Server:
-    """The service in this process: uvicorn on a thread (``url`` once started)."""
-
-    def __init__(self, settings: Any):
-        import socket
-
-        import uvicorn
-
-        from parco.service.app import create_app
-        from parco.service.server import uvicorn_options
-
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind((settings.host, settings.port))  # port 0: a free one
-        host, port = self.sock.getsockname()[:2]
-        self.url = f"http://{host}:{port}"
-        options = {**uvicorn_options(settings), "log_level": "warning"}
-        self.server = uvicorn.Server(uvicorn.Config(create_app(settings), **options))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def __enter__(self) -> Server:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            if not self.thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError("the service did not start")
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(15)
-        self.sock.close()
-
-
 def run(args: argparse.Namespace) -> None:
     from parco.clients import ParcoClient
+    from parco.service.app import create_app
+    from parco.service.server import BackgroundServer, uvicorn_options
     from parco.service.settings import Settings
 
     length = args.length if args.frames is None else min(args.length, args.frames)
@@ -94,12 +61,14 @@ def run(args: argparse.Namespace) -> None:
     settings = Settings(
         host=args.host, port=args.port, model_dir=args.model_dir, max_idle_ttl_s=3600, grpc_port=0
     )
-    with Server(settings) as server, ParcoClient(server.url) as client:
+    options = {**uvicorn_options(settings), "log_level": "warning"}
+    app = create_app(settings)
+    with BackgroundServer(app, **options) as server, ParcoClient(server.url) as client:
         client.wait_ready(timeout=120)
         session = client.create_session(idle_ttl_s=3600)
         print(f"viewer: {server.url}/viewer?session={session.id}", flush=True)
         print(f"API docs: {server.url}/docs  (Ctrl-C stops the demo)", flush=True)
-        grpc_front = server.server.config.app.state.grpc
+        grpc_front = app.state.grpc
         if grpc_front is not None:
             print(f"gRPC: {settings.host}:{grpc_front.port} (the same session over parco.v1)", flush=True)
         order = itertools.cycle(range(len(clouds))) if args.loop else iter(range(len(clouds)))
@@ -153,4 +122,4 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
-__all__ = ["DEMO_SEED", "Server", "add_parser", "demo_sequence", "run"]
+__all__ = ["DEMO_SEED", "add_parser", "demo_sequence", "run"]

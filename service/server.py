@@ -202,4 +202,45 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
     }
 
 
-__all__ = ["GuardedH11Protocol", "problem_bytes", "uvicorn_options"]
+class BackgroundServer:
+    """uvicorn serving ``app`` in a thread of this process (``parco demo``, the tests): a context
+    manager that returns once the app has started (its lifespan ran) and stops it on exit. The socket
+    is bound here, so ``port`` 0 picks a free port and ``url`` names it; ``config`` goes to
+    ``uvicorn.Config`` (``uvicorn_options(settings)`` serves the way ``parco serve`` does)."""
+
+    def __init__(self, app: Any, host: str = "127.0.0.1", port: int = 0, **config: Any):
+        import socket
+        import threading
+
+        import uvicorn
+
+        self.app = app
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((host, port))
+        bound_host, bound_port = self.sock.getsockname()[:2]
+        self.url = f"http://{bound_host}:{bound_port}"
+        self.server = uvicorn.Server(uvicorn.Config(app, **{"lifespan": "on", **config}))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+
+    def __enter__(self) -> BackgroundServer:
+        import time
+
+        self.thread.start()
+        deadline = time.monotonic() + 60
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(15)
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
+__all__ = ["BackgroundServer", "GuardedH11Protocol", "problem_bytes", "uvicorn_options"]

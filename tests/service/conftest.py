@@ -8,21 +8,19 @@ Torch builds the bundle here, in the test process; the server code under test ne
 
 from __future__ import annotations
 
-import contextlib
 import shutil
 import socket
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import uvicorn
 
 from parco.service.app import create_app
 from parco.service.engine import Engine, EngineConfig
+from parco.service.server import BackgroundServer
 from parco.service.settings import Settings
 from tests.support import SMALL_MODEL
 
@@ -117,32 +115,11 @@ def test_settings(bundle: Path, **overrides) -> Settings:
 test_settings.__test__ = False  # not a test, despite the name
 
 
-class LiveServer:
-    """uvicorn serving an app on a free 127.0.0.1 port, in a thread."""
+class LiveServer(BackgroundServer):
+    """uvicorn serving an app on a free 127.0.0.1 port, in a thread (``config``: uvicorn's options)."""
 
-    def __init__(self, app):
-        self.app = app
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def __enter__(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 30
-        while not self.server.started:
-            if not self.thread.is_alive() or time.monotonic() > deadline:
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.01)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.server.should_exit = True
-        self.thread.join(15)
-        with contextlib.suppress(OSError):
-            self.sock.close()
+    def __init__(self, app, **config):
+        super().__init__(app, "127.0.0.1", 0, **{"log_level": "warning", **config})
 
     @property
     def service(self):

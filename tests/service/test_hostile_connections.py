@@ -17,7 +17,6 @@ from collections.abc import Iterator
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
 from parco.clients import ParcoClient
 from parco.service.app import create_app
@@ -32,10 +31,8 @@ class GuardedServer(LiveServer):
     """A ``LiveServer`` running uvicorn with ``parco serve``'s options (protocol, timeouts)."""
 
     def __init__(self, app, settings):
-        super().__init__(app)
-        options = {**uvicorn_options(settings), "log_level": "warning"}
-        self.server = uvicorn.Server(uvicorn.Config(app, lifespan="on", **options))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+        options = {k: v for k, v in uvicorn_options(settings).items() if k not in ("host", "port")}
+        super().__init__(app, **{**options, "log_level": "warning"})
 
 
 @pytest.fixture

@@ -13,14 +13,12 @@ import contextlib
 import hmac
 import json
 import logging
-import threading
 import time
 import uuid
 
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
 from parco.clients import AuthenticationError, NotFoundError, ParcoClient, PermissionDeniedError
 from parco.clients.client import npy_bytes
@@ -260,10 +258,8 @@ class ServedLikeParcoServe(LiveServer):
     """uvicorn with ``parco serve``'s options (its protocol and ``access_log``), logging at info."""
 
     def __init__(self, app, settings):
-        super().__init__(app)
-        options = {**uvicorn_options(settings), "log_level": "info"}
-        self.server = uvicorn.Server(uvicorn.Config(app, lifespan="on", **options))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+        options = {k: v for k, v in uvicorn_options(settings).items() if k not in ("host", "port")}
+        super().__init__(app, **{**options, "log_level": "info"})
 
 
 def access_lines(records: list[logging.LogRecord]) -> list[str]:
