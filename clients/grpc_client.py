@@ -60,14 +60,14 @@ from parco.clients.exceptions import (
     ParcoError,
     error_class,
 )
+from parco.v1 import MESH_FORMATS, MESH_METHODS
 from parco.v1 import reconstruction_pb2 as pb
 from parco.v1 import reconstruction_pb2_grpc as pb_grpc
 
 DEFAULT_TARGET = "127.0.0.1:50051"
 MAX_MESSAGE_BYTES = 256 * 2**20
 """Largest message the client sends or takes (a big mesh or SDF grid)."""
-FORMATS = {"glb": pb.MESH_FORMAT_GLB, "ply": pb.MESH_FORMAT_PLY, "obj": pb.MESH_FORMAT_OBJ}
-METHODS = {"sparse": pb.MESH_METHOD_SPARSE, "dense": pb.MESH_METHOD_DENSE}
+METHOD_NAMES = {v: k for k, v in MESH_METHODS.items()}
 _HTTP_OF_CODE = {
     grpc.StatusCode.INVALID_ARGUMENT: 422,
     grpc.StatusCode.UNAUTHENTICATED: 401,
@@ -97,7 +97,7 @@ def pose_msg(pose: Any) -> pb.Pose:
 def mesh_info(m: pb.Mesh) -> MeshInfo:
     """The facts of a ``Mesh`` message as ``MeshInfo`` (what the HTTP headers give)."""
     r = m.residual if m.HasField("residual") else None
-    method = {pb.MESH_METHOD_SPARSE: "sparse", pb.MESH_METHOD_DENSE: "dense"}.get(m.method, "")
+    method = METHOD_NAMES.get(m.method, "")
     return MeshInfo(
         empty=m.empty,
         genus=m.genus,
@@ -339,9 +339,9 @@ class ParcoGrpcClient(Conveniences):
         """``Reconstruct``: the newest frame's surface from a whole window of clouds (oldest first)."""
         req = pb.ReconstructRequest(
             clouds=[cloud(f, f"frames[{i}]") for i, f in enumerate(frames)],
-            format=FORMATS[format],
+            format=MESH_FORMATS[format],
             resolution=resolution or 0,
-            method=METHODS[method],
+            method=MESH_METHODS[method],
             center=[] if center is None else [float(c) for c in center],
         )
         if sensor_pose is not None:
@@ -352,7 +352,10 @@ class ParcoGrpcClient(Conveniences):
 
 def _mesh_request(session_id: str, format: str, resolution: int | None, method: str) -> pb.GetMeshRequest:
     return pb.GetMeshRequest(
-        session_id=session_id, format=FORMATS[format], resolution=resolution or 0, method=METHODS[method]
+        session_id=session_id,
+        format=MESH_FORMATS[format],
+        resolution=resolution or 0,
+        method=MESH_METHODS[method],
     )
 
 

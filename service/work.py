@@ -100,7 +100,7 @@ class Work:
             )
 
     async def _admit(self) -> None:
-        """Take one of ``max_in_flight`` slots for the rest of the block (503 when none is free)."""
+        """Take one of the lane's slots for the rest of the block (503 when none is free)."""
         assert self._admission is not None
         self._check_deadline()
         if not self._admitted:

@@ -12,21 +12,18 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+from pydantic import ValidationError
 
 from parco.service.engine import Grid, Reconstruction, Residual, SdfValues
 from parco.service.errors import too_large, unprocessable
 from parco.service.schemas import FrameAck, SessionCreate, SessionInfo, SessionList
+from parco.v1 import MESH_FORMATS, MESH_METHODS
 from parco.v1 import reconstruction_pb2 as pb
 
-FORMATS = {pb.MESH_FORMAT_UNSPECIFIED: "glb", pb.MESH_FORMAT_GLB: "glb", pb.MESH_FORMAT_PLY: "ply"}
-FORMATS[pb.MESH_FORMAT_OBJ] = "obj"
-FORMAT_ENUMS = {"glb": pb.MESH_FORMAT_GLB, "ply": pb.MESH_FORMAT_PLY, "obj": pb.MESH_FORMAT_OBJ}
-METHODS = {
-    pb.MESH_METHOD_UNSPECIFIED: "sparse",
-    pb.MESH_METHOD_SPARSE: "sparse",
-    pb.MESH_METHOD_DENSE: "dense",
-}
-METHOD_ENUMS = {"sparse": pb.MESH_METHOD_SPARSE, "dense": pb.MESH_METHOD_DENSE}
+FORMATS = {pb.MESH_FORMAT_UNSPECIFIED: "glb", **{v: k for k, v in MESH_FORMATS.items()}}
+"""``MeshFormat`` -> format name (unspecified: GLB)."""
+METHODS = {pb.MESH_METHOD_UNSPECIFIED: "sparse", **{v: k for k, v in MESH_METHODS.items()}}
+"""``MeshMethod`` -> method name (unspecified: sparse)."""
 
 
 def points(cloud: pb.PointCloud, max_points: int, what: str = "points") -> np.ndarray:
@@ -76,8 +73,6 @@ def center(values: Sequence[float]) -> list[float] | None:
 def session_create(req: pb.CreateSessionRequest) -> SessionCreate:
     """The HTTP creation body of a ``CreateSessionRequest`` (0 means the default; pydantic checks the
     numbers as it does for JSON)."""
-    from pydantic import ValidationError
-
     try:
         return SessionCreate(
             window=req.window or None,
@@ -174,7 +169,7 @@ def mesh(
     topo = rec.topology
     msg = pb.Mesh(
         data=data,
-        format=FORMAT_ENUMS[fmt],
+        format=MESH_FORMATS[fmt],
         empty=rec.is_empty,
         genus=topo.genus,
         components=topo.components,
@@ -182,7 +177,7 @@ def mesh(
         vertices=topo.n_vertices,
         faces=topo.n_faces,
         resolution=rec.stats.resolution,
-        method=METHOD_ENUMS[rec.stats.method],
+        method=MESH_METHODS[rec.stats.method],
         center=[] if rec.center is None else list(rec.center),
         timings=timings(t),
     )
@@ -220,9 +215,7 @@ def sdf_values(session_id: str, values: SdfValues, frame_idx: int, res: Residual
 
 __all__ = [
     "FORMATS",
-    "FORMAT_ENUMS",
     "METHODS",
-    "METHOD_ENUMS",
     "center",
     "frame_ack",
     "mesh",

@@ -118,9 +118,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
     def session(self, session_id: str, caller: Caller) -> Session:
         """The session, if ``caller`` may use it (404 / 410 as over HTTP); the model must be loaded."""
         self.engine()
-        if not session_id:
-            raise unprocessable("invalid-session-id", "session_id is empty")
-        return self.service.store.get(session_id, caller)
+        return self.service.store.get(need_id(session_id), caller)
 
     @staticmethod
     def deadline(context: grpc.aio.ServicerContext) -> float | None:
@@ -155,9 +153,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
     @rpc
     async def DeleteSession(self, request: pb.DeleteSessionRequest, context: Any) -> pb.DeleteSessionResponse:
         caller = self.caller(context)
-        if not request.session_id:
-            raise unprocessable("invalid-session-id", "session_id is empty")
-        self.service.store.delete(request.session_id, caller)
+        self.service.store.delete(need_id(request.session_id), caller)
         return pb.DeleteSessionResponse()
 
     @rpc
@@ -304,6 +300,13 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
             await context.abort_with_status(status)
         finally:
             self.observe(route, code, time.perf_counter() - t0)
+
+
+def need_id(session_id: str) -> str:
+    """A request's session id (422 when it is empty: proto3 strings default to "")."""
+    if not session_id:
+        raise unprocessable("invalid-session-id", "session_id is empty")
+    return session_id
 
 
 def stream_error(problem: Problem, message: pb.StreamFramesRequest) -> pb.StreamError:

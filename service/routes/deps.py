@@ -169,17 +169,14 @@ def parse_sensor_pose(text: str | None, where: str = "query parameter 'sensor_po
             values.append(float(p))
         except ValueError:
             raise unprocessable("invalid-sensor-pose", f"{where}: {p!r} is not a number") from None
-    return validate_sensor_pose(np.reshape(values, (4, 4)), where)
-
-
-validate_sensor_pose = api.sensor_pose
+    return api.sensor_pose(np.reshape(values, (4, 4)), where)
 
 
 def resolve_sensor_pose(query: np.ndarray | None, body: Any) -> np.ndarray | None:
     """The pose of a request from its query parameter (already validated) and its body's field."""
     if body is None:
         return query
-    pose = validate_sensor_pose(body, "body field 'sensor_pose'")
+    pose = api.sensor_pose(body, "body field 'sensor_pose'")
     if query is not None and not np.array_equal(query, pose):
         raise unprocessable(
             "invalid-sensor-pose",
@@ -231,5 +228,4 @@ __all__ = [
     "require_api_key",
     "resolve_sensor_pose",
     "session_work",
-    "validate_sensor_pose",
 ]

@@ -2,6 +2,16 @@
 
 ``reconstruction.proto`` here is the source; ``reconstruction_pb2`` (messages), its ``.pyi`` and
 ``reconstruction_pb2_grpc`` (the service's stub and servicer base) are generated from it by
-``proto/generate.py`` and committed. The server is ``parco.service.grpc``, the client
+``proto/generate.py`` and committed; this module adds the names of the mesh enums, which the server
+and the client both translate. The server is ``parco.service.grpc``, the client
 ``parco.clients.grpc_client``.
 """
+
+from parco.v1 import reconstruction_pb2 as _pb
+
+MESH_FORMATS = {"glb": _pb.MESH_FORMAT_GLB, "ply": _pb.MESH_FORMAT_PLY, "obj": _pb.MESH_FORMAT_OBJ}
+"""Mesh format name (as HTTP's ``format`` query parameter) -> ``MeshFormat``."""
+MESH_METHODS = {"sparse": _pb.MESH_METHOD_SPARSE, "dense": _pb.MESH_METHOD_DENSE}
+"""Meshing method name (as HTTP's ``method``) -> ``MeshMethod``."""
+
+__all__ = ["MESH_FORMATS", "MESH_METHODS"]
