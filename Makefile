@@ -41,10 +41,11 @@ format: $(VENV)/.dev-stamp
 data: $(VENV)/.serve-stamp
 	$(BIN)/parco data generate --out data/default
 
-# Format v2: the broad training set (160 episodes x 32 frames) and the two test suites, from seeds the
-# training set never uses. Each is resumable: run it again after an interruption.
+# Format v2: the broad training set (320 + 8 held-out episodes x 32 frames; the step-12,500 model trained
+# on episodes 0-151 of a 160-episode run of the same seeds, its fine-tune on all 320) and the two test
+# suites, from seeds the training set never uses. Each is resumable: run it again after an interruption.
 data-broad: $(VENV)/.serve-stamp
-	$(BIN)/parco data generate --scene broad --sequences 160 --val-sequences 8 --frames 32 --seed 100 \
+	$(BIN)/parco data generate --scene broad --sequences 328 --val-sequences 8 --frames 32 --seed 100 \
 		--surface-points 2048 --camera all --store-points 2048 --chunk 32 --out data/broad
 	$(BIN)/parco data generate --scene broad --sequences 24 --val-sequences 23 --frames 12 --seed 200 \
 		--surface-points 8192 --camera all --chunk 12 --out data/suite_in

@@ -12,7 +12,11 @@ def _evaluate(args: argparse.Namespace) -> None:
     if args.bundle or args.url:
         from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
 
-        backend = EngineBackend(args.bundle, args.refine_steps) if args.bundle else HttpBackend(args.url)
+        backend = (
+            EngineBackend(args.bundle, args.refine_steps, args.refine_guard)
+            if args.bundle
+            else HttpBackend(args.url)
+        )
         kinds = tuple(args.observations or ("camera", "masking"))
         cfg = ServedEvalConfig(
             resolution=args.resolution,
@@ -70,6 +74,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         help="--bundle: test-time refinement steps (default: the engine's)",
+    )
+    e.add_argument(
+        "--refine-guard",
+        type=int,
+        default=None,
+        metavar="R",
+        help="--bundle: resolution of the refinement's topology guard, 0 for none (default: the engine's)",
     )
     e.add_argument(
         "--observations",

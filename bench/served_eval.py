@@ -70,6 +70,8 @@ class Served:
     fits: bool
     frames_used: int
     feedforward_median_mm: float | None = None
+    refinement: str | None = None
+    """What test-time refinement did: "off", "applied" or "reverted"."""
 
 
 class Refused(Exception):
@@ -89,16 +91,22 @@ class Backend(Protocol):
 class EngineBackend:
     """The bundle in the service's engine, in this process."""
 
-    def __init__(self, bundle_dir: str | Path, refine_steps: int | None = None):
+    def __init__(
+        self, bundle_dir: str | Path, refine_steps: int | None = None, guard_resolution: int | None = None
+    ):
         import dataclasses
 
         from parco.service.engine import Engine, EngineConfig
 
-        cfg = EngineConfig()
+        refine = EngineConfig.refine
         if refine_steps is not None:
-            cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, steps=refine_steps))
+            refine = dataclasses.replace(refine, steps=refine_steps)
+        if guard_resolution is not None:
+            refine = dataclasses.replace(refine, guard_resolution=guard_resolution)
+        cfg = dataclasses.replace(EngineConfig(), refine=refine)
         self.engine = Engine.load(bundle_dir, cfg)
-        self.label = f"engine:{bundle_dir} (refine steps {cfg.refine.steps})"
+        guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
+        self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
         self.min_points = self.engine.min_points
@@ -126,6 +134,7 @@ class EngineBackend:
             r.fits,
             len(clouds),
             r.feedforward_median_mm,
+            r.refinement,
         )
 
 
@@ -169,6 +178,7 @@ class HttpBackend:
             bool(info.fits),
             len(clouds),
             info.feedforward_residual_mm,
+            info.refinement,
         )
 
 
@@ -250,6 +260,7 @@ def evaluate_served(
                 row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
+                row.update(refinement=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -263,6 +274,7 @@ def evaluate_served(
                     residual_p90_mm=round(served.residual_p90_mm, 3),
                     fits=served.fits,
                     feedforward_residual_mm=served.feedforward_median_mm,
+                    refinement=served.refinement,
                 )
             per.append(row)
             if w in to_plot:
@@ -390,6 +402,9 @@ def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, An
         else float("nan"),
         "fits_share": float(np.mean([r["fits"] for r in rows])),
         "feedforward_residual_median_mm": _median([r["feedforward_residual_mm"] for r in rows]),
+        "refinement": {
+            k: int(sum(r.get("refinement") == k for r in rows)) for k in ("applied", "reverted", "off")
+        },
         "by_tilt": by_tilt,
     }
 

@@ -145,6 +145,9 @@ class MeshInfo:
     """World point (m) at the centre of the model domain used."""
     feedforward_residual_mm: float | None = None
     """The median residual before test-time refinement (None when the server did not refine)."""
+    refinement: str | None = None
+    """What test-time refinement did: "off", "applied" or "reverted" (it changed the surface's genus or
+    components, so the feed-forward surface came back); None from a server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -173,6 +176,7 @@ class MeshInfo:
             fits=None if fit is None else fit == "true",
             center=None if center is None else [float(v) for v in center.split(",")],
             feedforward_residual_mm=None if ff is None else float(ff),
+            refinement=h.get("parco-refinement"),
         )
 
 

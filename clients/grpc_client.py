@@ -60,7 +60,7 @@ from parco.clients.exceptions import (
     ParcoError,
     error_class,
 )
-from parco.v1 import MESH_FORMATS, MESH_METHODS
+from parco.v1 import MESH_FORMATS, MESH_METHODS, REFINEMENTS
 from parco.v1 import reconstruction_pb2 as pb
 from parco.v1 import reconstruction_pb2_grpc as pb_grpc
 
@@ -68,6 +68,7 @@ DEFAULT_TARGET = "127.0.0.1:50051"
 MAX_MESSAGE_BYTES = 256 * 2**20
 """Largest message the client sends or takes (a big mesh or SDF grid)."""
 METHOD_NAMES = {v: k for k, v in MESH_METHODS.items()}
+REFINEMENT_NAMES = {v: k for k, v in REFINEMENTS.items()}
 _HTTP_OF_CODE = {
     grpc.StatusCode.INVALID_ARGUMENT: 422,
     grpc.StatusCode.UNAUTHENTICATED: 401,
@@ -116,6 +117,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
         feedforward_residual_mm=(
             r.feedforward_median_mm if r is not None and r.HasField("feedforward_median_mm") else None
         ),
+        refinement=None if r is None else REFINEMENT_NAMES.get(r.refinement),
     )
 
 

@@ -349,6 +349,8 @@ def export_checkpoint(
         "step": step,
         "saved_at": blob.get("saved_at", ""),
     }
+    if blob.get("init") is not None:
+        source["init"] = blob["init"]  # a fine-tune: the checkpoint (chain) its run started from
     return export_model(model, cfg, frame, out, metrics=metrics, checkpoint=source, opset=opset, check=check)
 
 

@@ -33,8 +33,13 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer | None = None,
     extra: dict[str, Any] | None = None,
     strip: bool = False,
+    init: dict[str, Any] | None = None,
 ) -> Path:
-    """Write atomically (temp file + rename), so an interrupted save never leaves a broken file."""
+    """Write atomically (temp file + rename), so an interrupted save never leaves a broken file.
+
+    ``init``: for a fine-tune, the checkpoint its run started from (``train.read_init``'s facts: file,
+    sha256, step, and that one's own ``init``); both kinds keep it, so a release names its lineage and
+    ``step`` stays the fine-tune's own count."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob: dict[str, Any] = {
@@ -47,6 +52,8 @@ def save_checkpoint(
         "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
     }
+    if init is not None:
+        blob["init"] = init
     if not strip:
         if optimizer is not None:
             blob["optimizer"] = optimizer.state_dict()

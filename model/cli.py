@@ -100,7 +100,13 @@ def _train(args: argparse.Namespace) -> None:
     cfg = apply_overrides(cfg, overrides)
     out = args.out or f"runs/{cfg.method}"
     metrics = train(
-        cfg, args.data, out, resume=args.resume, max_minutes=args.max_minutes, progress=not args.quiet
+        cfg,
+        args.data,
+        out,
+        resume=args.resume,
+        max_minutes=args.max_minutes,
+        progress=not args.quiet,
+        init=args.init,
     )
     if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports for the job
         print(json.dumps({"out": out, **metrics}, indent=2))
@@ -200,6 +206,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="config override, e.g. --set data.window=6 (repeatable; unknown keys are errors)",
     )
     t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    t.add_argument(
+        "--init",
+        default=None,
+        metavar="CKPT",
+        help="fine-tune: start a fresh run from this checkpoint's weights (same network sizes; new "
+        "optimiser, the config's schedule from step 0); with --resume, OUT/last.pt wins once it exists",
+    )
     t.add_argument("--max-minutes", type=float, default=None, help="stop (validate, checkpoint) after this")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)

@@ -76,6 +76,33 @@ def window_config(
     return dataclasses.replace(layout, **changes)
 
 
+ARCHITECTURE = ("method", "encoder", "aggregator", "decoder", "inr_dom")
+"""Config sections that fix the network's shapes: a run started from another checkpoint's weights
+(``--init``) must agree with it on these; data, loss and optimisation may differ."""
+
+
+def read_init(path: str | Path, cfg: ParcoConfig, frame: ModelFrame) -> dict[str, Any]:
+    """The weights a fine-tune starts from, checked against the new run: the same network (the
+    ``ARCHITECTURE`` sections) in the same model frame. Returns ``{"model": state, "init": facts}``,
+    the facts (file, sha256, step, saved_at) being what the new run's checkpoints record."""
+    blob = read_checkpoint(path)
+    theirs, ours = ParcoConfig.from_dict(blob["config"]).to_dict(), cfg.to_dict()
+    differ = [k for k in ARCHITECTURE if theirs[k] != ours[k]]
+    if differ:
+        detail = "; ".join(f"{k}: {theirs[k]} (checkpoint) vs {ours[k]} (run)" for k in differ)
+        raise ValueError(f"--init {path} is another network ({detail}); fine-tune with the same sizes")
+    if ModelFrame.from_dict(blob["frame"]) != frame:
+        raise ValueError(f"--init {path} was trained in another model frame than the data's: {blob['frame']}")
+    facts = {
+        "file": Path(path).name,
+        "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+        "step": int(blob["step"]),
+        "saved_at": blob.get("saved_at"),
+        "init": blob.get("init"),  # the chain, when that run was itself a fine-tune
+    }
+    return {"model": blob["model"], "init": facts}
+
+
 def lr_at(step: int, cfg: ParcoConfig) -> float:
     t = cfg.train
     if step < t.warmup_steps:
@@ -334,6 +361,7 @@ def train(
     resume: bool = False,
     max_minutes: float | None = None,
     progress: bool = True,
+    init: str | Path | None = None,
     val_windows: int = 16,
     val_meshes: int = 6,
     val_resolution: int = 64,
@@ -342,7 +370,9 @@ def train(
     torchrun: the other ranks return an empty dict).
 
     Validation uses ``val_windows`` held-out windows for the loss terms and meshes ``val_meshes`` of
-    them at ``val_resolution`` for the genus match and Chamfer distance.
+    them at ``val_resolution`` for the genus match and Chamfer distance. ``init``: a checkpoint whose
+    weights a fresh run starts from (a fine-tune: new optimiser, the config's schedule from step 0);
+    ignored when ``resume`` finds ``last.pt``, which already holds the fine-tuned weights.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -365,11 +395,15 @@ def train(
     # Validation sees what serving sees: camera clouds where the data has them, in the training frame.
     val_kind = "camera" if cfg.data.observation != "masking" else "masking"
     val_ds = WindowDataset(data, "val", window_config(cfg, val_kind), seed=cfg.train.seed + 1)
-    model = build_model(cfg, frame=data.frame).to(device)  # seeded by the config: the same on every rank
+    resuming = resume and (out / "last.pt").exists()
+    start_from = read_init(init, cfg, data.frame) if init is not None and not resuming else None
+    # Seeded by the config: the same on every rank. No sphere pre-fit when weights are loaded anyway.
+    model = build_model(cfg, fit_init=start_from is None and not resuming, frame=data.frame).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     start, best = 0, math.inf
+    lineage = start_from["init"] if start_from is not None else None
     log_path = out / "log.jsonl"
-    if resume and (out / "last.pt").exists():  # every rank loads the same checkpoint
+    if resuming:  # every rank loads the same checkpoint
         blob = read_checkpoint(out / "last.pt")
         if _resume_key(ParcoConfig.from_dict(blob["config"])) != _resume_key(cfg):
             raise ValueError(
@@ -379,8 +413,12 @@ def train(
         model.load_state_dict(blob["model"])
         opt.load_state_dict(blob["optimizer"])
         start, best = blob["step"], blob["extra"].get("best", math.inf)
-    elif ranks.main and log_path.exists():
-        log_path.unlink()
+        lineage = blob.get("init")
+    else:
+        if start_from is not None:
+            model.load_state_dict(start_from["model"])
+        if ranks.main and log_path.exists():
+            log_path.unlink()
     objective: torch.nn.Module = Objective(model, cfg, device)
     if ranks.world > 1:
         # DDP broadcasts rank 0's weights now and averages the gradients in every backward. `model`
@@ -395,6 +433,8 @@ def train(
     n_params = count_parameters(model)
     t_start = time.perf_counter()
     log = log_path.open("a") if ranks.main else None  # rank 0 alone writes the run folder
+    if log is not None and start_from is not None:
+        log.write(json.dumps({"kind": "init", "step": 0, "from": start_from["init"]}) + "\n")
     last_val: dict[str, float] = {}
     bad_steps = 0
 
@@ -408,6 +448,7 @@ def train(
             metrics=last_val,
             optimizer=opt,
             extra={"best": best, "n_params": n_params},
+            init=lineage,
         )
 
     bar = tqdm(
@@ -469,7 +510,9 @@ def train(
             log.flush()
             if last_val["val_cd_mm"] < best:
                 best = last_val["val_cd_mm"]
-                save_checkpoint(out / "best.pt", model, cfg, data.frame, done, metrics=last_val, strip=True)
+                save_checkpoint(
+                    out / "best.pt", model, cfg, data.frame, done, metrics=last_val, strip=True, init=lineage
+                )
             plot_curve(log_path, out / "curve.png")
             tqdm.write(f"step {done}: " + ", ".join(f"{k}={v:.4g}" for k, v in last_val.items()))
         if saving and ranks.main:

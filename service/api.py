@@ -164,6 +164,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         residual_alarm_mm=engine.cfg.residual_alarm_mm,
         residual_p90_alarm_mm=engine.cfg.residual_p90_alarm_mm,
         refine_steps=engine.cfg.refine.steps,
+        refine_guard_resolution=engine.cfg.refine.guard_resolution,
         reanchor_m=engine.cfg.reanchor_m,
         opset=m.opset,
         created_at=m.created_at,

@@ -80,7 +80,11 @@ def engine_config(settings: Settings) -> EngineConfig:
         residual_alarm_mm=settings.residual_alarm_mm,
         residual_p90_alarm_mm=settings.residual_p90_alarm_mm,
         reanchor_m=settings.reanchor_m,
-        refine=dataclasses.replace(EngineConfig.refine, steps=settings.refine_steps),
+        refine=dataclasses.replace(
+            EngineConfig.refine,
+            steps=settings.refine_steps,
+            guard_resolution=settings.refine_guard_resolution,
+        ),
     )
 
 

@@ -121,6 +121,12 @@ class ObservationResidual(BaseModel):
         None,
         description="The median before test-time refinement (mm); absent when the server does not refine.",
     )
+    refinement: Literal["off", "applied", "reverted"] = Field(
+        "off",
+        description="What test-time refinement did: off (the server does not refine), applied (the surface "
+        "was moved onto the newest frame's points) or reverted (the refined surface had another genus or "
+        "component count than the feed-forward one, which is served instead).",
+    )
 
 
 class SdfQuery(BaseModel):
@@ -183,6 +189,10 @@ class ModelInfo(BaseModel):
         description="90th-percentile observation residual (mm) above which a surface is flagged too."
     )
     refine_steps: int = Field(description="Test-time refinement steps per window (0: feed-forward only).")
+    refine_guard_resolution: int = Field(
+        description="Lattice resolution at which a refinement's topology is compared with the feed-forward "
+        "field's (a change reverts it); 0: no guard."
+    )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."
     )

@@ -208,6 +208,14 @@ class Settings(BaseSettings):
         description="Test-time refinement: Adam steps moving each window's FiLM shifts so the surface "
         "passes through the newest frame (0: the feed-forward field alone).",
     )
+    refine_guard_resolution: int = Field(
+        48,
+        ge=0,
+        le=256,
+        description="Topology guard of the refinement: the feed-forward and the refined field are meshed "
+        "at this resolution and the refinement is undone when their genus or component counts differ "
+        "(0: no guard; else at least 8).",
+    )
 
     @property
     def max_drain_bytes(self) -> int:
@@ -237,6 +245,11 @@ class Settings(BaseSettings):
             )
         if self.min_points > self.max_points:
             raise ValueError(f"min_points={self.min_points} exceeds max_points={self.max_points}")
+        if self.refine_guard_resolution and self.refine_guard_resolution < MIN_RESOLUTION:
+            raise ValueError(
+                f"refine_guard_resolution={self.refine_guard_resolution} must be 0 (no guard) or at least "
+                f"{MIN_RESOLUTION}"
+            )
         if self.idle_ttl_s > self.max_idle_ttl_s:
             raise ValueError(f"idle_ttl_s={self.idle_ttl_s} exceeds max_idle_ttl_s={self.max_idle_ttl_s}")
         return self

@@ -111,9 +111,10 @@ class EngineConfig:
     residual_p90_alarm_mm: float = 8.0
     """... and so is one whose 90th-percentile residual exceeds this: a cloud that fills a volume (a
     blob of points) leaves many points off any surface even after refinement."""
-    refine: RefineConfig = RefineConfig(steps=40, reference_points=512)
-    """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``);
-    ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
+    refine: RefineConfig = RefineConfig(steps=40, reference_points=512, guard_resolution=48)
+    """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
+    undone when it changes the surface's topology at 48^3 (the guard); ``RefineConfig(steps=0)``
+    serves the feed-forward field alone."""
 
 
 @dataclass(frozen=True)
@@ -144,11 +145,14 @@ class Residual:
     explain. A surface-like cloud that is not a band (a plane, a rod) can still fit."""
     feedforward_median_mm: float | None = None
     """The same median before test-time refinement (None when the field was not refined)."""
+    refinement: str = "off"
+    """What refinement did (``SDFField.refinement``): "off", "applied" or "reverted"."""
 
     def to_dict(self) -> dict[str, Any]:
         d = {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
         if self.feedforward_median_mm is not None:
             d["feedforward_median_mm"] = round(self.feedforward_median_mm, 3)
+        d["refinement"] = self.refinement
         return d
 
 
@@ -243,21 +247,47 @@ class SDFField:
         """Whether ``refine_to`` moved the biases (both evaluators then use the refined ones)."""
         self.feedforward_residual_mm: float | None = None
         """Median |SDF| (mm) at the refined-to frame's points before refinement."""
+        self.refinement = "off"
+        """What ``refine_to`` did: "off" (not asked to), "applied", or "reverted" (the topology guard
+        found that it changed the surface's genus or components, so the feed-forward field stays)."""
 
-    def refine_to(self, frame: PreparedFrame) -> SDFField:
-        """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place."""
+    def refine_to(self, frame: PreparedFrame, timings: Timings | None = None) -> SDFField:
+        """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place,
+        unless the topology guard undoes it; stages ``refine`` and ``guard`` go into ``timings``."""
         cfg = self.engine.cfg.refine
-        if cfg.steps <= 0 or self.refined:
+        if cfg.steps <= 0 or self.refinement != "off":
             return self
-        self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
-        p = refine(self.params, frame.points, self.engine.frame.half_extent, cfg)
+        t = Timings() if timings is None else timings
+        with t.stage("refine"):
+            self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
+            p = refine(self.params, frame.points, self.engine.frame.half_extent, cfg)
+        if cfg.guard_resolution:
+            with t.stage("guard"):
+                changed = self._topology(self.params, cfg.guard_resolution) != self._topology(
+                    p, cfg.guard_resolution
+                )
+            if changed:
+                self.refinement = "reverted"
+                return self
         self.params = p
         # The same biases for decoder.onnx (names as in SirenParams.from_onnx: b0 .. b{L-1}, b_out).
         for i, b in enumerate(p.biases):
             self.onnx_params[f"b{i}"] = b.reshape(self.onnx_params[f"b{i}"].shape)
         self.onnx_params["b_out"] = np.asarray(p.b_out, np.float32).reshape(self.onnx_params["b_out"].shape)
         self.refined = True
+        self.refinement = "applied"
         return self
+
+    def _topology(self, params: siren.SirenParams, resolution: int) -> tuple[int, int]:
+        """(genus, components) of the zero level set of this field with other sine-MLP parameters."""
+        e = self.engine
+        mesh, _ = mesh_sdf(
+            lambda x: siren.evaluate(e.pool, params, np.ascontiguousarray(x, np.float32), e.cfg.block),
+            e.frame,
+            resolution,
+            chunk=e.cfg.chunk,
+        )
+        return mesh.topology.genus, mesh.topology.components
 
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """(Q, 3) model units -> (Q,) float32 signed distance (negative inside)."""
@@ -485,6 +515,7 @@ class Engine:
             p90_mm=p90,
             fits=med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm,
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
+            refinement=sdf_field.refinement,
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -598,8 +629,7 @@ class Engine:
             z = self.aggregate(codes)
         with t.stage("modulate"):
             f = self.field(z, frames[-1].center)
-        with t.stage("refine"):
-            f.refine_to(frames[-1])
+        f.refine_to(frames[-1], t)
         with t.stage("mesh"):
             rec = self.mesh(f, resolution, method, frames[-1].center)
         rec.timings = t

@@ -41,6 +41,10 @@ class RefineConfig:
     """lambda: weight of keeping the feed-forward values at the reference points."""
     seed: int = 0
     """Seed of the reference points."""
+    guard_resolution: int = 0
+    """Topology guard (``SDFField.refine_to``): mesh the feed-forward and the refined field at this
+    resolution and keep the refinement only if both surfaces have the same genus and components
+    (refinement is meant to move the surface onto the points, not to open or close a hole); 0: off."""
 
 
 def _forward(p: SirenParams, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:

@@ -1,10 +1,10 @@
 """The timing record of one request: seconds per stage, in the order the stages first ran.
 
-The engine writes its stages into it (``encode``, ``aggregate``, ``modulate``, ``refine``, ``mesh``) and
-the service its own (``parse``, ``serialize``, ``topology``, ``sdf_grid``, ``query``). The one record then
-gives the ``Server-Timing`` header (``header``), feeds the stage metrics (``observe``, called once per
-stage as it ends) and is ``Reconstruction.timings``. The mesher's ``MeshingStats`` stays its own, finer
-report (evaluations, grid and extraction seconds) of the ``mesh`` stage.
+The engine writes its stages into it (``encode``, ``aggregate``, ``modulate``, ``refine``, ``guard``,
+``mesh``) and the service its own (``parse``, ``serialize``, ``topology``, ``sdf_grid``, ``query``). The
+one record then gives the ``Server-Timing`` header (``header``), feeds the stage metrics (``observe``,
+called once per stage as it ends) and is ``Reconstruction.timings``. The mesher's ``MeshingStats`` stays
+its own, finer report (evaluations, grid and extraction seconds) of the ``mesh`` stage.
 """
 
 from __future__ import annotations

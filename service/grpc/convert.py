@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from parco.service.engine import Grid, Reconstruction, Residual, SdfValues
 from parco.service.errors import too_large, unprocessable
 from parco.service.schemas import FrameAck, SessionCreate, SessionInfo, SessionList
-from parco.v1 import MESH_FORMATS, MESH_METHODS
+from parco.v1 import MESH_FORMATS, MESH_METHODS, REFINEMENTS
 from parco.v1 import reconstruction_pb2 as pb
 
 FORMATS = {pb.MESH_FORMAT_UNSPECIFIED: "glb", **{v: k for k, v in MESH_FORMATS.items()}}
@@ -151,7 +151,9 @@ def frame_ack(ack: FrameAck, replayed: bool) -> pb.FrameAck:
 def residual(r: Residual | None) -> pb.ObservationResidual | None:
     if r is None:
         return None
-    msg = pb.ObservationResidual(median_mm=r.median_mm, p90_mm=r.p90_mm, fits=bool(r.fits))
+    msg = pb.ObservationResidual(
+        median_mm=r.median_mm, p90_mm=r.p90_mm, fits=bool(r.fits), refinement=REFINEMENTS[r.refinement]
+    )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm
     return msg

@@ -40,6 +40,8 @@ OBSERVATION_HEADERS = {
     "Parco-Observation-Residual-P90-Mm": "90th percentile of the same (mm).",
     "Parco-Observation-Residual-Feedforward-Mm": "The median before test-time refinement (mm; absent when "
     "the server does not refine).",
+    "Parco-Refinement": "What test-time refinement did: off, applied, or reverted (it changed the surface's "
+    "genus or components, so the feed-forward surface is served).",
     "Parco-Observation-Fit": "false when the median residual exceeds the server's residual_alarm_mm "
     "(e.g. a cloud that is not a band), else true.",
     "Parco-Domain-Center": "x,y,z meters: the centre of the model domain used (it follows the band for "
@@ -56,6 +58,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         if residual.feedforward_median_mm is not None:
             headers["Parco-Observation-Residual-Feedforward-Mm"] = f"{residual.feedforward_median_mm:.3f}"
         headers["Parco-Observation-Fit"] = str(bool(residual.fits)).lower()
+        headers["Parco-Refinement"] = residual.refinement
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers

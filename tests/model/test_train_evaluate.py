@@ -84,6 +84,31 @@ def test_resume_is_exact_and_checks_the_config(tiny_data, tmp_path):
         torch.testing.assert_close(va, vb, msg=k, atol=1e-5, rtol=1e-4)
 
 
+def test_init_fine_tunes_from_a_checkpoint_and_records_its_lineage(tiny_data, tmp_path):
+    base_cfg = apply_overrides(get_preset("cpu"), [*TINY, "train.steps=3", "train.val_interval=100"])
+    train(base_cfg, tiny_data, tmp_path / "base", progress=False, **FAST_VAL)
+    base = read_checkpoint(tmp_path / "base" / "last.pt")
+    # Other data mix and schedule, same network: a fine-tune from the base weights, counted from step 0.
+    cfg = apply_overrides(
+        base_cfg, ["data.chord_share=0.25", "loss.lambda_off=1.0", "train.lr=1e-9", "train.steps=2"]
+    )
+    train(cfg, tiny_data, tmp_path / "ft", init=tmp_path / "base" / "last.pt", progress=False, **FAST_VAL)
+    ft = read_checkpoint(tmp_path / "ft" / "last.pt")
+    assert ft["step"] == 2
+    assert ft["init"]["step"] == 3 and ft["init"]["file"] == "last.pt" and len(ft["init"]["sha256"]) == 64
+    log = rows(tmp_path / "ft" / "log.jsonl")
+    assert log[0]["kind"] == "init" and log[0]["step"] == 0 and log[0]["from"] == ft["init"]
+    assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2]
+    # At a learning rate of 1e-9 the weights are the base's: they were loaded, not re-initialised.
+    for k, v in base["model"].items():
+        torch.testing.assert_close(ft["model"][k], v, msg=k, atol=1e-6, rtol=0)
+    # Another network is refused before any step, naming what differs.
+    other = apply_overrides(base_cfg, ["decoder.hidden=16", "decoder.mod_hidden=16"])
+    with pytest.raises(ValueError, match=r"another network.*decoder"):
+        train(other, tiny_data, tmp_path / "bad", init=tmp_path / "base" / "last.pt", progress=False)
+    assert not (tmp_path / "bad" / "last.pt").exists()
+
+
 def test_evaluate_writes_per_frame_rows_and_summary(tiny_data, tmp_path):
     cfg = apply_overrides(get_preset("cpu"), [*TINY, "train.steps=3", "train.val_interval=3"])
     train(cfg, tiny_data, tmp_path / "run", progress=False, **FAST_VAL)

@@ -126,6 +126,9 @@ def test_serve_flags_cover_every_setting_and_beat_the_environment(monkeypatch, c
         Settings(backend="cuda")
     with pytest.raises(ValidationError, match="idle_ttl_s"):
         Settings(idle_ttl_s=100, max_idle_ttl_s=10)
+    with pytest.raises(ValidationError, match="refine_guard_resolution=4 must be 0"):
+        Settings(refine_guard_resolution=4)
+    assert Settings(refine_guard_resolution=0).refine_guard_resolution == 0
     monkeypatch.setenv("PARCO_WORKERS", "0")
     with pytest.raises(ValidationError, match="workers"):
         Settings()

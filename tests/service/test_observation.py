@@ -186,6 +186,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         assert info.residual_p90_mm >= info.residual_median_mm > 0
         assert info.fits is (info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm)
         assert info.center == center
+        assert info.refinement == expected.refinement and info.refinement in ("applied", "reverted", "off")
 
         answers = [
             http.get(f"{path}/mesh", params={"resolution": 16, "format": "ply"}),
@@ -204,6 +205,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
             med, p90, fits, got_center = observed(r.headers)
             assert (med, p90, fits) == (info.residual_median_mm, info.residual_p90_mm, info.fits)
             assert got_center == center
+            assert r.headers["parco-refinement"] == info.refinement
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
@@ -212,6 +214,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "p90_mm": info.residual_p90_mm,
                 "fits": info.fits,
                 "feedforward_median_mm": info.feedforward_residual_mm,
+                "refinement": info.refinement,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)

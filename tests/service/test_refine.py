@@ -60,6 +60,55 @@ def test_refinement_pulls_the_surface_onto_the_points_and_keeps_the_rest(window)
     assert refine(p, frame.points, 1.6, dataclasses.replace(cfg, trim=0.0)) is p
 
 
+def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
+    service_bundle, band_clouds, monkeypatch
+):
+    import parco.service.engine.engine as engine_module
+
+    clouds = band_clouds[:3]
+    guarded = RefineConfig(steps=5, reference_points=64, guard_resolution=24)
+    cfg = EngineConfig(workers=1, encoder_threads=1, refine=guarded)
+    engines = {
+        name: Engine.load(service_bundle, dataclasses.replace(cfg, refine=r))
+        for name, r in {
+            "plain": RefineConfig(steps=0),
+            "guarded": guarded,
+            "unguarded": dataclasses.replace(guarded, guard_resolution=0),
+        }.items()
+    }
+    try:
+        ff = engines["plain"].reconstruct(clouds, resolution=24)
+        assert ff.residual.refinement == "off" and ff.mesh.topology.components >= 1
+        shift = {"by": 1e-4}  # model units added to the field by the patched refinement below
+        monkeypatch.setattr(
+            engine_module, "refine", lambda p, *a: dataclasses.replace(p, b_out=p.b_out + shift["by"])
+        )
+        # A refinement that moves the surface without changing its topology is kept.
+        kept = engines["guarded"].reconstruct(clouds, resolution=24)
+        assert kept.residual.refinement == "applied"
+        assert kept.mesh.topology.genus == ff.mesh.topology.genus
+        assert not np.array_equal(kept.mesh.vertices, ff.mesh.vertices)
+        # One that lifts the whole field above zero leaves no surface: the guard undoes it.
+        shift["by"] = 10.0
+        undone = engines["guarded"].reconstruct(clouds, resolution=24)
+        assert undone.residual.refinement == "reverted"
+        np.testing.assert_array_equal(undone.mesh.vertices, ff.mesh.vertices)  # the feed-forward surface
+        assert undone.residual.median_mm == pytest.approx(ff.residual.median_mm, rel=1e-6)
+        assert undone.residual.feedforward_median_mm == pytest.approx(ff.residual.median_mm, rel=1e-6)
+        # Without the guard the same step is served as it is.
+        lifted = engines["unguarded"].reconstruct(clouds, resolution=24)
+        assert lifted.residual.refinement == "applied" and lifted.mesh.is_empty
+        # A stream's window is refined (and guarded) once, whatever is asked of it after.
+        stream = engines["guarded"].stream(window=3)
+        for cl in clouds:
+            stream.add_frame(cl)
+        f = stream.field()
+        assert f.refinement == "reverted" and not f.refined and stream.field() is f
+    finally:
+        for e in engines.values():
+            e.close()
+
+
 def test_engine_refines_once_per_window_and_both_backends_agree(service_bundle, band_clouds):
     clouds = band_clouds[:3]
     cfg = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=15, reference_points=128))

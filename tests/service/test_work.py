@@ -58,7 +58,16 @@ def test_one_record_feeds_server_timing_and_the_stage_metrics(server, band_cloud
         r = http.post("/v1/reconstruct", json=[band_clouds[0].tolist()], params={"resolution": 16})
         assert r.status_code == 200
         stages = header_stages(r)
-        assert stages == ["encode", "aggregate", "modulate", "refine", "mesh", "serialize", "topology"]
+        assert stages == [
+            "encode",
+            "aggregate",
+            "modulate",
+            "refine",
+            "guard",
+            "mesh",
+            "serialize",
+            "topology",
+        ]
         after = stage_counts(server.url)
         for stage in [*stages, "parse"]:  # parse: in the metrics, not in the header
             assert after[stage] == after_mesh.get(stage, 0) + 1, stage

@@ -19,6 +19,13 @@ class MeshMethod(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     MESH_METHOD_UNSPECIFIED: _ClassVar[MeshMethod]
     MESH_METHOD_SPARSE: _ClassVar[MeshMethod]
     MESH_METHOD_DENSE: _ClassVar[MeshMethod]
+
+class Refinement(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    REFINEMENT_UNSPECIFIED: _ClassVar[Refinement]
+    REFINEMENT_OFF: _ClassVar[Refinement]
+    REFINEMENT_APPLIED: _ClassVar[Refinement]
+    REFINEMENT_REVERTED: _ClassVar[Refinement]
 MESH_FORMAT_UNSPECIFIED: MeshFormat
 MESH_FORMAT_GLB: MeshFormat
 MESH_FORMAT_PLY: MeshFormat
@@ -26,6 +33,10 @@ MESH_FORMAT_OBJ: MeshFormat
 MESH_METHOD_UNSPECIFIED: MeshMethod
 MESH_METHOD_SPARSE: MeshMethod
 MESH_METHOD_DENSE: MeshMethod
+REFINEMENT_UNSPECIFIED: Refinement
+REFINEMENT_OFF: Refinement
+REFINEMENT_APPLIED: Refinement
+REFINEMENT_REVERTED: Refinement
 
 class PointCloud(_message.Message):
     __slots__ = ("data", "shape")
@@ -164,16 +175,18 @@ class FrameAck(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame_idx: _Optional[int] = ..., frames_held: _Optional[int] = ..., window: _Optional[int] = ..., frames_seen: _Optional[int] = ..., points_received: _Optional[int] = ..., points_inside: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
 
 class ObservationResidual(_message.Message):
-    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm")
+    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement")
     MEDIAN_MM_FIELD_NUMBER: _ClassVar[int]
     P90_MM_FIELD_NUMBER: _ClassVar[int]
     FITS_FIELD_NUMBER: _ClassVar[int]
     FEEDFORWARD_MEDIAN_MM_FIELD_NUMBER: _ClassVar[int]
+    REFINEMENT_FIELD_NUMBER: _ClassVar[int]
     median_mm: float
     p90_mm: float
     fits: bool
     feedforward_median_mm: float
-    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ...) -> None: ...
+    refinement: Refinement
+    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("stage", "ms")
