@@ -284,17 +284,24 @@ def _streaming_cases(engine, clouds: list[np.ndarray], repeats: int) -> list[dic
     ]
 
 
-def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int) -> dict:
-    """(d) clouds (world m) -> GLB bytes at 128, sparse."""
+def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: str | Path) -> dict:
+    """(d) clouds (world m) -> GLB bytes at 128, sparse; where the engine guards its refinement, the
+    same without the guard (a second engine of the same bundle, in this process) for its cost."""
+    import dataclasses
 
-    def run():
-        rec = engine.reconstruct(clouds, resolution=128)
-        t0 = time.perf_counter()
-        glb = rec.to_bytes("glb")
-        return rec, glb, time.perf_counter() - t0
+    from parco.service.engine import Engine
 
-    t, (rec, glb, t_glb) = _best(run, repeats)
-    return {
+    def timed(e):
+        def run():
+            rec = e.reconstruct(clouds, resolution=128)
+            t0 = time.perf_counter()
+            glb = rec.to_bytes("glb")
+            return rec, glb, time.perf_counter() - t0
+
+        return _best(run, repeats)
+
+    t, (rec, glb, t_glb) = timed(engine)
+    out = {
         "frames": len(clouds),
         "resolution": 128,
         "seconds": t,
@@ -302,7 +309,20 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int) -> dict:
         "stages": {**{k: v for k, v in rec.timings.items() if k != "total"}, "glb": t_glb},
         "vertices": len(rec.mesh.vertices),
         "genus": rec.topology.genus,
+        "refinement": rec.residual.refinement,
     }
+    refine = engine.cfg.refine
+    if refine.steps and refine.guard_resolution:
+        bare = Engine.load(
+            model_dir, dataclasses.replace(engine.cfg, refine=dataclasses.replace(refine, guard_resolution=0))
+        )
+        try:
+            out["without_guard_seconds"] = timed(bare)[0]
+        finally:
+            bare.close()
+        out["guard_resolution"] = refine.guard_resolution
+        out["guard_ratio"] = t / out["without_guard_seconds"]
+    return out
 
 
 # ----------------------------------------------------------------------------- driver
@@ -348,7 +368,7 @@ def run_bench(
     parts = {
         "decoder": lambda: bench_decoder(engine, field, n_queries, repeats),
         "streaming": lambda: bench_streaming(engine, clouds, repeats),
-        "end_to_end": lambda: bench_end_to_end(engine, clouds, repeats),
+        "end_to_end": lambda: bench_end_to_end(engine, clouds, repeats, model_dir),
         "meshing": lambda: bench_meshing(engine, field, list(resolutions), max(1, repeats - 1)),
     }
     if transport_frames:
@@ -437,6 +457,11 @@ def format_table(r: dict) -> str:
         f"{1e3 * e['seconds']:.0f} ms "
         f"({stages} ms; {e['glb_bytes'] / 1e3:.0f} kB, {e['vertices']:,} vertices)",
     ]
+    if "guard_ratio" in e:
+        lines.append(
+            f"    without the refinement's topology guard ({e['guard_resolution']}^3): "
+            f"{1e3 * e['without_guard_seconds']:.0f} ms; with / without {e['guard_ratio']:.2f}x"
+        )
     if "transport" in r:
         from parco.bench.transport import format_transport
 

@@ -40,12 +40,24 @@ def test_bench_reports_every_part(tmp_path):
         assert d[k]["queries_per_s"] > 0 and 0 < d[k]["share_of_peak"] < 5
     assert d["sgemm_peak_gflops"] > 0 and d["flops_per_query"] == 2 * (3 * 64 + 4 * 64 * 64 + 64)
     assert [s["frames"] for s in r["streaming"]] == [1, 2, 3, 4]
-    assert r["end_to_end"]["glb_bytes"] > 1000 and r["end_to_end"]["frames"] == 4
+    e = r["end_to_end"]
+    assert e["glb_bytes"] > 1000 and e["frames"] == 4
+    # The default engine guards its refinement: the stage is timed and its cost measured beside it.
+    assert e["stages"]["guard"] > 0 and e["guard_resolution"] == 48
+    assert e["without_guard_seconds"] > 0 and e["guard_ratio"] == e["seconds"] / e["without_guard_seconds"]
+    assert e["refinement"] in ("applied", "reverted")
     # The meshing targets are stated at R = 128 and 256 only, which this small run does not mesh.
     assert set(r["targets"]) == {"ingest_independent_of_T", "decoder_share_of_sgemm_peak"}
     assert all(isinstance(t["met"], bool) for t in r["targets"].values())
     table = format_table(r)
-    for heading in ("(a) mesh extraction", "(b) decoder", "(c) streaming", "(d) end to end", "targets:"):
+    for heading in (
+        "(a) mesh",
+        "(b) decoder",
+        "(c) streaming",
+        "(d) end to end",
+        "topology guard",
+        "targets:",
+    ):
         assert heading in table
     # (e): the same frames pushed over each transport into a real server, every push acknowledged
     t = r["transport"]
