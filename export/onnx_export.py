@@ -377,6 +377,7 @@ def served_entry(summary_path: str | Path, checkpoint_sha256: str) -> dict[str, 
     if got != checkpoint_sha256:
         raise ExportError(f"{summary_path} scored a bundle of another checkpoint (sha256 {got})")
     return {
+        "backend": summary.get("backend"),  # how it was served, e.g. "engine:DIR (refine steps 40, guard 48)"
         "scene": summary.get("scene"),
         "resolution": summary.get("resolution"),
         "stride": summary.get("stride"),

@@ -206,6 +206,7 @@ def test_export_records_served_evaluations_of_this_checkpoint_only(tmp_path):
     obs = {"frames": 5, "tsr": 0.6, "cd_mm_mean": 9.5, "residual_median_mm": 1.5, "by_tilt": {}}
     summary = {
         "data": "data/suite_in",
+        "backend": "engine:b (refine steps 40, guard 48)",
         "scene": "broad",
         "resolution": 128,
         "stride": 4,
@@ -217,6 +218,7 @@ def test_export_records_served_evaluations_of_this_checkpoint_only(tmp_path):
     m = export_checkpoint(ckpt, tmp_path / "b", check=False, served=[good])
     entry = Manifest.read(tmp_path / "b").metrics["served_evaluation"]["suite_in"]
     assert entry["scene"] == "broad" and entry["observations"]["camera"]["tsr"] == 0.6
+    assert entry["backend"] == "engine:b (refine steps 40, guard 48)"  # how the figures were served
     assert "by_tilt" not in entry["observations"]["camera"]  # headline figures only
     assert m.anchor == "observed_median"
     other = tmp_path / "other.json"
@@ -224,6 +226,11 @@ def test_export_records_served_evaluations_of_this_checkpoint_only(tmp_path):
     with pytest.raises(ExportError, match="another checkpoint"):
         export_checkpoint(ckpt, tmp_path / "c", check=False, served=[other])
     assert export_checkpoint(ckpt, tmp_path / "d", check=False).anchor == "observed_median"
+    assert "init" not in Manifest.read(tmp_path / "d").checkpoint  # trained from scratch
+    lineage = {"file": "base.pt", "sha256": "1" * 64, "step": 12500, "saved_at": "x", "init": None}
+    tuned = save_checkpoint(tmp_path / "t.pt", model, cfg, ModelFrame(), step=2, strip=True, init=lineage)
+    export_checkpoint(tuned, tmp_path / "t", check=False)
+    assert Manifest.read(tmp_path / "t").checkpoint["init"] == lineage  # a fine-tune names its start
     fixed = save_checkpoint(
         tmp_path / "f.pt",
         build_model(small_cfg(), fit_init=False),
