@@ -36,6 +36,7 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 from parco.core.frames import ModelFrame
+from parco.core.manifest import sha256_file
 from parco.core.tube import Tube
 from parco.model.checkpoint import read_checkpoint, save_checkpoint
 from parco.model.config import ParcoConfig
@@ -95,7 +96,7 @@ def read_init(path: str | Path, cfg: ParcoConfig, frame: ModelFrame) -> dict[str
         raise ValueError(f"--init {path} was trained in another model frame than the data's: {blob['frame']}")
     facts = {
         "file": Path(path).name,
-        "sha256": hashlib.sha256(Path(path).read_bytes()).hexdigest(),
+        "sha256": sha256_file(path),
         "step": int(blob["step"]),
         "saved_at": blob.get("saved_at"),
         "init": blob.get("init"),  # the chain, when that run was itself a fine-tune

@@ -243,8 +243,6 @@ class SDFField:
         """The modulator's outputs, as decoder.onnx takes them."""
         self.params = siren.SirenParams.from_onnx(engine.manifest.siren.param_names, onnx_params)
         """The same parameters laid out for the numpy evaluator."""
-        self.refined = False
-        """Whether ``refine_to`` moved the biases (both evaluators then use the refined ones)."""
         self.feedforward_residual_mm: float | None = None
         """Median |SDF| (mm) at the refined-to frame's points before refinement."""
         self.refinement = "off"
@@ -274,9 +272,13 @@ class SDFField:
         for i, b in enumerate(p.biases):
             self.onnx_params[f"b{i}"] = b.reshape(self.onnx_params[f"b{i}"].shape)
         self.onnx_params["b_out"] = np.asarray(p.b_out, np.float32).reshape(self.onnx_params["b_out"].shape)
-        self.refined = True
         self.refinement = "applied"
         return self
+
+    @property
+    def refined(self) -> bool:
+        """Whether ``refine_to`` moved the biases (both evaluators then use the refined ones)."""
+        return self.refinement == "applied"
 
     def _topology(self, params: siren.SirenParams, resolution: int) -> tuple[int, int]:
         """(genus, components) of the zero level set of this field with other sine-MLP parameters."""
