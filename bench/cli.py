@@ -13,7 +13,7 @@ def _evaluate(args: argparse.Namespace) -> None:
         from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
 
         backend = (
-            EngineBackend(args.bundle, args.refine_steps, args.refine_guard)
+            EngineBackend(args.bundle, args.refine_steps, args.refine_guard, args.refine_fallback)
             if args.bundle
             else HttpBackend(args.url)
         )
@@ -81,6 +81,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="R",
         help="--bundle: resolution of the refinement's topology guard, 0 for none (default: the engine's)",
+    )
+    e.add_argument(
+        "--refine-fallback",
+        type=int,
+        nargs="*",
+        default=None,
+        metavar="STEPS",
+        help="--bundle: shorter refinements the guard tries before reverting, e.g. 20 10; none: revert "
+        "at once (default: the engine's)",
     )
     e.add_argument(
         "--observations",

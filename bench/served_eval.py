@@ -71,7 +71,7 @@ class Served:
     frames_used: int
     feedforward_median_mm: float | None = None
     refinement: str | None = None
-    """What test-time refinement did: "off", "applied" or "reverted"."""
+    """What test-time refinement did: "off", "applied", "shortened" or "reverted"."""
 
 
 class Refused(Exception):
@@ -92,7 +92,11 @@ class EngineBackend:
     """The bundle in the service's engine, in this process."""
 
     def __init__(
-        self, bundle_dir: str | Path, refine_steps: int | None = None, guard_resolution: int | None = None
+        self,
+        bundle_dir: str | Path,
+        refine_steps: int | None = None,
+        guard_resolution: int | None = None,
+        fallback_steps: tuple[int, ...] | None = None,
     ):
         import dataclasses
 
@@ -103,9 +107,13 @@ class EngineBackend:
             refine = dataclasses.replace(refine, steps=refine_steps)
         if guard_resolution is not None:
             refine = dataclasses.replace(refine, guard_resolution=guard_resolution)
+        if fallback_steps is not None:
+            refine = dataclasses.replace(refine, fallback_steps=tuple(fallback_steps))
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
+        if guard and refine.fallback_steps:
+            guard += f", fallback {'/'.join(map(str, sorted(refine.fallback_steps, reverse=True)))}"
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
@@ -403,7 +411,8 @@ def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, An
         "fits_share": float(np.mean([r["fits"] for r in rows])),
         "feedforward_residual_median_mm": _median([r["feedforward_residual_mm"] for r in rows]),
         "refinement": {
-            k: int(sum(r.get("refinement") == k for r in rows)) for k in ("applied", "reverted", "off")
+            k: int(sum(r.get("refinement") == k for r in rows))
+            for k in ("applied", "shortened", "reverted", "off")
         },
         "by_tilt": by_tilt,
     }

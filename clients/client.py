@@ -146,8 +146,9 @@ class MeshInfo:
     feedforward_residual_mm: float | None = None
     """The median residual before test-time refinement (None when the server did not refine)."""
     refinement: str | None = None
-    """What test-time refinement did: "off", "applied" or "reverted" (it changed the surface's genus or
-    components, so the feed-forward surface came back); None from a server that does not say."""
+    """What test-time refinement did: "off", "applied", "shortened" (a shorter refinement, as the full
+    one changed the surface's genus or components) or "reverted" (the feed-forward surface came back);
+    None from a server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:

@@ -84,6 +84,8 @@ def engine_config(settings: Settings) -> EngineConfig:
             EngineConfig.refine,
             steps=settings.refine_steps,
             guard_resolution=settings.refine_guard_resolution,
+            fallback_steps=tuple(settings.refine_fallback_steps),
+            open_ratio=settings.refine_open_ratio,
         ),
     )
 

@@ -121,11 +121,12 @@ class ObservationResidual(BaseModel):
         None,
         description="The median before test-time refinement (mm); absent when the server does not refine.",
     )
-    refinement: Literal["off", "applied", "reverted"] = Field(
+    refinement: Literal["off", "applied", "shortened", "reverted"] = Field(
         "off",
         description="What test-time refinement did: off (the server does not refine), applied (the surface "
-        "was moved onto the newest frame's points) or reverted (the refined surface had another genus or "
-        "component count than the feed-forward one, which is served instead).",
+        "was moved onto the newest frame's points), shortened (the full refinement changed the surface's "
+        "genus or components, a shorter stretch of it did not and is served) or reverted (every stretch "
+        "changed them and no hole was asked for, so the feed-forward surface is served).",
     )
 
 
@@ -191,7 +192,15 @@ class ModelInfo(BaseModel):
     refine_steps: int = Field(description="Test-time refinement steps per window (0: feed-forward only).")
     refine_guard_resolution: int = Field(
         description="Lattice resolution at which a refinement's topology is compared with the feed-forward "
-        "field's (a change reverts it); 0: no guard."
+        "field's (a change shortens or reverts it); 0: no guard."
+    )
+    refine_fallback_steps: list[int] = Field(
+        description="Shorter refinements the guard tries, longest first, before reverting."
+    )
+    refine_open_ratio: float = Field(
+        description="The guard keeps a refinement that opens the hole of a genus-0 feed-forward surface "
+        "when its median residual is at most this share of the feed-forward one (and within the alarms); "
+        "0: never."
     )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."

@@ -216,6 +216,21 @@ class Settings(BaseSettings):
         "at this resolution and the refinement is undone when their genus or component counts differ "
         "(0: no guard; else at least 8).",
     )
+    refine_fallback_steps: list[int] = Field(
+        [20, 10],
+        max_length=8,
+        description="When the guard undoes the full refinement: shorter stretches of it (steps below "
+        "refine_steps; larger ones are ignored), tried longest first; the first that passes is served "
+        "(Parco-Refinement: shortened). Empty: revert at once.",
+    )
+    refine_open_ratio: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="The guard also keeps a refinement that opens a hole in a genus-0 feed-forward surface "
+        "(no band has genus 0), as one connected surface, when it fits the newest frame within the alarms "
+        "with at most this share of the feed-forward median residual (0: any change of topology is undone).",
+    )
 
     @property
     def max_drain_bytes(self) -> int:
@@ -249,6 +264,10 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"refine_guard_resolution={self.refine_guard_resolution} must be 0 (no guard) or at least "
                 f"{MIN_RESOLUTION}"
+            )
+        if any(s < 1 for s in self.refine_fallback_steps):
+            raise ValueError(
+                f"refine_fallback_steps={self.refine_fallback_steps} must be positive step counts"
             )
         if self.idle_ttl_s > self.max_idle_ttl_s:
             raise ValueError(f"idle_ttl_s={self.idle_ttl_s} exceeds max_idle_ttl_s={self.max_idle_ttl_s}")

@@ -50,7 +50,7 @@ from parco.service.engine.errors import (
     TooFewPointsError,
     TooManyPointsError,
 )
-from parco.service.engine.refine import RefineConfig, refine
+from parco.service.engine.refine import RefineConfig, refine_path
 from parco.service.engine.timing import Timings
 
 MIN_POINTS = 16
@@ -111,10 +111,12 @@ class EngineConfig:
     residual_p90_alarm_mm: float = 8.0
     """... and so is one whose 90th-percentile residual exceeds this: a cloud that fills a volume (a
     blob of points) leaves many points off any surface even after refinement."""
-    refine: RefineConfig = RefineConfig(steps=40, reference_points=512, guard_resolution=48)
+    refine: RefineConfig = RefineConfig(
+        steps=40, reference_points=512, guard_resolution=48, fallback_steps=(20, 10), open_ratio=0.5
+    )
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
-    undone when it changes the surface's topology at 48^3 (the guard); ``RefineConfig(steps=0)``
-    serves the feed-forward field alone."""
+    shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
+    a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
 
 
 @dataclass(frozen=True)
@@ -146,7 +148,7 @@ class Residual:
     feedforward_median_mm: float | None = None
     """The same median before test-time refinement (None when the field was not refined)."""
     refinement: str = "off"
-    """What refinement did (``SDFField.refinement``): "off", "applied" or "reverted"."""
+    """What refinement did (``SDFField.refinement``): "off", "applied", "shortened" or "reverted"."""
 
     def to_dict(self) -> dict[str, Any]:
         d = {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
@@ -246,25 +248,39 @@ class SDFField:
         self.feedforward_residual_mm: float | None = None
         """Median |SDF| (mm) at the refined-to frame's points before refinement."""
         self.refinement = "off"
-        """What ``refine_to`` did: "off" (not asked to), "applied", or "reverted" (the topology guard
-        found that it changed the surface's genus or components, so the feed-forward field stays)."""
+        """What ``refine_to`` did: "off" (not asked to), "applied", "shortened" (the full refinement
+        changed the surface's genus or components, a shorter stretch of it did not), or "reverted"
+        (every stretch did, so the feed-forward field stays)."""
+        self.refine_steps = 0
+        """Refinement steps the served biases took (0: feed-forward)."""
 
     def refine_to(self, frame: PreparedFrame, timings: Timings | None = None) -> SDFField:
         """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place,
-        unless the topology guard undoes it; stages ``refine`` and ``guard`` go into ``timings``."""
+        unless the topology guard undoes it; stages ``refine`` and ``guard`` go into ``timings``.
+
+        The guard meshes the feed-forward field and the refined one at ``guard_resolution``; when
+        the refined surface does not pass (``_passes_guard``) it tries the shorter stretches of the
+        same refinement (``fallback_steps``, longest first) and keeps the first that passes
+        ("shortened"), or the feed-forward field ("reverted")."""
         cfg = self.engine.cfg.refine
         if cfg.steps <= 0 or self.refinement != "off":
             return self
         t = Timings() if timings is None else timings
+        at = (*sorted(s for s in set(cfg.fallback_steps) if 0 < s < cfg.steps), cfg.steps)
         with t.stage("refine"):
             self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
-            p = refine(self.params, frame.points, self.engine.frame.half_extent, cfg)
+            path = refine_path(self.params, frame.points, self.engine.frame.half_extent, cfg, at)
+        steps, p = at[-1], path[-1]
         if cfg.guard_resolution:
             with t.stage("guard"):
-                changed = self._topology(self.params, cfg.guard_resolution) != self._topology(
-                    p, cfg.guard_resolution
+                reference = self._topology(self.params, cfg.guard_resolution)
+                passing = (
+                    (s, q)
+                    for s, q in zip(reversed(at), reversed(path), strict=True)
+                    if self._passes_guard(q, reference, frame)
                 )
-            if changed:
+                steps, p = next(passing, (0, self.params))
+            if steps == 0:
                 self.refinement = "reverted"
                 return self
         self.params = p
@@ -272,13 +288,37 @@ class SDFField:
         for i, b in enumerate(p.biases):
             self.onnx_params[f"b{i}"] = b.reshape(self.onnx_params[f"b{i}"].shape)
         self.onnx_params["b_out"] = np.asarray(p.b_out, np.float32).reshape(self.onnx_params["b_out"].shape)
-        self.refinement = "applied"
+        self.refine_steps = steps
+        self.refinement = "applied" if steps == cfg.steps else "shortened"
         return self
 
     @property
     def refined(self) -> bool:
         """Whether ``refine_to`` moved the biases (both evaluators then use the refined ones)."""
-        return self.refinement == "applied"
+        return self.refine_steps > 0
+
+    def _passes_guard(
+        self, params: siren.SirenParams, reference: tuple[int, int], frame: PreparedFrame
+    ) -> bool:
+        """Whether refined parameters may be served: their surface has the feed-forward (genus,
+        components) ``reference``, or it opens the hole of a feed-forward surface that has none
+        (genus 0 -> one connected surface of genus >= 1, as a band is) and that opening is what the
+        points ask for: the refined field fits them within the alarms and its median residual is at
+        most ``open_ratio`` of the feed-forward one."""
+        cfg = self.engine.cfg
+        genus, components = self._topology(params, cfg.refine.guard_resolution)
+        if (genus, components) == reference:
+            return True
+        if not (cfg.refine.open_ratio > 0 and reference[0] == 0 and genus >= 1 and components == 1):
+            return False
+        d = np.abs(siren.evaluate(self.engine.pool, params, frame.points, cfg.block)).astype(np.float64)
+        d *= self.engine.frame.scale * 1000.0
+        med, p90 = float(np.median(d)), float(np.percentile(d, 90))
+        return (
+            med <= cfg.residual_alarm_mm
+            and p90 <= cfg.residual_p90_alarm_mm
+            and med <= cfg.refine.open_ratio * (self.feedforward_residual_mm or 0.0)
+        )
 
     def _topology(self, params: siren.SirenParams, resolution: int) -> tuple[int, int]:
         """(genus, components) of the zero level set of this field with other sine-MLP parameters."""

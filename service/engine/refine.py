@@ -16,6 +16,7 @@ sine MLP with respect to its biases, in numpy. Everything is deterministic given
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -45,6 +46,14 @@ class RefineConfig:
     """Topology guard (``SDFField.refine_to``): mesh the feed-forward and the refined field at this
     resolution and keep the refinement only if both surfaces have the same genus and components
     (refinement is meant to move the surface onto the points, not to open or close a hole); 0: off."""
+    fallback_steps: tuple[int, ...] = ()
+    """When the guard undoes the full refinement: shorter stretches of the same refinement (step
+    counts below ``steps``), tried longest first; the first whose surface passes the guard is kept."""
+    open_ratio: float = 0.0
+    """The guard also passes a refinement that gives a feed-forward surface without a hole (genus 0,
+    which no band has) one, as a single connected surface, when the refined field fits the newest
+    frame within the engine's residual alarms and its median residual is at most this share of the
+    feed-forward one: the points ask for the hole. 0: any change of topology is undone."""
 
 
 def _forward(p: SirenParams, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -74,13 +83,24 @@ def _bias_grads(p: SirenParams, cos: list[np.ndarray], coef: np.ndarray) -> list
 
 def refine(p: SirenParams, observed: np.ndarray, half_extent: float, cfg: RefineConfig) -> SirenParams:
     """The window's parameters with refined biases (``cfg.steps`` Adam steps), or ``p`` unchanged."""
+    return refine_path(p, observed, half_extent, cfg, (cfg.steps,))[-1]
+
+
+def refine_path(
+    p: SirenParams, observed: np.ndarray, half_extent: float, cfg: RefineConfig, at: tuple[int, ...]
+) -> list[SirenParams]:
+    """The parameters after each step count in ``at`` (ascending, at most ``cfg.steps``) of one
+    refinement: points along the same path, so a shorter stretch costs nothing extra. Every entry is
+    ``p`` itself when there is nothing to refine."""
+    if any(b <= a for a, b in itertools.pairwise(at)) or (at and (at[0] < 0 or at[-1] > cfg.steps)):
+        raise ValueError(f"step counts {at} must ascend within 0..{cfg.steps}")
     if cfg.steps <= 0 or not len(observed):
-        return p
+        return [p] * len(at)
     x = np.ascontiguousarray(observed, np.float32)
     f0, _ = _forward(p, x)
     x = x[np.abs(f0) <= cfg.trim]
     if len(x) < 8:
-        return p  # nothing the field is near: leave it (the residual reports the miss)
+        return [p] * len(at)  # nothing the field is near: leave it (the residual reports the miss)
     rng = np.random.default_rng(cfg.seed)
     y = rng.uniform(-half_extent, half_extent, (cfg.reference_points, 3)).astype(np.float32)
     xy = np.concatenate([x, y])  # one batch through the MLP per step
@@ -91,7 +111,8 @@ def refine(p: SirenParams, observed: np.ndarray, half_extent: float, cfg: Refine
     v = [np.zeros_like(q) for q in params]
     b1, b2, eps = 0.9, 0.999, 1e-12
     cur = p
-    for t in range(1, cfg.steps + 1):
+    out = [p] * sum(1 for a in at if a == 0)
+    for t in range(1, at[-1] + 1 if at else 1):
         f, cos = _forward(cur, xy)
         coef = np.empty(len(xy), np.float32)
         coef[:n] = np.clip(f[:n] / cfg.delta, -1.0, 1.0) / n  # d/df of the mean Huber term (/ delta)
@@ -106,4 +127,6 @@ def refine(p: SirenParams, observed: np.ndarray, half_extent: float, cfg: Refine
             biases=tuple(np.ascontiguousarray(q, np.float32) for q in params[:-1]),
             b_out=np.float32(params[-1][0]),
         )
-    return cur
+        if t in at:
+            out.append(cur)
+    return out

@@ -40,8 +40,9 @@ OBSERVATION_HEADERS = {
     "Parco-Observation-Residual-P90-Mm": "90th percentile of the same (mm).",
     "Parco-Observation-Residual-Feedforward-Mm": "The median before test-time refinement (mm; absent when "
     "the server does not refine).",
-    "Parco-Refinement": "What test-time refinement did: off, applied, or reverted (it changed the surface's "
-    "genus or components, so the feed-forward surface is served).",
+    "Parco-Refinement": "What test-time refinement did: off, applied, shortened (the full refinement changed "
+    "the surface's genus or components, a shorter one did not) or reverted (every stretch changed them, "
+    "so the feed-forward surface is served).",
     "Parco-Observation-Fit": "false when the median residual exceeds the server's residual_alarm_mm "
     "(e.g. a cloud that is not a band), else true.",
     "Parco-Domain-Center": "x,y,z meters: the centre of the model domain used (it follows the band for "

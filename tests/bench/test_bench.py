@@ -45,7 +45,7 @@ def test_bench_reports_every_part(tmp_path):
     # The default engine guards its refinement: the stage is timed and its cost measured beside it.
     assert e["stages"]["guard"] > 0 and e["guard_resolution"] == 48
     assert e["without_guard_seconds"] > 0 and e["guard_ratio"] == e["seconds"] / e["without_guard_seconds"]
-    assert e["refinement"] in ("applied", "reverted")
+    assert e["refinement"] in ("applied", "shortened", "reverted")
     # The meshing targets are stated at R = 128 and 256 only, which this small run does not mesh.
     assert set(r["targets"]) == {"ingest_independent_of_T", "decoder_share_of_sgemm_peak"}
     assert all(isinstance(t["met"], bool) for t in r["targets"].values())

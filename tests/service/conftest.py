@@ -8,6 +8,7 @@ Torch builds the bundle here, in the test process; the server code under test ne
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import socket
 import subprocess
@@ -59,7 +60,10 @@ def service_bundle(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def service_engine(service_bundle) -> Iterator[Engine]:
-    e = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1))
+    # The small model's refinements are undone by the guard; the shorter refinements it tries first
+    # (tested in test_refine.py) would triple the guard's time in every request of the API tests.
+    refine = dataclasses.replace(EngineConfig.refine, fallback_steps=())
+    e = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1, refine=refine))
     yield e
     e.close()
 

@@ -129,6 +129,17 @@ def test_serve_flags_cover_every_setting_and_beat_the_environment(monkeypatch, c
     with pytest.raises(ValidationError, match="refine_guard_resolution=4 must be 0"):
         Settings(refine_guard_resolution=4)
     assert Settings(refine_guard_resolution=0).refine_guard_resolution == 0
+    with pytest.raises(ValidationError, match=r"refine_fallback_steps=\[0\] must be positive"):
+        Settings(refine_fallback_steps=[0])
+    with pytest.raises(ValidationError, match="refine_open_ratio"):
+        Settings(refine_open_ratio=1.5)
+    s = settings_from_args(
+        p.parse_args(["serve", "--refine-fallback-steps", "[30, 5]", "--refine-open-ratio", "0"])
+    )
+    assert (s.refine_fallback_steps, s.refine_open_ratio) == ([30, 5], 0.0)
+    monkeypatch.setenv("PARCO_REFINE_FALLBACK_STEPS", "[]")
+    assert Settings().refine_fallback_steps == []
+    monkeypatch.delenv("PARCO_REFINE_FALLBACK_STEPS")
     monkeypatch.setenv("PARCO_WORKERS", "0")
     with pytest.raises(ValidationError, match="workers"):
         Settings()

@@ -90,7 +90,11 @@ def test_a_cloud_sent_in_the_sensor_frame_gives_the_world_clouds_surface(
     pose, other = rigid(), rigid(-1.1, (1.0, 0.2, 0.1), (-0.2, 0.4, 0.05))
     world = band_clouds[:3]
     q = queries()
-    with live_server(engine=engine) as srv, ParcoClient(srv.url) as c, httpx.Client(base_url=srv.url) as http:
+    with (
+        live_server(engine=engine) as srv,
+        ParcoClient(srv.url) as c,
+        httpx.Client(base_url=srv.url, timeout=60) as http,
+    ):
         cases = []  # (session, [(cloud the server receives, its pose)])
         # the client (float32 .npy): the session's default pose, overridden for the last frame
         s = c.create_session(sensor_pose=pose)
@@ -186,7 +190,12 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         assert info.residual_p90_mm >= info.residual_median_mm > 0
         assert info.fits is (info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm)
         assert info.center == center
-        assert info.refinement == expected.refinement and info.refinement in ("applied", "reverted", "off")
+        assert info.refinement == expected.refinement and info.refinement in (
+            "applied",
+            "shortened",
+            "reverted",
+            "off",
+        )
 
         answers = [
             http.get(f"{path}/mesh", params={"resolution": 16, "format": "ply"}),
@@ -249,6 +258,8 @@ def test_model_info_and_session_info_report_the_frame(server, band_clouds):
     with ParcoClient(server.url) as c:
         m = c.model()
         assert m["anchor"] == "fixed" and m["residual_alarm_mm"] == 5.0 and m["reanchor_m"] == 0.01
+        assert (m["refine_fallback_steps"], m["refine_open_ratio"]) == ([], 0.5)  # the fixture's engine
+        assert (EngineConfig.refine.fallback_steps, Settings().refine_fallback_steps) == ((20, 10), [20, 10])
         with c.create_session() as s:
             info = s.info()
             assert (info.center_mode, info.reanchors, info.sensor_pose) == ("fixed", 0, None)
@@ -268,11 +279,14 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
     monkeypatch.setenv("PARCO_REANCHOR_M", "0.03")
     monkeypatch.setenv("PARCO_RESIDUAL_P90_ALARM_MM", "6")
     monkeypatch.setenv("PARCO_REFINE_STEPS", "7")
+    monkeypatch.setenv("PARCO_REFINE_FALLBACK_STEPS", "[3]")
+    monkeypatch.setenv("PARCO_REFINE_OPEN_RATIO", "0.25")
     cfg = engine_config(Settings())
     assert (cfg.residual_alarm_mm, cfg.reanchor_m) == (2.5, 0.03)
     assert (cfg.residual_p90_alarm_mm, cfg.refine.steps) == (6.0, 7)
-    monkeypatch.delenv("PARCO_RESIDUAL_P90_ALARM_MM")
-    monkeypatch.delenv("PARCO_REFINE_STEPS")
+    assert (cfg.refine.fallback_steps, cfg.refine.open_ratio) == ((3,), 0.25)
+    for name in ("RESIDUAL_P90_ALARM_MM", "REFINE_STEPS", "REFINE_FALLBACK_STEPS", "REFINE_OPEN_RATIO"):
+        monkeypatch.delenv("PARCO_" + name)
     with pytest.raises(ValueError, match="residual_alarm_mm"):
         Settings(residual_alarm_mm=0)
     monkeypatch.delenv("PARCO_RESIDUAL_ALARM_MM")

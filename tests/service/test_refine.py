@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from parco.service.engine import Engine, EngineConfig
-from parco.service.engine.refine import RefineConfig, _bias_grads, _forward, refine
+from parco.service.engine.refine import RefineConfig, _bias_grads, _forward, refine, refine_path
 
 
 @pytest.fixture(scope="module")
@@ -58,6 +58,16 @@ def test_refinement_pulls_the_surface_onto_the_points_and_keeps_the_rest(window)
     np.testing.assert_array_equal(refine(p, frame.points, 1.6, cfg).biases[0], q.biases[0])
     assert refine(p, frame.points, 1.6, RefineConfig(steps=0)) is p
     assert refine(p, frame.points, 1.6, dataclasses.replace(cfg, trim=0.0)) is p
+    # A path's points are the shorter refinements themselves, and its last is the full one.
+    path = refine_path(p, frame.points, 1.6, cfg, (0, 10, 40))
+    assert path[0] is p
+    np.testing.assert_array_equal(path[2].biases[0], q.biases[0])
+    ten = refine(p, frame.points, 1.6, dataclasses.replace(cfg, steps=10))
+    np.testing.assert_array_equal(path[1].biases[-1], ten.biases[-1])
+    assert path[1].b_out == ten.b_out
+    for bad in ((10, 10), (20, 10), (10, 41), (-1, 10)):
+        with pytest.raises(ValueError, match="must ascend"):
+            refine_path(p, frame.points, 1.6, cfg, bad)
 
 
 def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
@@ -74,15 +84,21 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
             "plain": RefineConfig(steps=0),
             "guarded": guarded,
             "unguarded": dataclasses.replace(guarded, guard_resolution=0),
+            "fallback": dataclasses.replace(guarded, fallback_steps=(3, 1)),
         }.items()
     }
     try:
         ff = engines["plain"].reconstruct(clouds, resolution=24)
         assert ff.residual.refinement == "off" and ff.mesh.topology.components >= 1
         shift = {"by": 1e-4}  # model units added to the field by the patched refinement below
-        monkeypatch.setattr(
-            engine_module, "refine", lambda p, *a: dataclasses.replace(p, b_out=p.b_out + shift["by"])
-        )
+        tried: list[tuple[int, ...]] = []
+
+        def shifted_path(p, observed, half_extent, cfg, at):
+            # Step s of the patched refinement adds shift["by"] * s / cfg.steps to the field.
+            tried.append(at)
+            return [dataclasses.replace(p, b_out=p.b_out + shift["by"] * s / cfg.steps) for s in at]
+
+        monkeypatch.setattr(engine_module, "refine_path", shifted_path)
         # A refinement that moves the surface without changing its topology is kept.
         kept = engines["guarded"].reconstruct(clouds, resolution=24)
         assert kept.residual.refinement == "applied"
@@ -104,6 +120,33 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
             stream.add_frame(cl)
         f = stream.field()
         assert f.refinement == "reverted" and not f.refined and stream.field() is f
+        # With fallback steps the guard tries the shorter stretches, longest first, before reverting.
+        fallback = engines["fallback"]
+        shift["by"] = 10.0
+        tried.clear()
+        assert fallback.reconstruct(clouds, resolution=24).residual.refinement == "reverted"
+        assert tried == [(1, 3, 5)]  # one path: the shorter stretches cost no extra steps
+        # A full refinement that passes is kept whole.
+        shift["by"] = 1e-4
+        assert fallback.reconstruct(clouds, resolution=24).residual.refinement == "applied"
+        # One whose full length empties the field but whose shorter stretches only move the surface.
+
+        def empties_at_full(p, observed, half_extent, cfg, at):
+            return [
+                dataclasses.replace(p, b_out=p.b_out + (10.0 if s == cfg.steps else 2e-5 * s)) for s in at
+            ]
+
+        monkeypatch.setattr(engine_module, "refine_path", empties_at_full)
+        short = fallback.reconstruct(clouds, resolution=24)
+        assert short.residual.refinement == "shortened"
+        assert short.mesh.topology.genus == ff.mesh.topology.genus and not short.mesh.is_empty
+        assert not np.array_equal(short.mesh.vertices, ff.mesh.vertices)  # the 3-step field, moved
+        stream = fallback.stream(window=3)
+        for cl in clouds:
+            stream.add_frame(cl)
+        g = stream.field()
+        assert g.refinement == "shortened" and g.refined and g.refine_steps == 3
+        np.testing.assert_array_equal(stream.mesh(24).mesh.vertices, short.mesh.vertices)
     finally:
         for e in engines.values():
             e.close()
@@ -135,3 +178,48 @@ def test_engine_refines_once_per_window_and_both_backends_agree(service_bundle, 
     finally:
         for e in (plain, refined, ort):
             e.close()
+
+
+def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle, band_clouds, monkeypatch):
+    """A feed-forward surface without a hole (genus 0: no band has one) may be given one by the
+    refinement, as one connected surface, when the refined field explains the points: within the
+    alarms, and at most ``open_ratio`` of the feed-forward residual. Closing a hole never passes."""
+    import parco.service.engine.engine as engine_module
+
+    cfg = EngineConfig(
+        workers=1,
+        encoder_threads=1,
+        residual_alarm_mm=1e6,  # every field "fits": what is under test is the topology rule
+        residual_p90_alarm_mm=1e6,
+        refine=RefineConfig(steps=5, reference_points=64, guard_resolution=24, open_ratio=0.5),
+    )
+    e = Engine.load(service_bundle, cfg)
+    try:
+        frames = e.prepare_window(band_clouds[:3])
+        field = e.field(e.aggregate(np.stack([e.encode_prepared(f) for f in frames])))
+        frame = frames[-1]
+        ff_mm = e.residual(field, frame).median_mm
+        topology = {"refined": (1, 1)}
+        monkeypatch.setattr(engine_module.SDFField, "_topology", lambda self, p, r: topology["refined"])
+        q = field.params  # its residual is the feed-forward one: the ratio decides
+
+        def passes(reference, ff_residual_mm, refined=(1, 1)):
+            topology["refined"] = refined
+            field.feedforward_residual_mm = ff_residual_mm
+            return field._passes_guard(q, reference, frame)
+
+        assert passes((0, 1), ff_residual_mm=3 * ff_mm)  # opens a hole, explains the points 3x better
+        assert not passes((0, 1), ff_residual_mm=1.5 * ff_mm)  # only 1.5x better: not asked for
+        assert not passes((0, 1), 3 * ff_mm, refined=(1, 2))  # a hole, but in two pieces
+        assert not passes((0, 1), 3 * ff_mm, refined=(0, 2))  # no hole either way
+        assert not passes((1, 1), 3 * ff_mm, refined=(0, 1))  # closes the hole
+        assert not passes((1, 1), 3 * ff_mm, refined=(2, 1))  # adds a handle
+        assert passes((2, 1), ff_residual_mm=0.0, refined=(2, 1))  # unchanged always passes
+        # Within the alarms only: a blob's points stay far from any surface after refinement.
+        e.cfg = dataclasses.replace(cfg, residual_p90_alarm_mm=0.0)
+        assert not passes((0, 1), ff_residual_mm=3 * ff_mm)
+        # open_ratio 0: any change of topology is undone.
+        e.cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, open_ratio=0.0))
+        assert not passes((0, 1), ff_residual_mm=3 * ff_mm)
+    finally:
+        e.close()

@@ -17,6 +17,7 @@ REFINEMENTS = {
     "off": _pb.REFINEMENT_OFF,
     "applied": _pb.REFINEMENT_APPLIED,
     "reverted": _pb.REFINEMENT_REVERTED,
+    "shortened": _pb.REFINEMENT_SHORTENED,
 }
 """Test-time refinement outcome (as HTTP's ``Parco-Refinement`` header) -> ``Refinement``."""
 

@@ -26,6 +26,7 @@ class Refinement(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     REFINEMENT_OFF: _ClassVar[Refinement]
     REFINEMENT_APPLIED: _ClassVar[Refinement]
     REFINEMENT_REVERTED: _ClassVar[Refinement]
+    REFINEMENT_SHORTENED: _ClassVar[Refinement]
 MESH_FORMAT_UNSPECIFIED: MeshFormat
 MESH_FORMAT_GLB: MeshFormat
 MESH_FORMAT_PLY: MeshFormat
@@ -37,6 +38,7 @@ REFINEMENT_UNSPECIFIED: Refinement
 REFINEMENT_OFF: Refinement
 REFINEMENT_APPLIED: Refinement
 REFINEMENT_REVERTED: Refinement
+REFINEMENT_SHORTENED: Refinement
 
 class PointCloud(_message.Message):
     __slots__ = ("data", "shape")
