@@ -13,7 +13,13 @@ def _evaluate(args: argparse.Namespace) -> None:
         from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
 
         backend = (
-            EngineBackend(args.bundle, args.refine_steps, args.refine_guard, args.refine_fallback)
+            EngineBackend(
+                args.bundle,
+                args.refine_steps,
+                args.refine_guard,
+                args.refine_fallback,
+                args.refine_open_ratio,
+            )
             if args.bundle
             else HttpBackend(args.url)
         )
@@ -90,6 +96,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="STEPS",
         help="--bundle: shorter refinements the guard tries before reverting, e.g. 20 10; none: revert "
         "at once (default: the engine's)",
+    )
+    e.add_argument(
+        "--refine-open-ratio",
+        type=float,
+        default=None,
+        metavar="RATIO",
+        help="--bundle: the guard keeps a refinement that opens a genus-0 surface's hole when its median "
+        "residual is at most RATIO of the feed-forward one; 0: never (default: the engine's)",
     )
     e.add_argument(
         "--observations",

@@ -97,6 +97,7 @@ class EngineBackend:
         refine_steps: int | None = None,
         guard_resolution: int | None = None,
         fallback_steps: tuple[int, ...] | None = None,
+        open_ratio: float | None = None,
     ):
         import dataclasses
 
@@ -109,11 +110,15 @@ class EngineBackend:
             refine = dataclasses.replace(refine, guard_resolution=guard_resolution)
         if fallback_steps is not None:
             refine = dataclasses.replace(refine, fallback_steps=tuple(fallback_steps))
+        if open_ratio is not None:
+            refine = dataclasses.replace(refine, open_ratio=open_ratio)
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
         if guard and refine.fallback_steps:
             guard += f", fallback {'/'.join(map(str, sorted(refine.fallback_steps, reverse=True)))}"
+        if guard and refine.open_ratio:
+            guard += f", open {refine.open_ratio:g}"
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
