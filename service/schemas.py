@@ -198,9 +198,9 @@ class ModelInfo(BaseModel):
         description="Shorter refinements the guard tries, longest first, before reverting."
     )
     refine_open_ratio: float = Field(
-        description="The guard keeps a refinement that opens the hole of a genus-0 feed-forward surface "
-        "when its median residual is at most this share of the feed-forward one (and within the alarms); "
-        "0: never."
+        description="The guard keeps a refinement that gives a genus-0 feed-forward surface the ring's hole "
+        "(genus 1) when its median residual is at most this share of the feed-forward one (and within the "
+        "alarms); 0: never."
     )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."

@@ -227,9 +227,10 @@ class Settings(BaseSettings):
         0.5,
         ge=0,
         le=1,
-        description="The guard also keeps a refinement that opens a hole in a genus-0 feed-forward surface "
-        "(no band has genus 0), as one connected surface, when it fits the newest frame within the alarms "
-        "with at most this share of the feed-forward median residual (0: any change of topology is undone).",
+        description="The guard also keeps a refinement that gives a genus-0 feed-forward surface (no band "
+        "has genus 0) the ring's hole (genus 1, one connected surface) when it fits the newest frame "
+        "within the alarms with at most this share of the feed-forward median residual (0: any change "
+        "of topology is undone).",
     )
 
     @property

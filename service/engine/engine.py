@@ -301,15 +301,16 @@ class SDFField:
         self, params: siren.SirenParams, reference: tuple[int, int], frame: PreparedFrame
     ) -> bool:
         """Whether refined parameters may be served: their surface has the feed-forward (genus,
-        components) ``reference``, or it opens the hole of a feed-forward surface that has none
-        (genus 0 -> one connected surface of genus >= 1, as a band is) and that opening is what the
+        components) ``reference``, or it opens the ring's hole in a feed-forward surface that has none
+        (genus 0 -> one connected surface of genus 1, as a band is) and that opening is what the
         points ask for: the refined field fits them within the alarms and its median residual is at
-        most ``open_ratio`` of the feed-forward one."""
+        most ``open_ratio`` of the feed-forward one. (Not genus 2 or more in one go: that is how
+        refinement wraps surfaces around clouds that are not bands, a blob or a box of points.)"""
         cfg = self.engine.cfg
         genus, components = self._topology(params, cfg.refine.guard_resolution)
         if (genus, components) == reference:
             return True
-        if not (cfg.refine.open_ratio > 0 and reference[0] == 0 and genus >= 1 and components == 1):
+        if not (cfg.refine.open_ratio > 0 and reference[0] == 0 and genus == 1 and components == 1):
             return False
         d = np.abs(siren.evaluate(self.engine.pool, params, frame.points, cfg.block)).astype(np.float64)
         d *= self.engine.frame.scale * 1000.0

@@ -51,9 +51,9 @@ class RefineConfig:
     counts below ``steps``), tried longest first; the first whose surface passes the guard is kept."""
     open_ratio: float = 0.0
     """The guard also passes a refinement that gives a feed-forward surface without a hole (genus 0,
-    which no band has) one, as a single connected surface, when the refined field fits the newest
-    frame within the engine's residual alarms and its median residual is at most this share of the
-    feed-forward one: the points ask for the hole. 0: any change of topology is undone."""
+    which no band has) the ring's one hole (genus 1, one connected surface), when the refined field
+    fits the newest frame within the engine's residual alarms and its median residual is at most this
+    share of the feed-forward one: the points ask for the hole. 0: any change of topology is undone."""
 
 
 def _forward(p: SirenParams, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:

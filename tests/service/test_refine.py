@@ -181,8 +181,8 @@ def test_engine_refines_once_per_window_and_both_backends_agree(service_bundle, 
 
 
 def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle, band_clouds, monkeypatch):
-    """A feed-forward surface without a hole (genus 0: no band has one) may be given one by the
-    refinement, as one connected surface, when the refined field explains the points: within the
+    """A feed-forward surface without a hole (genus 0: no band has one) may be given the ring's hole
+    by the refinement (genus 1, one connected surface), when the refined field explains the points: within the
     alarms, and at most ``open_ratio`` of the feed-forward residual. Closing a hole never passes."""
     import parco.service.engine.engine as engine_module
 
@@ -211,6 +211,7 @@ def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle
         assert passes((0, 1), ff_residual_mm=3 * ff_mm)  # opens a hole, explains the points 3x better
         assert not passes((0, 1), ff_residual_mm=1.5 * ff_mm)  # only 1.5x better: not asked for
         assert not passes((0, 1), 3 * ff_mm, refined=(1, 2))  # a hole, but in two pieces
+        assert not passes((0, 1), 3 * ff_mm, refined=(2, 1))  # two holes at once: not a ring
         assert not passes((0, 1), 3 * ff_mm, refined=(0, 2))  # no hole either way
         assert not passes((1, 1), 3 * ff_mm, refined=(0, 1))  # closes the hole
         assert not passes((1, 1), 3 * ff_mm, refined=(2, 1))  # adds a handle
