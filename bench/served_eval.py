@@ -115,8 +115,8 @@ class EngineBackend:
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
-        if guard and refine.fallback_steps:
-            guard += f", fallback {'/'.join(map(str, sorted(refine.fallback_steps, reverse=True)))}"
+        if guard and refine.shorter_steps:
+            guard += f", fallback {'/'.join(map(str, refine.shorter_steps))}"
         if guard and refine.open_ratio:
             guard += f", open {refine.open_ratio:g}"
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard})"

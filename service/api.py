@@ -165,10 +165,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         residual_p90_alarm_mm=engine.cfg.residual_p90_alarm_mm,
         refine_steps=engine.cfg.refine.steps,
         refine_guard_resolution=engine.cfg.refine.guard_resolution,
-        refine_fallback_steps=sorted(
-            (s for s in set(engine.cfg.refine.fallback_steps) if 0 < s < engine.cfg.refine.steps),
-            reverse=True,
-        ),
+        refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,
         reanchor_m=engine.cfg.reanchor_m,
         opset=m.opset,

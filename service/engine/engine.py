@@ -266,7 +266,7 @@ class SDFField:
         if cfg.steps <= 0 or self.refinement != "off":
             return self
         t = Timings() if timings is None else timings
-        at = (*sorted(s for s in set(cfg.fallback_steps) if 0 < s < cfg.steps), cfg.steps)
+        at = (*reversed(cfg.shorter_steps), cfg.steps)
         with t.stage("refine"):
             self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
             path = refine_path(self.params, frame.points, self.engine.frame.half_extent, cfg, at)
@@ -312,14 +312,8 @@ class SDFField:
             return True
         if not (cfg.refine.open_ratio > 0 and reference[0] == 0 and genus == 1 and components == 1):
             return False
-        d = np.abs(siren.evaluate(self.engine.pool, params, frame.points, cfg.block)).astype(np.float64)
-        d *= self.engine.frame.scale * 1000.0
-        med, p90 = float(np.median(d)), float(np.percentile(d, 90))
-        return (
-            med <= cfg.residual_alarm_mm
-            and p90 <= cfg.residual_p90_alarm_mm
-            and med <= cfg.refine.open_ratio * (self.feedforward_residual_mm or 0.0)
-        )
+        r = self.engine.residual(self, frame, params)
+        return r.fits and r.median_mm <= cfg.refine.open_ratio * (self.feedforward_residual_mm or 0.0)
 
     def _topology(self, params: siren.SirenParams, resolution: int) -> tuple[int, int]:
         """(genus, components) of the zero level set of this field with other sine-MLP parameters."""
@@ -549,9 +543,17 @@ class Engine:
             center=tuple(float(v) for v in c),
         )
 
-    def residual(self, sdf_field: SDFField, frame: PreparedFrame) -> Residual:
-        """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre)."""
-        d = np.abs(sdf_field.sdf(frame.points)).astype(np.float64) * self.frame.scale * 1000.0
+    def residual(
+        self, sdf_field: SDFField, frame: PreparedFrame, params: siren.SirenParams | None = None
+    ) -> Residual:
+        """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre);
+        ``params``: other sine-MLP parameters for that field (numpy evaluator), as the guard weighs."""
+        f = (
+            sdf_field.sdf(frame.points)
+            if params is None
+            else siren.evaluate(self.pool, params, frame.points, self.cfg.block)
+        )
+        d = np.abs(f).astype(np.float64) * self.frame.scale * 1000.0
         med, p90 = float(np.median(d)), float(np.percentile(d, 90))
         return Residual(
             median_mm=med,

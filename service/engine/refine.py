@@ -55,6 +55,11 @@ class RefineConfig:
     fits the newest frame within the engine's residual alarms and its median residual is at most this
     share of the feed-forward one: the points ask for the hole. 0: any change of topology is undone."""
 
+    @property
+    def shorter_steps(self) -> tuple[int, ...]:
+        """The ``fallback_steps`` the guard tries, longest first: distinct, and between 0 and ``steps``."""
+        return tuple(sorted({s for s in self.fallback_steps if 0 < s < self.steps}, reverse=True))
+
 
 def _forward(p: SirenParams, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
     """f(x) (N,) and the cosines of every sine layer's pre-activation (for the reverse pass)."""
@@ -111,7 +116,7 @@ def refine_path(
     v = [np.zeros_like(q) for q in params]
     b1, b2, eps = 0.9, 0.999, 1e-12
     cur = p
-    out = [p] * sum(1 for a in at if a == 0)
+    out = [p] if at and at[0] == 0 else []
     for t in range(1, at[-1] + 1 if at else 1):
         f, cos = _forward(cur, xy)
         coef = np.empty(len(xy), np.float32)
