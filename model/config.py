@@ -188,6 +188,10 @@ class DataConfig:
     chord_share: float = 0.0
     """Ours: share of the off-surface queries placed on chords between random centerline points (the
     ring's hole, gaps between strands; ``losses.sample_chords``). Needs the exact SDF to be useful."""
+    gap_share: float = 0.0
+    """Ours: share of those chord queries drawn between centerline points close in space but far
+    along the band (the gaps between nearly touching strands, where twists and contacts decide the
+    genus; ``losses.sample_gap_chords``); the rest are uniform pairs."""
     augment_rotate: bool = False
     """Training only: turn each window by a random angle about the vertical axis (ours, not the paper's)."""
     augment_mirror: bool = False
@@ -287,6 +291,9 @@ class ParcoConfig:
             errors.append(f"data.min_window={d.min_window} must be in [1, data.window={d.window}]")
         if d.window > a.max_window:
             errors.append(f"data.window={d.window} exceeds aggregator.max_window={a.max_window}")
+        for name in ("chord_share", "gap_share", "camera_share"):
+            if not 0.0 <= getattr(d, name) <= 1.0:
+                errors.append(f"data.{name}={getattr(d, name)} must be in [0, 1]")
         if e.k > d.points_per_frame:
             errors.append(f"encoder.k={e.k} exceeds data.points_per_frame={d.points_per_frame}")
         if self.encoder.code_dim % self.aggregator.n_heads:

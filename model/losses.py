@@ -155,3 +155,40 @@ def sample_chords(
     b = torch.gather(c, 1, j.unsqueeze(-1).expand(-1, -1, 3))
     x = a + t * (b - a) + torch.randn(B, n, 3, generator=generator, device=dev) * near_std
     return x.to(centerline.device)
+
+
+def sample_gap_chords(
+    centerline: torch.Tensor,
+    n: int,
+    near_std: float,
+    generator: torch.Generator | None = None,
+    min_separation: float = 1 / 6,
+    scale: float = 0.15,
+) -> torch.Tensor:
+    """(B, M, 3) closed centerlines -> (B, n, 3) queries on chords between pairs of centerline points
+    that are close in space but far apart along the band (plus N(0, near_std^2) noise).
+
+    Uniform pairs (``sample_chords``) mostly span the ring's hole; the gap between two strands that
+    nearly touch (a twist's crossing, a fold, a pressed contact) is where most genus errors are made,
+    and only a few uniform pairs cross it. Here a pair (i, j) whose cyclic index separation is at
+    least ``min_separation`` of the loop is drawn with probability proportional to
+    exp(-|c_i - c_j| / scale) (``scale`` in model units), so the closest distant strands dominate.
+    Sampled on the generator's device, returned on ``centerline``'s device.
+    """
+    B, M, _ = centerline.shape
+    dev = generator.device if generator is not None else torch.device("cpu")
+    c = centerline.to(dev)
+    k = torch.arange(M, device=dev)
+    sep = (k[:, None] - k[None, :]).abs()
+    sep = torch.minimum(sep, M - sep)
+    allowed = sep >= max(1, round(min_separation * M))
+    d = torch.cdist(c, c)  # (B, M, M)
+    logits = (-(d - d.masked_fill(~allowed, float("inf")).amin(dim=(1, 2), keepdim=True)) / scale)
+    w = torch.exp(logits.masked_fill(~allowed, float("-inf"))).reshape(B, M * M)
+    pair = torch.multinomial(w, n, replacement=True, generator=generator)  # (B, n)
+    i, j = pair // M, pair % M
+    t = torch.rand(B, n, 1, generator=generator, device=dev)
+    a = torch.gather(c, 1, i.unsqueeze(-1).expand(-1, -1, 3))
+    b = torch.gather(c, 1, j.unsqueeze(-1).expand(-1, -1, 3))
+    x = a + t * (b - a) + torch.randn(B, n, 3, generator=generator, device=dev) * near_std
+    return x.to(centerline.device)

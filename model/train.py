@@ -42,7 +42,7 @@ from parco.model.checkpoint import read_checkpoint, save_checkpoint
 from parco.model.config import ParcoConfig
 from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowConfig, WindowDataset
-from parco.model.losses import sample_chords, sample_offsurface, sdf_losses
+from parco.model.losses import sample_chords, sample_gap_chords, sample_offsurface, sdf_losses
 from parco.model.network import build_model, count_parameters
 
 # Settings a resumed run may change: how long it runs, how often it reports, where it runs.
@@ -242,7 +242,11 @@ def add_queries(
         batch["surface_points"], d.offsurface_points - n_chord, h, d.near_std, gen
     )
     if n_chord:
-        chords = sample_chords(batch["centerline"], n_chord, d.near_std, gen)
+        n_gap = round(d.gap_share * n_chord)
+        chords = sample_chords(batch["centerline"], n_chord - n_gap, d.near_std, gen)
+        if n_gap:
+            gaps = sample_gap_chords(batch["centerline"], n_gap, d.near_std, gen)
+            chords = torch.cat([chords, gaps], dim=1)
         chords = chords.clamp(-h, h)
         batch["offsurface"] = torch.cat([batch["offsurface"], chords], dim=1)
     if cfg.loss.lambda_sdf > 0:

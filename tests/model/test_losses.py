@@ -237,3 +237,59 @@ def test_training_queries_include_chords_with_exact_sdf():
     chords = out["offsurface"][0, -16:]  # the last quarter
     assert (chords[:, :2].norm(dim=-1) < 0.35).any()  # reaches into the hole (tube: 0.4 .. 0.6)
     assert (out["sdf_gt"][0, -16:] > 0).float().mean() > 0.3  # largely outside the band
+
+
+def _pinched_loop(m: int = 192, gap: float = 0.1) -> torch.Tensor:
+    """A closed loop in the xy plane shaped like a figure eight whose two lobes pass within ``gap``
+    of each other at the origin (a twist's crossing seen from above, lifted apart in z)."""
+    import math
+
+    phi = torch.linspace(0, 2 * math.pi, m + 1)[:-1]
+    x = torch.sin(phi)
+    y = torch.sin(phi) * torch.cos(phi)
+    z = 0.5 * gap * torch.sign(torch.cos(phi)) * (1 - torch.sin(phi).abs()) ** 4  # apart at the crossing
+    return torch.stack([x, y, z], dim=1)
+
+
+def test_gap_chords_concentrate_where_distant_strands_are_closest():
+    from parco.model.losses import sample_chords, sample_gap_chords
+
+    loop = _pinched_loop()[None].repeat(2, 1, 1)
+    g = torch.Generator().manual_seed(0)
+    q = sample_gap_chords(loop, 4000, 0.0, g)
+    assert q.shape == (2, 4000, 3)
+    near_crossing = lambda p: (p[..., :2].norm(dim=-1) < 0.15).float().mean()  # noqa: E731
+    uniform = sample_chords(loop, 4000, 0.0, torch.Generator().manual_seed(0))
+    assert near_crossing(q) > 0.35, near_crossing(q)  # a disc of 1 % of the loop's extent
+    assert near_crossing(q) > 4 * near_crossing(uniform)
+    # Neighbours along the loop are never paired: a chord between them would lie inside the tube.
+    d = torch.cdist(q[0, :200], loop[0])
+    assert d.min(dim=1).values.max() < 1.0  # still chords of this loop
+    # Seeded: the same generator state gives the same queries.
+    again = sample_gap_chords(loop, 4000, 0.0, torch.Generator().manual_seed(0))
+    assert torch.equal(q, again)
+
+
+def test_gap_share_splits_the_chord_queries():
+    from parco.core.frames import DEFAULT_FRAME
+    from parco.model.config import apply_overrides, get_preset
+    from parco.model.train import add_queries
+
+    loop = _pinched_loop(96)[None]
+    batch = lambda: {  # noqa: E731
+        "surface_points": loop.clone(),
+        "centerline": loop.clone(),
+        "centerline_radii": torch.full((1, 96), 0.02),
+    }
+    base = ["data.offsurface_points=256", "data.chord_share=0.5"]
+    uniform = add_queries(batch(), apply_overrides(get_preset("broad"), base), DEFAULT_FRAME, seed=3)
+    gaps = add_queries(
+        batch(), apply_overrides(get_preset("broad"), [*base, "data.gap_share=1.0"]), DEFAULT_FRAME, seed=3
+    )
+    assert gaps["offsurface"].shape == uniform["offsurface"].shape == (1, 256, 3)
+    # The uniform half is the same draw; only the chord half moves to the crossing.
+    assert torch.equal(gaps["offsurface"][0, :128], uniform["offsurface"][0, :128])
+    at_crossing = lambda o: (o[0, 128:, :2].norm(dim=-1) < 0.15).float().mean()  # noqa: E731
+    assert at_crossing(gaps["offsurface"]) > 2 * at_crossing(uniform["offsurface"])
+    with pytest.raises(ValueError, match="gap_share"):
+        apply_overrides(get_preset("broad"), ["data.gap_share=1.5"])
