@@ -183,7 +183,7 @@ def sample_gap_chords(
     sep = torch.minimum(sep, M - sep)
     allowed = sep >= max(1, round(min_separation * M))
     d = torch.cdist(c, c)  # (B, M, M)
-    logits = (-(d - d.masked_fill(~allowed, float("inf")).amin(dim=(1, 2), keepdim=True)) / scale)
+    logits = -(d - d.masked_fill(~allowed, float("inf")).amin(dim=(1, 2), keepdim=True)) / scale
     w = torch.exp(logits.masked_fill(~allowed, float("-inf"))).reshape(B, M * M)
     pair = torch.multinomial(w, n, replacement=True, generator=generator)  # (B, n)
     i, j = pair // M, pair % M
