@@ -51,6 +51,8 @@ data-broad: $(VENV)/.serve-stamp
 		--surface-points 8192 --camera all --chunk 12 --out data/suite_in
 	$(BIN)/parco data generate --scene shifted --sequences 24 --val-sequences 23 --frames 12 --seed 300 \
 		--surface-points 8192 --camera all --chunk 12 --out data/suite_shifted
+	$(BIN)/parco data generate --scene broad --sequences 49 --val-sequences 48 --frames 12 --seed 400 \
+		--surface-points 8192 --camera all --chunk 12 --out data/select
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png
