@@ -461,10 +461,61 @@ def comparison_chart(root: str | Path, out: str | Path) -> None:
     plt.close(fig)
 
 
-if __name__ == "__main__":  # python -m parco.bench.served_eval chart ROOT OUT.png
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``frames.csv`` written by ``evaluate_served``, with the fields the summaries use
+    parsed back (sequence, frame, genus_match, cd_mm, fscore)."""
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            rows.append(
+                {
+                    **r,
+                    "sequence": int(r["sequence"]),
+                    "frame": int(r["frame"]),
+                    "genus_match": r["genus_match"] == "True",
+                    "cd_mm": float(r["cd_mm"]),
+                    "fscore": float(r["fscore"]),
+                }
+            )
+    return rows
+
+
+def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
+    """B minus A on the windows both scored (per observation kind): TSR, mean CD and F-score, each with
+    a 95 % interval that resamples whole episodes, the two models' windows kept paired. Where the
+    interval excludes 0 the difference is more than the episodes' luck."""
+    from parco.model.scoring import _scores, episode_interval
+
+    a = {(r["observation"], r["sequence"], r["frame"]): r for r in read_rows(a_csv)}
+    b = {(r["observation"], r["sequence"], r["frame"]): r for r in read_rows(b_csv)}
+    out: dict[str, Any] = {}
+    for kind in sorted({k[0] for k in a} & {k[0] for k in b}):
+        keys = sorted(k for k in a.keys() & b.keys() if k[0] == kind)
+        pairs = [{"sequence": k[1], "a": a[k], "b": b[k]} for k in keys]
+
+        def diff(rows: list[dict[str, Any]], key: str) -> float:
+            return _scores([r["b"] for r in rows])[key] - _scores([r["a"] for r in rows])[key]
+
+        out[kind] = {"windows": len(pairs), "episodes": len({p["sequence"] for p in pairs})}
+        for key in ("tsr", "cd_mm_mean", "fscore_5mm"):
+            out[kind][key] = {
+                "a": _scores([p["a"] for p in pairs])[key],
+                "b": _scores([p["b"] for p in pairs])[key],
+                "b_minus_a": diff(pairs, key),
+                "ci95": episode_interval(pairs, lambda rs, k=key: diff(rs, k)),
+            }
+    return out
+
+
+USAGE = """usage: python -m parco.bench.served_eval chart ROOT OUT.png
+       python -m parco.bench.served_eval compare A/frames.csv B/frames.csv"""
+
+if __name__ == "__main__":
     import sys
 
     if len(sys.argv) == 4 and sys.argv[1] == "chart":
         comparison_chart(sys.argv[2], sys.argv[3])
+    elif len(sys.argv) == 4 and sys.argv[1] == "compare":
+        print(json.dumps(paired_difference(sys.argv[2], sys.argv[3]), indent=2))
     else:
-        raise SystemExit("usage: python -m parco.bench.served_eval chart ROOT OUT.png")
+        raise SystemExit(USAGE)

@@ -16,6 +16,7 @@ Torch-free.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -117,12 +118,47 @@ def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
     }
     return {
         **_scores(rows),
+        # Windows of one episode are strongly correlated: intervals resample whole episodes.
+        "tsr_ci95": episode_interval(rows, lambda rs: float(np.mean([r["genus_match"] for r in rs]))),
+        "cd_mm_mean_ci95": episode_interval(rows, lambda rs: _scores(rs)["cd_mm_mean"]),
+        "episodes": len({r["sequence"] for r in rows}),
         "empty_meshes": int(np.sum(~np.isfinite([r["cd_mm"] for r in rows]))),
         "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
         "seconds": round(seconds, 1),
         # TSR and CD per action label of the evaluated frame (where the failures are).
         "by_action": {a: {k: v[k] for k in ("frames", "tsr", "cd_mm_mean")} for a, v in by_action.items()},
     }
+
+
+def episode_interval(
+    rows: list[dict[str, Any]],
+    stat: Callable[[list[dict[str, Any]]], float],
+    level: float = 0.95,
+    draws: int = 2000,
+    seed: int = 0,
+) -> list[float]:
+    """[low, high] percentile-bootstrap interval of ``stat`` over per-window rows, resampling whole
+    episodes (``row["sequence"]``) with replacement: the windows of one episode share its band, pose
+    and camera, so treating them as independent would make the interval too narrow. Seeded, so a
+    summary is reproducible; ``[nan, nan]`` without rows."""
+    groups: dict[Any, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r["sequence"], []).append(r)
+    if not groups:
+        return [float("nan"), float("nan")]
+    episodes = list(groups.values())
+    rng = np.random.default_rng(seed)
+    values = np.array(
+        [
+            stat([r for k in rng.integers(len(episodes), size=len(episodes)) for r in episodes[k]])
+            for _ in range(draws)
+        ]
+    )
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return [float("nan"), float("nan")]
+    lo, hi = np.quantile(values, [(1 - level) / 2, (1 + level) / 2])
+    return [round(float(lo), 4), round(float(hi), 4)]
 
 
 def _scores(rows: list[dict[str, Any]]) -> dict[str, Any]:

@@ -54,6 +54,7 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
         s = summary["observations"][kind]
         assert s["frames"] == 4 and 0.0 <= s["tsr"] <= 1.0 and 0.0 <= s["fscore_5mm"] <= 1.0
         assert s["rejected"] == 0
+        assert s["episodes"] == 2 and s["tsr_ci95"][0] <= s["tsr"] <= s["tsr_ci95"][1]
         assert np.isfinite(s["residual_median_mm"]) and s["residual_median_mm"] >= 0
         assert sum(v["frames"] for v in s["by_tilt"].values()) == 4
         assert sum(v["frames"] for v in s["by_action"].values()) == 4
@@ -114,3 +115,38 @@ def test_tilt_bins():
         "45-60",
         "75-90",
     ]
+
+
+def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path):
+    import csv
+
+    from parco.bench.served_eval import paired_difference
+
+    def write(path, match, cd):
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, ["observation", "sequence", "frame", "genus_match", "cd_mm", "fscore"])
+            w.writeheader()
+            for e in range(12):
+                for t in (3, 7, 11):
+                    w.writerow(
+                        dict(
+                            observation="camera",
+                            sequence=e,
+                            frame=t,
+                            genus_match=match(e, t),
+                            cd_mm=cd(e, t),
+                            fscore=0.5,
+                        )
+                    )
+
+    write(tmp_path / "a.csv", lambda e, t: e % 3 != 0, lambda e, t: 8.0 + e)
+    # B fixes one window in every episode A got wrong and is 1 mm better everywhere.
+    write(tmp_path / "b.csv", lambda e, t: e % 3 != 0 or t == 3, lambda e, t: 7.0 + e)
+    d = paired_difference(tmp_path / "a.csv", tmp_path / "b.csv")["camera"]
+    assert d["windows"] == 36 and d["episodes"] == 12
+    assert d["tsr"]["b_minus_a"] == pytest.approx(4 / 36)
+    lo, hi = d["tsr"]["ci95"]
+    assert 0 < lo <= 4 / 36 <= hi  # paired: every resample still shows the gain
+    # Unpaired, episode-to-episode spread in CD (8-19 mm) would swamp 1 mm; paired it is exact.
+    assert d["cd_mm_mean"]["b_minus_a"] == pytest.approx(-1.0)
+    assert d["cd_mm_mean"]["ci95"] == pytest.approx([-1.0, -1.0])
