@@ -484,7 +484,7 @@ def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
     """B minus A on the windows both scored (per observation kind): TSR, mean CD and F-score, each with
     a 95 % interval that resamples whole episodes, the two models' windows kept paired. Where the
     interval excludes 0 the difference is more than the episodes' luck."""
-    from parco.model.scoring import _scores, episode_interval
+    from parco.model.scoring import episode_interval, scores
 
     a = {(r["observation"], r["sequence"], r["frame"]): r for r in read_rows(a_csv)}
     b = {(r["observation"], r["sequence"], r["frame"]): r for r in read_rows(b_csv)}
@@ -494,13 +494,13 @@ def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
         pairs = [{"sequence": k[1], "a": a[k], "b": b[k]} for k in keys]
 
         def diff(rows: list[dict[str, Any]], key: str) -> float:
-            return _scores([r["b"] for r in rows])[key] - _scores([r["a"] for r in rows])[key]
+            return scores([r["b"] for r in rows])[key] - scores([r["a"] for r in rows])[key]
 
         out[kind] = {"windows": len(pairs), "episodes": len({p["sequence"] for p in pairs})}
         for key in ("tsr", "cd_mm_mean", "fscore_5mm"):
             out[kind][key] = {
-                "a": _scores([p["a"] for p in pairs])[key],
-                "b": _scores([p["b"] for p in pairs])[key],
+                "a": scores([p["a"] for p in pairs])[key],
+                "b": scores([p["b"] for p in pairs])[key],
                 "b_minus_a": diff(pairs, key),
                 "ci95": episode_interval(pairs, lambda rs, k=key: diff(rs, k)),
             }

@@ -150,11 +150,18 @@ def sample_chords(
     c = centerline.to(dev)
     i = torch.randint(M, (B, n), generator=generator, device=dev)
     j = torch.randint(M, (B, n), generator=generator, device=dev)
-    t = torch.rand(B, n, 1, generator=generator, device=dev)
+    return _on_chords(c, i, j, near_std, generator).to(centerline.device)
+
+
+def _on_chords(
+    c: torch.Tensor, i: torch.Tensor, j: torch.Tensor, near_std: float, generator: torch.Generator | None
+) -> torch.Tensor:
+    """(B, M, 3) centerlines and (B, n) index pairs -> a uniform point on each chord c_i c_j plus
+    N(0, near_std^2) noise, drawn on ``c``'s device."""
+    t = torch.rand(*i.shape, 1, generator=generator, device=c.device)
     a = torch.gather(c, 1, i.unsqueeze(-1).expand(-1, -1, 3))
     b = torch.gather(c, 1, j.unsqueeze(-1).expand(-1, -1, 3))
-    x = a + t * (b - a) + torch.randn(B, n, 3, generator=generator, device=dev) * near_std
-    return x.to(centerline.device)
+    return a + t * (b - a) + torch.randn(*i.shape, 3, generator=generator, device=c.device) * near_std
 
 
 def sample_gap_chords(
@@ -186,9 +193,4 @@ def sample_gap_chords(
     logits = -(d - d.masked_fill(~allowed, float("inf")).amin(dim=(1, 2), keepdim=True)) / scale
     w = torch.exp(logits.masked_fill(~allowed, float("-inf"))).reshape(B, M * M)
     pair = torch.multinomial(w, n, replacement=True, generator=generator)  # (B, n)
-    i, j = pair // M, pair % M
-    t = torch.rand(B, n, 1, generator=generator, device=dev)
-    a = torch.gather(c, 1, i.unsqueeze(-1).expand(-1, -1, 3))
-    b = torch.gather(c, 1, j.unsqueeze(-1).expand(-1, -1, 3))
-    x = a + t * (b - a) + torch.randn(B, n, 3, generator=generator, device=dev) * near_std
-    return x.to(centerline.device)
+    return _on_chords(c, pair // M, pair % M, near_std, generator).to(centerline.device)

@@ -113,14 +113,13 @@ def scene_tilt_deg(seq: Sequence) -> float:
 
 def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
     by_action = {
-        name: _scores([r for r in rows if r["action"] == name])
-        for name in sorted({r["action"] for r in rows})
+        name: scores([r for r in rows if r["action"] == name]) for name in sorted({r["action"] for r in rows})
     }
     return {
-        **_scores(rows),
+        **scores(rows),
         # Windows of one episode are strongly correlated: intervals resample whole episodes.
-        "tsr_ci95": episode_interval(rows, lambda rs: float(np.mean([r["genus_match"] for r in rs]))),
-        "cd_mm_mean_ci95": episode_interval(rows, lambda rs: _scores(rs)["cd_mm_mean"]),
+        "tsr_ci95": episode_interval(rows, lambda rs: scores(rs)["tsr"]),
+        "cd_mm_mean_ci95": episode_interval(rows, lambda rs: scores(rs)["cd_mm_mean"]),
         "episodes": len({r["sequence"] for r in rows}),
         "empty_meshes": int(np.sum(~np.isfinite([r["cd_mm"] for r in rows]))),
         "gt_genus2_frames": int(sum(r["gt_genus"] == 2 for r in rows)),
@@ -161,7 +160,7 @@ def episode_interval(
     return [round(float(lo), 4), round(float(hi), 4)]
 
 
-def _scores(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def scores(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """TSR, Chamfer (over the non-empty meshes) and F-score of a set of per-frame rows."""
     cd = np.array([r["cd_mm"] for r in rows])
     finite = cd[np.isfinite(cd)]
