@@ -8,6 +8,14 @@ import argparse
 import json
 
 
+def _window(text: str) -> tuple[int, int]:
+    seq, _, frame = text.partition(":")
+    try:
+        return int(seq), int(frame)
+    except ValueError:
+        raise SystemExit(f"--windows takes SEQUENCE:FRAME pairs (e.g. 9:3), got {text!r}") from None
+
+
 def _evaluate(args: argparse.Namespace) -> None:
     if args.bundle or args.url:
         from parco.bench.served_eval import EngineBackend, HttpBackend, ServedEvalConfig, evaluate_served
@@ -19,6 +27,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.refine_guard,
                 args.refine_fallback,
                 args.refine_open_ratio,
+                args.views,
             )
             if args.bundle
             else HttpBackend(args.url)
@@ -30,6 +39,7 @@ def _evaluate(args: argparse.Namespace) -> None:
             observations=kinds,
             split=args.split,
             max_windows=args.max_windows,
+            windows=tuple(_window(w) for w in args.windows or ()),
             plots=args.plots,
         )
         summary = evaluate_served(backend, args.data, args.out, cfg, progress=not args.quiet)
@@ -74,6 +84,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     e.add_argument(
         "--max-windows", type=int, default=0, help="served path: at most this many windows per kind"
     )
+    e.add_argument(
+        "--windows",
+        nargs="+",
+        default=None,
+        metavar="SEQ:FRAME",
+        help="served path: score only these windows (sequence index : newest frame), e.g. 9:3 14:11",
+    )
     e.add_argument("--plots", type=int, default=0, help="served path: pictures of this many windows per kind")
     e.add_argument(
         "--refine-steps",
@@ -104,6 +121,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="RATIO",
         help="--bundle: the guard keeps a refinement that opens a genus-0 surface's hole when its median "
         "residual is at most RATIO of the feed-forward one; 0: never (default: the engine's)",
+    )
+    e.add_argument(
+        "--views",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--bundle: test-time views per window (the engine serves the one that fits the newest frame "
+        "best; default: the engine's)",
     )
     e.add_argument(
         "--observations",

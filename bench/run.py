@@ -286,7 +286,8 @@ def _streaming_cases(engine, clouds: list[np.ndarray], repeats: int) -> list[dic
 
 def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: str | Path) -> dict:
     """(d) clouds (world m) -> GLB bytes at 128, sparse; where the engine guards its refinement, the
-    same without the guard (a second engine of the same bundle, in this process) for its cost."""
+    same without the guard (a second engine of the same bundle, in this process) for its cost; and the
+    same with one test-time view where the engine takes several (3 where it takes one), for theirs."""
     import dataclasses
 
     from parco.service.engine import Engine
@@ -322,6 +323,19 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
             bare.close()
         out["guard_resolution"] = refine.guard_resolution
         out["guard_ratio"] = t / out["without_guard_seconds"]
+    views = engine.cfg.views
+    other = 1 if views > 1 else 3
+    alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, views=other))
+    try:
+        t_other = timed(alt)[0]
+    finally:
+        alt.close()
+    out["views"] = views
+    out["views_compared"] = {
+        "views": other,
+        "seconds": t_other,
+        "ratio": t / t_other if views > 1 else t_other / t,
+    }
     return out
 
 
@@ -461,6 +475,13 @@ def format_table(r: dict) -> str:
         lines.append(
             f"    without the refinement's topology guard ({e['guard_resolution']}^3): "
             f"{1e3 * e['without_guard_seconds']:.0f} ms; with / without {e['guard_ratio']:.2f}x"
+        )
+    if "views_compared" in e:
+        v = e["views_compared"]
+        many, one = (e["views"], v["views"]) if e["views"] > 1 else (v["views"], e["views"])
+        lines.append(
+            f"    test-time views: the engine's {e['views']}; with {v['views']}: "
+            f"{1e3 * v['seconds']:.0f} ms; {many} views / {one}: {v['ratio']:.2f}x"
         )
     if "transport" in r:
         from parco.bench.transport import format_transport

@@ -50,6 +50,8 @@ class ServedEvalConfig:
     """Seed of the masking draws (the same for every model)."""
     max_windows: int = 0
     """Score at most this many windows per observation kind (0: all)."""
+    windows: tuple[tuple[int, int], ...] = ()
+    """Score only these windows, as (sequence index, newest frame) pairs (empty: every stride-th)."""
     negatives: bool = True
     """Also send clouds that are not a band (``negative_clouds``) and record the flag they get."""
     plots: int = 0
@@ -72,6 +74,8 @@ class Served:
     feedforward_median_mm: float | None = None
     refinement: str | None = None
     """What test-time refinement did: "off", "applied", "shortened" or "reverted"."""
+    view: int | None = None
+    """Which test-time view was served (0: the window as sent)."""
 
 
 class Refused(Exception):
@@ -98,6 +102,7 @@ class EngineBackend:
         guard_resolution: int | None = None,
         fallback_steps: tuple[int, ...] | None = None,
         open_ratio: float | None = None,
+        views: int | None = None,
     ):
         import dataclasses
 
@@ -113,13 +118,16 @@ class EngineBackend:
         if open_ratio is not None:
             refine = dataclasses.replace(refine, open_ratio=open_ratio)
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
+        if views is not None:
+            cfg = dataclasses.replace(cfg, views=views)
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
         if guard and refine.shorter_steps:
             guard += f", fallback {'/'.join(map(str, refine.shorter_steps))}"
         if guard and refine.open_ratio:
             guard += f", open {refine.open_ratio:g}"
-        self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard})"
+        shown = f", views {cfg.views}" if cfg.views > 1 else ""
+        self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
         self.min_points = self.engine.min_points
@@ -148,6 +156,7 @@ class EngineBackend:
             len(clouds),
             r.feedforward_median_mm,
             r.refinement,
+            r.view,
         )
 
 
@@ -192,6 +201,7 @@ class HttpBackend:
             len(clouds),
             info.feedforward_residual_mm,
             info.refinement,
+            info.view,
         )
 
 
@@ -242,6 +252,9 @@ def evaluate_served(
     rows: list[dict[str, Any]] = []
     for kind in cfg.observations:
         ends = [(s, t) for s in seqs for t in range(T - 1, len(s), cfg.stride)]
+        if cfg.windows:
+            wanted = {(int(i), int(t)) for i, t in cfg.windows}
+            ends = [(s, t) for s in seqs for t in range(T - 1, len(s)) if (s.index, t) in wanted]
         if cfg.max_windows:
             ends = ends[: cfg.max_windows]
         per: list[dict[str, Any]] = []
@@ -273,7 +286,7 @@ def evaluate_served(
                 row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
-                row.update(refinement=None)
+                row.update(refinement=None, view=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -288,6 +301,7 @@ def evaluate_served(
                     fits=served.fits,
                     feedforward_residual_mm=served.feedforward_median_mm,
                     refinement=served.refinement,
+                    view=served.view,
                 )
             per.append(row)
             if w in to_plot:
@@ -418,6 +432,10 @@ def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, An
         "refinement": {
             k: int(sum(r.get("refinement") == k for r in rows))
             for k in ("applied", "shortened", "reverted", "off")
+        },
+        "views_served": {
+            str(v): sum(r.get("view") == v for r in rows)
+            for v in sorted({r["view"] for r in rows if r.get("view") is not None})
         },
         "by_tilt": by_tilt,
     }

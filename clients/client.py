@@ -149,6 +149,8 @@ class MeshInfo:
     """What test-time refinement did: "off", "applied", "shortened" (a shorter refinement, as the full
     one changed the surface's genus or components) or "reverted" (the feed-forward surface came back);
     None from a server that does not say."""
+    view: int | None = None
+    """Which test-time view was served (0: the window as sent); None from a server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -178,6 +180,7 @@ class MeshInfo:
             center=None if center is None else [float(v) for v in center.split(",")],
             feedforward_residual_mm=None if ff is None else float(ff),
             refinement=h.get("parco-refinement"),
+            view=None if h.get("parco-view") is None else int(h["parco-view"]),
         )
 
 

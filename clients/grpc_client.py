@@ -118,6 +118,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
             r.feedforward_median_mm if r is not None and r.HasField("feedforward_median_mm") else None
         ),
         refinement=None if r is None else REFINEMENT_NAMES.get(r.refinement),
+        view=None if r is None else int(r.view),
     )
 
 

@@ -103,6 +103,14 @@ class Mesh:
         v = self.vertices.astype(np.float64) * float(scale) + np.asarray(offset, dtype=np.float64)
         return Mesh(v, self.faces, self.vertex_normals, self.vertex_colors)
 
+    def rotated(self, rotation: np.ndarray) -> Mesh:
+        """``v -> R v`` for a proper rotation ``R`` (3, 3): vertices and normals turned, winding kept."""
+        r = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
+        if not (np.allclose(r.T @ r, np.eye(3), atol=1e-5) and np.linalg.det(r) > 0):
+            raise ValueError("rotation must be orthonormal with determinant +1")
+        n = None if self.vertex_normals is None else self.vertex_normals.astype(np.float64) @ r.T
+        return Mesh(self.vertices.astype(np.float64) @ r.T, self.faces, n, self.vertex_colors)
+
     def colored_by(self, values: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> Mesh:
         """A copy coloured per vertex from blue (``vmin``) to red (``vmax``), e.g. an error heat map."""
         values = np.asarray(values).reshape(-1)

@@ -167,6 +167,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         refine_guard_resolution=engine.cfg.refine.guard_resolution,
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,
+        views=engine.cfg.views,
         reanchor_m=engine.cfg.reanchor_m,
         opset=m.opset,
         created_at=m.created_at,

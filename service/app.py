@@ -80,6 +80,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         residual_alarm_mm=settings.residual_alarm_mm,
         residual_p90_alarm_mm=settings.residual_p90_alarm_mm,
         reanchor_m=settings.reanchor_m,
+        views=settings.views,
         refine=dataclasses.replace(
             EngineConfig.refine,
             steps=settings.refine_steps,

@@ -128,6 +128,10 @@ class ObservationResidual(BaseModel):
         "genus or components, a shorter stretch of it did not and is served) or reverted (every stretch "
         "changed them and no hole was asked for, so the feed-forward surface is served).",
     )
+    view: int = Field(
+        0,
+        description="Which test-time view was served (0: the window as sent; see the model's views).",
+    )
 
 
 class SdfQuery(BaseModel):
@@ -201,6 +205,10 @@ class ModelInfo(BaseModel):
         description="The guard keeps a refinement that gives a genus-0 feed-forward surface the ring's hole "
         "(genus 1) when its median residual is at most this share of the feed-forward one (and within the "
         "alarms); 0: never."
+    )
+    views: int = Field(
+        description="Test-time views per window: the window is reconstructed in this many orientations "
+        "and the one that fits the newest frame best is served (1: the window as sent).",
     )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."

@@ -233,6 +233,16 @@ class Settings(BaseSettings):
         "of topology is undone).",
     )
 
+    views: int = Field(
+        3,
+        ge=1,
+        le=8,
+        description="Test-time views: each window is encoded, modulated and refined in this many "
+        "orientations (the first is the window as sent; the others a fixed seeded set of rotations) and "
+        "the one whose surface passes closest to the newest frame is served (Parco-View). Each view costs "
+        "one encoding and one refinement; 1: the window as sent, alone.",
+    )
+
     @property
     def max_drain_bytes(self) -> int:
         """The most bytes of a body left unread by an early answer (401, 404, 413, ...) that the server

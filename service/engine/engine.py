@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,7 @@ from parco.service.engine.errors import (
 )
 from parco.service.engine.refine import RefineConfig, refine_path
 from parco.service.engine.timing import Timings
+from parco.service.engine.views import outside_distance, view_rotations
 
 MIN_POINTS = 16
 """Fewest points a frame may have (inside the domain); raised to the encoder's k-NN size if larger."""
@@ -117,6 +118,11 @@ class EngineConfig:
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
     shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
     a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
+    views: int = 3
+    """Test-time views (``views.py``): the window is encoded, modulated and refined in this many
+    orientations (the first is the window as sent) and the view with the lowest median residual at
+    the newest frame is served; 1: the window as sent, alone. Each view costs one encoding of the
+    window and one refinement (and its guard)."""
 
 
 @dataclass(frozen=True)
@@ -149,12 +155,15 @@ class Residual:
     """The same median before test-time refinement (None when the field was not refined)."""
     refinement: str = "off"
     """What refinement did (``SDFField.refinement``): "off", "applied", "shortened" or "reverted"."""
+    view: int = 0
+    """Which test-time view was served (``EngineConfig.views``; 0: the window as sent)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
         if self.feedforward_median_mm is not None:
             d["feedforward_median_mm"] = round(self.feedforward_median_mm, 3)
         d["refinement"] = self.refinement
+        d["view"] = self.view
         return d
 
 
@@ -230,15 +239,31 @@ class SdfValues:
     """World point (m) at the centre of the domain."""
 
 
+def _unit(g: np.ndarray) -> np.ndarray:
+    g = np.asarray(g, np.float64)
+    return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+
+
 class SDFField:
     """One window's signed distance function; model units in, model units out."""
 
     def __init__(
-        self, engine: Engine, z: np.ndarray, onnx_params: list[np.ndarray], center: np.ndarray | None = None
+        self,
+        engine: Engine,
+        z: np.ndarray,
+        onnx_params: list[np.ndarray],
+        center: np.ndarray | None = None,
+        rotation: np.ndarray | None = None,
+        view: int = 0,
     ):
         self.engine = engine
         self.z = z
         """(d,) the window's latent code."""
+        self.rotation = None if rotation is None else np.asarray(rotation, np.float32).reshape(3, 3)
+        """The view's rotation R (``views.py``): the network saw the window's points x as R x, so this
+        field is f(x) = g(R x) with g the sine MLP; None for the identity view."""
+        self.view = int(view)
+        """Which of the engine's views this is (0: the window as it was sent)."""
         self.center = engine.center(None) if center is None else np.asarray(center, np.float64)
         """World point (m) at the model origin of this field (the window's anchor)."""
         self.onnx_params = dict(zip(engine.manifest.siren.param_names, onnx_params, strict=True))
@@ -269,7 +294,7 @@ class SDFField:
         at = (*reversed(cfg.shorter_steps), cfg.steps)
         with t.stage("refine"):
             self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
-            path = refine_path(self.params, frame.points, self.engine.frame.half_extent, cfg, at)
+            path = refine_path(self.params, self.local(frame.points), self.engine.frame.half_extent, cfg, at)
         steps, p = at[-1], path[-1]
         if cfg.guard_resolution:
             with t.stage("guard"):
@@ -326,8 +351,47 @@ class SDFField:
         )
         return mesh.topology.genus, mesh.topology.components
 
+    def local(self, points: np.ndarray) -> np.ndarray:
+        """(Q, 3) model units of the window -> the same points in this view's frame (R x), float32."""
+        x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        return x if self.rotation is None else np.ascontiguousarray(x @ self.rotation.T)
+
     def sdf(self, points: np.ndarray) -> np.ndarray:
-        """(Q, 3) model units -> (Q,) float32 signed distance (negative inside)."""
+        """(Q, 3) model units -> (Q,) float32 signed distance (negative inside).
+
+        A turned view answers g(R x). Where R x leaves the domain the network was trained on (the
+        corners of the window's cube are outside the view's), the value is at least the distance to
+        that domain, g taken at the nearest point of it: positive, so no surface is invented there."""
+        x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        if self.rotation is None:
+            return self.sdf_local(x)
+        y, h = self.local(x), self.engine.frame.half_extent
+        d = outside_distance(y, h)
+        out = d > 0
+        if not out.any():
+            return self.sdf_local(y)
+        f = self.sdf_local(np.clip(y, -h, h))
+        f[out] = np.maximum(f[out], d[out])
+        return f
+
+    def sdf_and_grad(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, 3) -> f (Q,), exact spatial gradient (Q, 3) in the window's frame (``sdf``'s field)."""
+        x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        if self.rotation is None:
+            return self.sdf_and_grad_local(x)
+        y, h = self.local(x), self.engine.frame.half_extent
+        excess = np.maximum(np.abs(y) - h, 0.0)
+        d = np.linalg.norm(excess, axis=1)
+        f, g = self.sdf_and_grad_local(np.clip(y, -h, h))
+        g[excess > 0] = 0.0  # the clamped coordinates do not move g
+        box = (d > 0) & (d > f)  # beyond the view's cube, where the distance to it is the larger
+        if box.any():
+            f[box] = d[box]
+            g[box] = (np.sign(y[box]) * excess[box] / d[box, None]).astype(np.float32)
+        return f, np.ascontiguousarray(g @ self.rotation)
+
+    def sdf_local(self, points: np.ndarray) -> np.ndarray:
+        """(Q, 3) points in this view's frame -> g (Q,) float32: the sine MLP itself."""
         x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
         e = self.engine
         if e.cfg.backend == "numpy":
@@ -340,8 +404,8 @@ class SDFField:
         e.pool.map(run, len(x), e.cfg.ort_block)
         return out
 
-    def sdf_and_grad(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Q, 3) -> f (Q,), exact spatial gradient (Q, 3)."""
+    def sdf_and_grad_local(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, 3) in this view's frame -> g (Q,), its exact spatial gradient (Q, 3) in that frame."""
         x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
         e = self.engine
         if e.cfg.backend == "numpy":
@@ -357,8 +421,11 @@ class SDFField:
 
     def normals(self, points: np.ndarray) -> np.ndarray:
         """(Q, 3) unit outward normals: the normalised SDF gradient."""
-        g = self.sdf_and_grad(points)[1].astype(np.float64)
-        return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+        return _unit(self.sdf_and_grad(points)[1])
+
+    def normals_local(self, points: np.ndarray) -> np.ndarray:
+        """``normals`` of points in this view's frame, in that frame."""
+        return _unit(self.sdf_and_grad_local(points)[1])
 
     def query(self, points_world: Any, max_points: int | None = None) -> SdfValues:
         """(Q, 3) world meters, validated (finite, 1 <= Q <= ``max_points``) -> signed distances in
@@ -410,6 +477,8 @@ class Engine:
             role: bundle.session(role, cfg.encoder_threads) for role in (ENCODER, AGGREGATOR, MODULATOR)
         }
         self.sessions.update({role: bundle.session(role, 1) for role in (DECODER, DECODER_GRAD)})
+        self.rotations = view_rotations(cfg.views)
+        """(views, 3, 3) the test-time views' rotations, the identity first."""
 
     @classmethod
     def load(cls, directory: str | Path = DEFAULT_MODEL_DIR, cfg: EngineConfig = EngineConfig()) -> Engine:
@@ -551,7 +620,7 @@ class Engine:
         f = (
             sdf_field.sdf(frame.points)
             if params is None
-            else siren.evaluate(self.pool, params, frame.points, self.cfg.block)
+            else siren.evaluate(self.pool, params, sdf_field.local(frame.points), self.cfg.block)
         )
         d = np.abs(f).astype(np.float64) * self.frame.scale * 1000.0
         med, p90 = float(np.median(d)), float(np.percentile(d, 90))
@@ -561,6 +630,7 @@ class Engine:
             fits=med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm,
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
             refinement=sdf_field.refinement,
+            view=sdf_field.view,
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -611,10 +681,50 @@ class Engine:
         self._check_window_length(len(c))
         return self.sessions[AGGREGATOR].run(None, {"codes": np.ascontiguousarray(c)})[0]
 
-    def field(self, z: np.ndarray, center: Sequence[float] | np.ndarray | None = None) -> SDFField:
-        """z (d,) -> the window's SDF around ``center`` (m; default the manifest's); runs the modulator."""
+    def field(
+        self, z: np.ndarray, center: Sequence[float] | np.ndarray | None = None, view: int = 0
+    ) -> SDFField:
+        """z (d,) -> the window's SDF around ``center`` (m; default the manifest's); runs the modulator.
+        ``view``: z came from the window turned by that view's rotation."""
         z = np.ascontiguousarray(np.asarray(z, np.float32).reshape(self.code_dim))
-        return SDFField(self, z, self.sessions[MODULATOR].run(None, {"z": z}), center)
+        r = self.rotations[view] if view else None
+        return SDFField(self, z, self.sessions[MODULATOR].run(None, {"z": z}), center, r, view)
+
+    def served_field(
+        self,
+        frames: Sequence[PreparedFrame],
+        codes: np.ndarray | None = None,
+        timings: Timings | None = None,
+    ) -> SDFField:
+        """A prepared window (oldest first, around one centre) -> the field the engine serves: each
+        test-time view (``EngineConfig.views``) encoded, aggregated, modulated and refined towards the
+        newest frame, and of those the one with the lowest median residual there (the first on a tie).
+        ``codes``: the window's own codes (view 0), when a stream has them cached. Stages ``encode``,
+        ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with several views) ``views``, the
+        choice, go into ``timings``, summed over the views."""
+        t = Timings() if timings is None else timings
+        best: tuple[float, SDFField] | None = None
+        for v, r in enumerate(self.rotations):
+            with t.stage("encode"):
+                if v == 0 and codes is not None:
+                    c = np.asarray(codes, np.float32)
+                else:
+                    r32 = r.T.astype(np.float32)
+                    seen = frames if v == 0 else [replace(f, points=f.points @ r32) for f in frames]
+                    c = self.encode_frames(seen)
+            with t.stage("aggregate"):
+                z = self.aggregate(c)
+            with t.stage("modulate"):
+                f = self.field(z, frames[-1].center, v)
+            f.refine_to(frames[-1], t)
+            if len(self.rotations) == 1:
+                return f
+            with t.stage("views"):
+                m = self.residual(f, frames[-1]).median_mm
+            if best is None or m < best[0]:
+                best = (m, f)
+        assert best is not None
+        return best[1]
 
     def window_field(
         self, clouds: Sequence[Any], center: Sequence[float] | np.ndarray | None = None
@@ -641,14 +751,18 @@ class Engine:
         c = sdf_field.center if center is None else self.center(center)
         timings = Timings()
         with timings.stage("mesh"):
+            # A turned view is meshed in its own frame (the cube its network was trained on), then
+            # turned back: x = R^T y.
             mesh, stats = mesh_sdf(
-                sdf_field.sdf,
+                sdf_field.sdf_local,
                 self.frame,
                 int(resolution),
                 method=method,
-                normals_fn=sdf_field.normals,
+                normals_fn=sdf_field.normals_local,
                 chunk=self.cfg.chunk,
             )
+            if sdf_field.rotation is not None:
+                mesh = mesh.rotated(sdf_field.rotation.T)
             world = mesh.transformed(self.frame.scale, c)  # normals are unchanged by a similarity transform
         return Reconstruction(mesh=world, stats=stats, timings=timings, center=as_point(c))
 
@@ -669,12 +783,7 @@ class Engine:
         t = Timings() if timings is None else timings
         with t.stage("encode"):
             frames = self.prepare_window(clouds, center, sensor_pose, max_points)
-            codes = self.encode_frames(frames)
-        with t.stage("aggregate"):
-            z = self.aggregate(codes)
-        with t.stage("modulate"):
-            f = self.field(z, frames[-1].center)
-        f.refine_to(frames[-1], t)
+        f = self.served_field(frames, timings=t)
         with t.stage("mesh"):
             rec = self.mesh(f, resolution, method, frames[-1].center)
         rec.timings = t
@@ -855,8 +964,7 @@ class FrameStream:
             s = self._state
             if not s.codes:
                 raise InvalidWindowError("the stream has no frames yet; add a frame first")
-            field = self.engine.field(self.engine.aggregate(np.stack(s.codes)), s.center)
-            self._window = _Window(field.refine_to(s.frames[-1]))
+            self._window = _Window(self.engine.served_field(s.frames, np.stack(s.codes)))
         return self._window
 
     def _residual(self, w: _Window) -> Residual:

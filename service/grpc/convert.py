@@ -152,7 +152,11 @@ def residual(r: Residual | None) -> pb.ObservationResidual | None:
     if r is None:
         return None
     msg = pb.ObservationResidual(
-        median_mm=r.median_mm, p90_mm=r.p90_mm, fits=bool(r.fits), refinement=REFINEMENTS[r.refinement]
+        median_mm=r.median_mm,
+        p90_mm=r.p90_mm,
+        fits=bool(r.fits),
+        refinement=REFINEMENTS[r.refinement],
+        view=int(r.view),
     )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm

@@ -43,6 +43,7 @@ OBSERVATION_HEADERS = {
     "Parco-Refinement": "What test-time refinement did: off, applied, shortened (the full refinement changed "
     "the surface's genus or components, a shorter one did not) or reverted (every stretch changed them, "
     "so the feed-forward surface is served).",
+    "Parco-View": "Which test-time view was served (0: the window as sent; the server's views setting).",
     "Parco-Observation-Fit": "false when the median residual exceeds the server's residual_alarm_mm "
     "(e.g. a cloud that is not a band), else true.",
     "Parco-Domain-Center": "x,y,z meters: the centre of the model domain used (it follows the band for "
@@ -60,6 +61,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
             headers["Parco-Observation-Residual-Feedforward-Mm"] = f"{residual.feedforward_median_mm:.3f}"
         headers["Parco-Observation-Fit"] = str(bool(residual.fits)).lower()
         headers["Parco-Refinement"] = residual.refinement
+        headers["Parco-View"] = str(int(residual.view))
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers

@@ -62,8 +62,9 @@ def service_bundle(tmp_path_factory) -> Path:
 def service_engine(service_bundle) -> Iterator[Engine]:
     # The small model's refinements are undone by the guard; the shorter refinements it tries first
     # (tested in test_refine.py) would triple the guard's time in every request of the API tests.
+    # One test-time view: the API tests are about the API; test_views.py tests the views.
     refine = dataclasses.replace(EngineConfig.refine, fallback_steps=())
-    e = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1, refine=refine))
+    e = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1, refine=refine, views=1))
     yield e
     e.close()
 

@@ -336,9 +336,9 @@ def test_client_cli_replays_a_recording_in_a_sensor_frame(server, band_clouds, t
 class NoSurfaceEngine(Engine):
     """A field that is positive everywhere: no zero crossing, so no surface."""
 
-    def field(self, z, center=None):
-        f = super().field(z, center)
-        f.sdf = lambda p: np.ones(len(p), np.float32)
+    def field(self, z, center=None, view=0):
+        f = super().field(z, center, view)
+        f.sdf = f.sdf_local = lambda p: np.ones(len(p), np.float32)
         return f
 
 

@@ -215,6 +215,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
             assert (med, p90, fits) == (info.residual_median_mm, info.residual_p90_mm, info.fits)
             assert got_center == center
             assert r.headers["parco-refinement"] == info.refinement
+            assert r.headers["parco-view"] == "0" and info.view == 0  # one view: the window as sent
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
@@ -224,6 +225,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "fits": info.fits,
                 "feedforward_median_mm": info.feedforward_residual_mm,
                 "refinement": info.refinement,
+                "view": 0,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
@@ -260,6 +262,7 @@ def test_model_info_and_session_info_report_the_frame(server, band_clouds):
         assert m["anchor"] == "fixed" and m["residual_alarm_mm"] == 5.0 and m["reanchor_m"] == 0.01
         assert (m["refine_fallback_steps"], m["refine_open_ratio"]) == ([], 0.5)  # the fixture's engine
         assert (EngineConfig.refine.fallback_steps, Settings().refine_fallback_steps) == ((20, 10), [20, 10])
+        assert (m["views"], EngineConfig.views, Settings().views) == (1, 3, 3)  # the fixture's, the default
         with c.create_session() as s:
             info = s.info()
             assert (info.center_mode, info.reanchors, info.sensor_pose) == ("fixed", 0, None)

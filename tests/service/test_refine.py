@@ -77,7 +77,7 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
 
     clouds = band_clouds[:3]
     guarded = RefineConfig(steps=5, reference_points=64, guard_resolution=24)
-    cfg = EngineConfig(workers=1, encoder_threads=1, refine=guarded)
+    cfg = EngineConfig(workers=1, encoder_threads=1, refine=guarded, views=1)  # one field's guard
     engines = {
         name: Engine.load(service_bundle, dataclasses.replace(cfg, refine=r))
         for name, r in {
@@ -154,7 +154,9 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
 
 def test_engine_refines_once_per_window_and_both_backends_agree(service_bundle, band_clouds):
     clouds = band_clouds[:3]
-    cfg = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=15, reference_points=128))
+    cfg = EngineConfig(
+        workers=1, encoder_threads=1, refine=RefineConfig(steps=15, reference_points=128), views=1
+    )
     plain = Engine.load(service_bundle, dataclasses.replace(cfg, refine=RefineConfig(steps=0)))
     refined, ort = (
         Engine.load(service_bundle, cfg),
@@ -192,6 +194,7 @@ def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle
         residual_alarm_mm=1e6,  # every field "fits": what is under test is the topology rule
         residual_p90_alarm_mm=1e6,
         refine=RefineConfig(steps=5, reference_points=64, guard_resolution=24, open_ratio=0.5),
+        views=1,
     )
     e = Engine.load(service_bundle, cfg)
     try:

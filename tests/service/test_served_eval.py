@@ -67,6 +67,13 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
         "sphere_cap",
         "straight_rod",
     }
+    # Chosen windows only (what a plot of one window needs): the same row as in the full run.
+    first = rows[1].split(",")
+    one = dataclasses.replace(CFG, windows=((int(first[1]), int(first[2])),), plots=1, negatives=False)
+    evaluate_served(backend, suite, tmp_path / "one", one, progress=False)
+    again = (tmp_path / "one" / "frames.csv").read_text().splitlines()
+    assert len(again) == 1 + 2 and again[1] == rows[1]  # one window per kind, scored the same
+    assert len(list((tmp_path / "one" / "views").glob("*.png"))) == 2
     for v in summary["negatives"].values():
         cfg = backend.engine.cfg
         assert v["fits"] == (

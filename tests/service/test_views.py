@@ -1,0 +1,147 @@
+"""Test-time views (``service/engine/views.py``): the window turned, encoded and refined in several
+orientations, the view that explains the newest frame best served, in the window's own frame."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import httpx
+import numpy as np
+import pytest
+
+from parco.clients import ParcoClient
+from parco.service.cli import add_parser, settings_from_args
+from parco.service.engine import Engine, EngineConfig
+from parco.service.engine.refine import RefineConfig
+from parco.service.engine.views import MAX_VIEWS, view_rotations
+from parco.service.settings import Settings
+
+CFG = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=10, reference_points=128))
+
+
+@pytest.fixture(scope="module")
+def engines(service_bundle):
+    one, three = (Engine.load(service_bundle, dataclasses.replace(CFG, views=v)) for v in (1, 3))
+    yield one, three
+    one.close()
+    three.close()
+
+
+def test_view_rotations_are_proper_seeded_and_start_with_the_identity():
+    r = view_rotations(5)
+    assert r.shape == (5, 3, 3)
+    np.testing.assert_array_equal(r[0], np.eye(3))
+    for m in r:
+        np.testing.assert_allclose(m @ m.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(m) == pytest.approx(1.0)
+    assert np.abs(r[1:] - np.eye(3)).max() > 0.1  # the other views are turned
+    np.testing.assert_array_equal(view_rotations(5), r)  # the same engine, the same views
+    np.testing.assert_array_equal(view_rotations(3), r[:3])  # fewer views: a prefix of the same set
+    for bad in (0, MAX_VIEWS + 1):
+        with pytest.raises(ValueError, match="views must be between"):
+            view_rotations(bad)
+
+
+def _view(engine: Engine, frames, v: int, refine: bool = True):
+    """View ``v`` of a prepared window, made by hand: its frames turned by R_v, encoded, refined."""
+    r = engine.rotations[v].astype(np.float32)
+    turned = [dataclasses.replace(f, points=f.points @ r.T) for f in frames]
+    f = engine.field(engine.aggregate(engine.encode_frames(turned)), frames[-1].center, v)
+    return f.refine_to(frames[-1]) if refine else f
+
+
+def test_a_turned_view_answers_in_the_window_frame(engines, band_clouds):
+    _, e = engines
+    frames = e.prepare_window(band_clouds[:3])
+    f = _view(e, frames, 2, refine=False)
+    r = e.rotations[2]
+    h = e.frame.half_extent
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-0.5 * h, 0.5 * h, (200, 3)).astype(np.float32)  # inside the cube in both frames
+    np.testing.assert_allclose(f.sdf(x), f.sdf_local(x @ r.T.astype(np.float32)), atol=1e-5)
+
+    # The gradient is the window frame's, inside and beyond the view's cube (the corners).
+    corners = np.array([[1, 1, 1], [-1, 1, -1], [1, -1, -1]], np.float32) * 0.98 * h
+    for pts in (x[:20], corners):
+        val, grad = f.sdf_and_grad(pts)
+        np.testing.assert_allclose(val, f.sdf(pts), atol=1e-6)
+        eps = 1e-3
+        for k in range(3):
+            d = np.zeros(3, np.float32)
+            d[k] = eps
+            numeric = (f.sdf(pts + d).astype(np.float64) - f.sdf(pts - d)) / (2 * eps)
+            np.testing.assert_allclose(grad[:, k], numeric, atol=2e-2, rtol=2e-2)
+
+    # Beyond the view's cube the field is at least the distance to it: no surface is invented there.
+    y = corners.astype(np.float64) @ r.T
+    beyond = np.linalg.norm(np.maximum(np.abs(y) - h, 0), axis=1)
+    assert (beyond > 0).any()
+    assert (f.sdf(corners) >= beyond - 1e-6).all()
+
+    # The mesh is made in the view's cube and turned back: it lies on the field's zero level set and
+    # its normals are the window frame's gradient directions.
+    rec = e.mesh(f, resolution=32)
+    assert not rec.is_empty
+    verts = e.frame.to_model(rec.mesh.vertices, np.asarray(rec.center))
+    voxel = 2 * h / 31
+    inner = np.abs(verts.astype(np.float64) @ r.T).max(axis=1) < h - voxel  # not the cube's cut faces
+    assert inner.sum() > 100
+    assert np.abs(f.sdf(verts[inner])).max() < 0.5 * voxel
+    cos = np.sum(rec.mesh.vertex_normals[inner] * f.normals(verts[inner]), axis=1)
+    assert np.median(cos) > 0.99
+
+
+def test_the_engine_serves_the_view_that_fits_the_newest_frame_best(engines, band_clouds):
+    one, three = engines
+    clouds = band_clouds[:3]
+    frames = three.prepare_window(clouds)
+    by_hand = [three.residual(_view(three, frames, v), frames[-1]).median_mm for v in range(3)]
+    assert len(set(np.round(by_hand, 6))) > 1  # the views differ: the choice means something
+
+    rec = three.reconstruct(clouds, resolution=24)
+    assert rec.residual.view == int(np.argmin(by_hand))
+    assert rec.residual.median_mm == pytest.approx(min(by_hand), abs=1e-6)
+    assert rec.residual.to_dict()["view"] == rec.residual.view
+    assert "views" in rec.timings
+
+    # One view is the window as sent, exactly the single-view engine, and never worse than it.
+    single = one.reconstruct(clouds, resolution=24)
+    assert single.residual.view == 0 and "views" not in single.timings
+    assert single.residual.median_mm == pytest.approx(by_hand[0], abs=1e-6)
+    assert rec.residual.median_mm <= single.residual.median_mm
+
+    # A stream of the same frames serves the same view and the same surface.
+    stream = three.stream(window=3)
+    for c in clouds:
+        stream.add_frame(c)
+    got = stream.mesh(24)
+    assert got.residual.view == rec.residual.view
+    np.testing.assert_allclose(got.mesh.vertices, rec.mesh.vertices, atol=1e-5)
+
+
+def test_views_is_a_setting_reported_and_served_over_http(
+    service_bundle, live_server, band_clouds, monkeypatch
+):
+    for bad in (0, MAX_VIEWS + 1):
+        with pytest.raises(ValueError, match="views"):
+            Settings(model_dir=service_bundle, views=bad)
+    p = argparse.ArgumentParser(prog="parco")
+    add_parser(p.add_subparsers(dest="command"))
+    assert settings_from_args(p.parse_args(["serve", "--views", "1"])).views == 1
+    monkeypatch.setenv("PARCO_VIEWS", "5")
+    assert Settings().views == 5
+    engine = Engine.load(service_bundle, dataclasses.replace(CFG, views=3))
+    try:
+        with live_server(engine=engine, views=3) as srv, ParcoClient(srv.url) as c:
+            with httpx.Client(base_url=srv.url) as http:
+                assert http.get("/v1/model").json()["views"] == 3
+            s = c.create_session()
+            for cloud in band_clouds[:3]:
+                s.push(cloud)
+            _, info = s.mesh_with_info("ply", 24)
+            expected = engine.reconstruct(band_clouds[:3], resolution=24).residual
+            assert info.view == expected.view
+            assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
+    finally:
+        engine.close()
