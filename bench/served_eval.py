@@ -76,6 +76,9 @@ class Served:
     """What test-time refinement did: "off", "applied", "shortened" or "reverted"."""
     view: int | None = None
     """Which test-time view was served (0: the window as sent)."""
+    held_out_median_mm: float | None = None
+    """The median at the newest frame's held-out points (None where there were none, or over HTTP)."""
+    held_out_p90_mm: float | None = None
 
 
 class Refused(Exception):
@@ -157,6 +160,8 @@ class EngineBackend:
             r.feedforward_median_mm,
             r.refinement,
             r.view,
+            r.held_out_median_mm,
+            r.held_out_p90_mm,
         )
 
 
@@ -356,6 +361,8 @@ def evaluate_negatives(backend: Backend, resolution: int = 128, seed: int = 0) -
             "residual_median_mm": round(served.residual_median_mm, 3),
             "residual_p90_mm": round(served.residual_p90_mm, 3),
             "fits": served.fits,
+            "held_out_median_mm": served.held_out_median_mm,
+            "held_out_p90_mm": served.held_out_p90_mm,
             "feedforward_median_mm": served.feedforward_median_mm,
             "genus": topo.genus if topo else None,
             "empty": served.mesh.is_empty,
@@ -526,13 +533,18 @@ def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
 
 
 USAGE = """usage: python -m parco.bench.served_eval chart ROOT OUT.png
-       python -m parco.bench.served_eval compare A/frames.csv B/frames.csv"""
+       python -m parco.bench.served_eval compare A/frames.csv B/frames.csv
+       python -m parco.bench.served_eval negatives BUNDLE OUT.json   (what the engine says of non-bands)"""
 
 if __name__ == "__main__":
     import sys
 
     if len(sys.argv) == 4 and sys.argv[1] == "chart":
         comparison_chart(sys.argv[2], sys.argv[3])
+    elif len(sys.argv) == 4 and sys.argv[1] == "negatives":
+        found = evaluate_negatives(EngineBackend(sys.argv[2]))
+        Path(sys.argv[3]).write_text(json.dumps(found, indent=2) + "\n")
+        print(json.dumps(found, indent=2))
     elif len(sys.argv) == 4 and sys.argv[1] == "compare":
         print(json.dumps(paired_difference(sys.argv[2], sys.argv[3]), indent=2))
     else:

@@ -13,7 +13,8 @@ Keys (``prefix`` "parco:"):
     parco:s:<sid>    hash, the live session; PEXPIRE = its idle TTL, at most the lifetime left
         window, idle_ttl_s, created, last_used, model, owner, center_fixed, sensor_pose   settings, times
         frames_seen (the version), last_idx, held ("4,5,6", oldest first), center, reanchors
-        c:<idx> code, p:<idx> prepared points, a:<idx> the push's answer (JSON), d:<idx> points' sha256
+        c:<idx> code, p:<idx> prepared points (the model's N, then the frame's held-out points, if any),
+        a:<idx> the push's answer (JSON), d:<idx> points' sha256
     parco:end:<sid>  hash reason, at, idle_ttl_s, owner: why the session ends. Written ahead with the
                      expiry it will have (idle_timeout or max_lifetime), outliving the session by
                      tombstone_ttl_s; rewritten on delete and eviction. A request on an ended session
@@ -258,7 +259,7 @@ class RedisSession(Session):
             args += [
                 i,
                 np.ascontiguousarray(code, np.float32).tobytes(),
-                frame.points.astype(np.float32).tobytes(),
+                _frame_points(frame).tobytes(),
             ]
         with self.store.reachable():
             result = self.store.scripts["push"](keys=[self.key], args=args)
@@ -290,13 +291,9 @@ class RedisSession(Session):
         held = _indices(fields[b"held"])
         center = np.frombuffer(fields[b"center"], np.float64).copy()
         acks = {i: FrameAck.model_validate_json(fields[b"a:%d" % i]) for i in held}
+        n = self.stream.engine.points_per_frame
         frames = tuple(
-            PreparedFrame(
-                np.frombuffer(fields[b"p:%d" % i], np.float32).reshape(-1, 3).copy(),
-                acks[i].points_received,
-                acks[i].points_inside,
-                _point(center),
-            )
+            _prepared(fields[b"p:%d" % i], n, acks[i].points_received, acks[i].points_inside, center)
             for i in held
         )
         codes = tuple(np.frombuffer(fields[b"c:%d" % i], np.float32).copy() for i in held)
@@ -311,6 +308,19 @@ class RedisSession(Session):
                 self.snapshot = Snapshot(
                     tuple(held), self.last_frame_idx, state.frames_seen, _point(center), state.reanchors
                 )
+
+
+def _frame_points(frame: PreparedFrame) -> np.ndarray:
+    """A frame's ``p:<idx>``: its N points, then its held-out points (float32 rows of 3)."""
+    if frame.held_out is None:
+        return np.ascontiguousarray(frame.points, np.float32)
+    return np.ascontiguousarray(np.concatenate([frame.points, frame.held_out]), np.float32)
+
+
+def _prepared(data: bytes, n: int, received: int, inside: int, center: np.ndarray) -> PreparedFrame:
+    """The frame ``_frame_points`` stored: the first ``n`` rows are the model's, the rest held out."""
+    x = np.frombuffer(data, np.float32).reshape(-1, 3).copy()
+    return PreparedFrame(x[:n], received, inside, _point(center), x[n:] if len(x) > n else None)
 
 
 class RedisStore(SessionStore):

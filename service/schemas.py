@@ -117,6 +117,13 @@ class ObservationResidual(BaseModel):
         description="median_mm and p90_mm are within the server's residual alarms (false: e.g. a blob "
         "of points, not a band)."
     )
+    held_out_median_mm: float | None = Field(
+        None,
+        description="Median |SDF| (mm) at up to N more of the newest frame's points, which neither the "
+        "network nor the refinement saw (absent when the frame had no more); fits needs these within the "
+        "alarms too, so a surface refined through the N points it was given is not taken for a fit.",
+    )
+    held_out_p90_mm: float | None = Field(None, description="90th percentile of the same (mm).")
     feedforward_median_mm: float | None = Field(
         None,
         description="The median before test-time refinement (mm); absent when the server does not refine.",

@@ -34,7 +34,7 @@ from parco.core.frames import ModelFrame, observation_anchor
 from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
 from parco.core.mesh import FORMATS, Mesh
 from parco.core.meshing import MeshingStats, dense_grid, mesh_sdf
-from parco.core.sampling import fixed_count
+from parco.core.sampling import fixed_count, split_count
 from parco.core.topology import TopologyFacts
 from parco.service.engine import siren
 from parco.service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
@@ -137,6 +137,11 @@ class PreparedFrame:
     """Of those, inside the model domain (the rest were dropped)."""
     center: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """World point (m) the model origin sat at for this frame."""
+    held_out: np.ndarray | None = None
+    """(H, 3) float32 model units: up to N_trained more of the frame's points inside the domain, ones
+    the network and the refinement never see, so the residual can tell a surface that passes through
+    the cloud from one refined to pass through the N_trained points it was given. None when the frame
+    has no more points (or after a re-centring: only the newest frame's are used)."""
 
 
 @dataclass(frozen=True)
@@ -157,9 +162,17 @@ class Residual:
     """What refinement did (``SDFField.refinement``): "off", "applied", "shortened" or "reverted"."""
     view: int = 0
     """Which test-time view was served (``EngineConfig.views``; 0: the window as sent)."""
+    held_out_median_mm: float | None = None
+    """Median |SDF| at the newest frame's held-out points (``PreparedFrame.held_out``), which the
+    refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
+    held_out_p90_mm: float | None = None
+    """90th percentile of the same."""
 
     def to_dict(self) -> dict[str, Any]:
         d = {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
+        if self.held_out_median_mm is not None and self.held_out_p90_mm is not None:
+            d["held_out_median_mm"] = round(self.held_out_median_mm, 3)
+            d["held_out_p90_mm"] = round(self.held_out_p90_mm, 3)
         if self.feedforward_median_mm is not None:
             d["feedforward_median_mm"] = round(self.feedforward_median_mm, 3)
         d["refinement"] = self.refinement
@@ -604,30 +617,49 @@ class Engine:
                 "Are the coordinates meters in the table frame, and is the centre right?"
             )
         rng = np.random.default_rng(self.cfg.seed)  # fresh per frame: the same cloud gives the same subset
-        x = fixed_count(x[inside] if n_inside < len(x) else x, self.points_per_frame, rng)
+        x, rest = split_count(x[inside] if n_inside < len(x) else x, self.points_per_frame, rng)
+        if len(rest) > self.points_per_frame:
+            pick = np.random.default_rng(self.cfg.seed + 1).choice(
+                len(rest), self.points_per_frame, replace=False
+            )
+            rest = rest[np.sort(pick)]
         return PreparedFrame(
             points=np.ascontiguousarray(x, np.float32),
             n_input=len(p),
             n_inside=n_inside,
             center=tuple(float(v) for v in c),
+            held_out=np.ascontiguousarray(rest, np.float32) if len(rest) else None,
         )
 
     def residual(
         self, sdf_field: SDFField, frame: PreparedFrame, params: siren.SirenParams | None = None
     ) -> Residual:
-        """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre);
-        ``params``: other sine-MLP parameters for that field (numpy evaluator), as the guard weighs."""
+        """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre),
+        and at its held-out points; ``fits`` needs both within the alarms. ``params``: other sine-MLP
+        parameters for that field (numpy evaluator), as the guard weighs them: at the frame's points
+        alone, those the refinement fitted to."""
         f = (
             sdf_field.sdf(frame.points)
             if params is None
             else siren.evaluate(self.pool, params, sdf_field.local(frame.points), self.cfg.block)
         )
-        d = np.abs(f).astype(np.float64) * self.frame.scale * 1000.0
+        mm = self.frame.scale * 1000.0
+        d = np.abs(f).astype(np.float64) * mm
         med, p90 = float(np.median(d)), float(np.percentile(d, 90))
+        within = med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm
+        h_med = h_p90 = None
+        if params is None and frame.held_out is not None and len(frame.held_out):
+            h = np.abs(sdf_field.sdf(frame.held_out)).astype(np.float64) * mm
+            h_med, h_p90 = float(np.median(h)), float(np.percentile(h, 90))
+            within = (
+                within and h_med <= self.cfg.residual_alarm_mm and h_p90 <= self.cfg.residual_p90_alarm_mm
+            )
         return Residual(
             median_mm=med,
             p90_mm=p90,
-            fits=med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm,
+            fits=within,
+            held_out_median_mm=h_med,
+            held_out_p90_mm=h_p90,
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
             refinement=sdf_field.refinement,
             view=sdf_field.view,
@@ -781,9 +813,13 @@ class Engine:
         meters, with its observation residual. Its stages go into ``timings`` (default a new record),
         which becomes the reconstruction's."""
         t = Timings() if timings is None else timings
-        with t.stage("encode"):
+        stages = Timings()  # the views' stages summed, then recorded once each (one metric per request)
+        with stages.stage("encode"):
             frames = self.prepare_window(clouds, center, sensor_pose, max_points)
-        f = self.served_field(frames, timings=t)
+        f = self.served_field(frames, timings=stages)
+        for name in stages:
+            if name != "total":
+                t.add(name, stages[name])
         with t.stage("mesh"):
             rec = self.mesh(f, resolution, method, frames[-1].center)
         rec.timings = t

@@ -188,7 +188,10 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
         assert info.residual_p90_mm == pytest.approx(expected.p90_mm, abs=1e-3)
         assert info.residual_p90_mm >= info.residual_median_mm > 0
-        assert info.fits is (info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm)
+        held_out = expected.held_out_median_mm <= alarm and expected.held_out_p90_mm <= p90_alarm
+        assert info.fits is (
+            info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm and held_out
+        )
         assert info.center == center
         assert info.refinement == expected.refinement and info.refinement in (
             "applied",
@@ -219,9 +222,12 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
+            assert expected.held_out_median_mm is not None  # the camera's clouds hold more than N points
             assert doc["residual"] == {
                 "median_mm": info.residual_median_mm,
                 "p90_mm": info.residual_p90_mm,
+                "held_out_median_mm": round(expected.held_out_median_mm, 3),
+                "held_out_p90_mm": round(expected.held_out_p90_mm, 3),
                 "fits": info.fits,
                 "feedforward_median_mm": info.feedforward_residual_mm,
                 "refinement": info.refinement,
@@ -231,7 +237,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
         assert rec.center == list(service_engine.frame.center)  # a fixed-anchor model
         assert rec.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
-        assert rec.fits is (rec.residual_median_mm <= alarm and rec.residual_p90_mm <= p90_alarm)
+        assert rec.fits is (rec.residual_median_mm <= alarm and rec.residual_p90_mm <= p90_alarm and held_out)
         r = http.post("/v1/reconstruct", json=[cl.tolist() for cl in clouds], params={"resolution": 16})
         assert observed(r.headers)[0] == pytest.approx(expected.median_mm, abs=1e-3)
 

@@ -76,10 +76,16 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
     assert len(list((tmp_path / "one" / "views").glob("*.png"))) == 2
     for v in summary["negatives"].values():
         cfg = backend.engine.cfg
-        assert v["fits"] == (
+        within = (
             v["residual_median_mm"] <= cfg.residual_alarm_mm
             and v["residual_p90_mm"] <= cfg.residual_p90_alarm_mm
         )
+        assert v["held_out_median_mm"] is not None  # 2000 points: more than the model's N
+        held_out = (
+            v["held_out_median_mm"] <= cfg.residual_alarm_mm
+            and v["held_out_p90_mm"] <= cfg.residual_p90_alarm_mm
+        )
+        assert v["fits"] == (within and held_out)
 
 
 def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):

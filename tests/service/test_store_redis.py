@@ -93,6 +93,12 @@ def test_frames_pushed_to_a_are_b_s_window_down_to_the_mesh_bytes(replicas, engi
         assert info == sa.info()
         assert info.frame_indices == [2, 3, 4] and info.frames_seen == 5
         assert info.center == [float(v) for v in ref.center] and info.reanchors == ref.reanchors
+        # the residual, held-out points and all, is the one the stored window gives
+        doc = httpx.get(
+            f"{b.url}/v1/sessions/{sa.id}/sdf", params={"resolution": 16, "format": "json"}
+        ).json()
+        assert ref.residual().held_out_median_mm is not None
+        assert doc["residual"] == ref.residual().to_dict()
 
         # alternate replicas, moving the band 5 cm: both re-centre on it, so every held frame is re-encoded
         moved = [c + np.array([0.05, 0.0, 0.0]) for c in band_clouds[5:8]]

@@ -145,3 +145,40 @@ def test_views_is_a_setting_reported_and_served_over_http(
             assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
     finally:
         engine.close()
+
+
+def test_prepare_holds_out_points_the_model_never_sees(engines, band_clouds):
+    _, e = engines
+    cloud = band_clouds[0]
+    frame = e.prepare(cloud)
+    n = e.points_per_frame
+    assert frame.n_inside > n and frame.held_out is not None  # the camera's cloud has more than N
+    assert len(frame.held_out) == min(n, frame.n_inside - n)
+    seen = {tuple(p) for p in frame.points.round(6)}
+    assert not any(tuple(p) in seen for p in frame.held_out.round(6))  # disjoint from the model's N
+    again = e.prepare(cloud)
+    np.testing.assert_array_equal(again.held_out, frame.held_out)  # the same cloud, the same points
+    few = e.prepare(cloud[: n // 2])
+    assert few.held_out is None  # nothing left over: every point is the model's
+
+
+def test_a_fit_needs_the_held_out_points_too(engines, band_clouds):
+    """A surface that passes through the N points it was given but not through the rest of the cloud
+    (how a refinement can wrap a blob of points) is not a fit."""
+    _, e = engines
+    frames = e.prepare_window(band_clouds[:2])
+    f = e.field(e.aggregate(e.encode_frames(frames)), frames[-1].center)
+    mesh = e.mesh(f, resolution=32)
+    on = e.frame.to_model(mesh.mesh.vertices, f.center)
+    on = on[np.abs(on).max(axis=1) < 0.8 * e.frame.half_extent][:200]  # the surface, not the cube's faces
+    assert len(on) > 50
+    off = on + 0.2 * f.normals(on).astype(np.float32)  # 3 cm off the surface
+    on_surface = dataclasses.replace(frames[-1], points=on.astype(np.float32), held_out=None)
+    r = e.residual(f, on_surface)
+    assert r.fits and r.held_out_median_mm is None and "held_out_median_mm" not in r.to_dict()
+    missed = dataclasses.replace(on_surface, held_out=off.astype(np.float32))
+    r = e.residual(f, missed)
+    assert r.median_mm < 1.0 and r.held_out_median_mm > e.cfg.residual_alarm_mm and not r.fits
+    assert r.to_dict()["held_out_median_mm"] == round(r.held_out_median_mm, 3)
+    # the guard weighs a refinement at the points it fitted to, as before
+    assert e.residual(f, missed, f.params).fits
