@@ -234,13 +234,14 @@ def bench_decoder(engine, field, n_queries: int, repeats: int) -> dict:
 
 def bench_streaming(engine, clouds: list[np.ndarray], repeats: int) -> list[dict]:
     """(c) per window length T': one new frame into a full stream of T' cached codes (encode it,
-    aggregate, modulate) vs re-encoding the whole window. Both sides are the feed-forward field (an
-    engine of the same bundle without test-time refinement, which costs the same either way and is
-    timed in (d)). Millisecond timings, so many interleaved rounds, best kept."""
+    aggregate, modulate) vs re-encoding the whole window. Both sides are the feed-forward field of
+    one view (an engine of the same bundle without test-time refinement or further views, which cost
+    the same either way and are timed in (d); a stream caches each view's codes alike). Millisecond
+    timings, so many interleaved rounds, best kept."""
     from parco.service.engine import Engine, EngineConfig
     from parco.service.engine.refine import RefineConfig
 
-    engine = Engine(engine.bundle, EngineConfig(refine=RefineConfig(steps=0)))
+    engine = Engine(engine.bundle, EngineConfig(refine=RefineConfig(steps=0), views=1))
     try:
         return _streaming_cases(engine, clouds, repeats)
     finally:

@@ -534,17 +534,27 @@ def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
 
 USAGE = """usage: python -m parco.bench.served_eval chart ROOT OUT.png
        python -m parco.bench.served_eval compare A/frames.csv B/frames.csv
-       python -m parco.bench.served_eval negatives BUNDLE OUT.json   (what the engine says of non-bands)"""
+       python -m parco.bench.served_eval negatives BUNDLE OUT.json [VIEWS [DRAWS]]
+           (what the engine says of clouds that are not bands, over DRAWS seeded draws of them)"""
 
 if __name__ == "__main__":
     import sys
 
     if len(sys.argv) == 4 and sys.argv[1] == "chart":
         comparison_chart(sys.argv[2], sys.argv[3])
-    elif len(sys.argv) == 4 and sys.argv[1] == "negatives":
-        found = evaluate_negatives(EngineBackend(sys.argv[2]))
+    elif len(sys.argv) in (4, 5, 6) and sys.argv[1] == "negatives":
+        views = int(sys.argv[4]) if len(sys.argv) > 4 else None
+        draws = int(sys.argv[5]) if len(sys.argv) > 5 else 1
+        backend = EngineBackend(sys.argv[2], views=views)
+        runs = [evaluate_negatives(backend, seed=seed) for seed in range(draws)]
+        found = {
+            "backend": backend.label,
+            "draws": draws,
+            "flagged": {k: sum(not r[k].get("fits", True) for r in runs) for k in runs[0]},
+            "runs": runs,
+        }
         Path(sys.argv[3]).write_text(json.dumps(found, indent=2) + "\n")
-        print(json.dumps(found, indent=2))
+        print(json.dumps(found["flagged"]))
     elif len(sys.argv) == 4 and sys.argv[1] == "compare":
         print(json.dumps(paired_difference(sys.argv[2], sys.argv[3]), indent=2))
     else:

@@ -725,25 +725,24 @@ class Engine:
     def served_field(
         self,
         frames: Sequence[PreparedFrame],
-        codes: np.ndarray | None = None,
+        codes: Sequence[np.ndarray | None] | None = None,
         timings: Timings | None = None,
     ) -> SDFField:
         """A prepared window (oldest first, around one centre) -> the field the engine serves: each
         test-time view (``EngineConfig.views``) encoded, aggregated, modulated and refined towards the
         newest frame, and of those the one with the lowest median residual there (the first on a tie).
-        ``codes``: the window's own codes (view 0), when a stream has them cached. Stages ``encode``,
+        ``codes``: per view, the window's codes (T', d) when a stream has them cached (None: encode
+        them here). Stages ``encode``,
         ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with several views) ``views``, the
         choice, go into ``timings``, summed over the views."""
         t = Timings() if timings is None else timings
         best: tuple[float, SDFField] | None = None
-        for v, r in enumerate(self.rotations):
+        for v in range(len(self.rotations)):
             with t.stage("encode"):
-                if v == 0 and codes is not None:
-                    c = np.asarray(codes, np.float32)
+                if codes is not None and codes[v] is not None:
+                    c = np.asarray(codes[v], np.float32)
                 else:
-                    r32 = r.T.astype(np.float32)
-                    seen = frames if v == 0 else [replace(f, points=f.points @ r32) for f in frames]
-                    c = self.encode_frames(seen)
+                    c = self.encode_frames([self.view_frame(f, v) for f in frames])
             with t.stage("aggregate"):
                 z = self.aggregate(c)
             with t.stage("modulate"):
@@ -757,6 +756,12 @@ class Engine:
                 best = (m, f)
         assert best is not None
         return best[1]
+
+    def view_frame(self, frame: PreparedFrame, view: int) -> PreparedFrame:
+        """A prepared frame as test-time view ``view`` shows it to the network (its points turned)."""
+        if view == 0:
+            return frame
+        return replace(frame, points=frame.points @ self.rotations[view].T.astype(np.float32))
 
     def window_field(
         self, clouds: Sequence[Any], center: Sequence[float] | np.ndarray | None = None
@@ -900,6 +905,8 @@ class FrameStream:
         start = self.fixed_center if self.fixed_center is not None else engine.center(None)
         self._state = WindowState(np.asarray(start, np.float64))
         self._window: _Window | None = None
+        self._view_codes: dict[tuple[int, int], tuple[PreparedFrame, np.ndarray]] = {}
+        """(id of a held frame, view) -> (that frame, its code in the view): the turned views' codes."""
         self._lock = threading.Lock()
 
     def __len__(self) -> int:
@@ -1000,8 +1007,20 @@ class FrameStream:
             s = self._state
             if not s.codes:
                 raise InvalidWindowError("the stream has no frames yet; add a frame first")
-            self._window = _Window(self.engine.served_field(s.frames, np.stack(s.codes)))
+            e = self.engine
+            turned = [np.stack([self._view_code(f, v) for f in s.frames]) for v in range(1, len(e.rotations))]
+            self._window = _Window(e.served_field(s.frames, [np.stack(s.codes), *turned]))
+            held = {id(f) for f in s.frames}
+            self._view_codes = {k: c for k, c in self._view_codes.items() if k[0] in held}
         return self._window
+
+    def _view_code(self, frame: PreparedFrame, view: int) -> np.ndarray:
+        """The code of a held frame as a turned view sees it, encoded once per frame (the stream's own
+        cache, derived like the field: a replica that adopts a stored window encodes them anew)."""
+        key = (id(frame), view)
+        if key not in self._view_codes or self._view_codes[key][0] is not frame:
+            self._view_codes[key] = (frame, self.engine.encode_prepared(self.engine.view_frame(frame, view)))
+        return self._view_codes[key][1]
 
     def _residual(self, w: _Window) -> Residual:
         if w.residual is None:

@@ -182,3 +182,22 @@ def test_a_fit_needs_the_held_out_points_too(engines, band_clouds):
     assert r.to_dict()["held_out_median_mm"] == round(r.held_out_median_mm, 3)
     # the guard weighs a refinement at the points it fitted to, as before
     assert e.residual(f, missed, f.params).fits
+
+
+def test_a_stream_encodes_each_new_frame_once_per_view(engines, band_clouds, monkeypatch):
+    _, e = engines
+    stream = e.stream(window=3)
+    for c in band_clouds[:3]:
+        stream.add_frame(c)
+    stream.field()
+    calls = []
+    original = Engine.encode_prepared
+    monkeypatch.setattr(Engine, "encode_prepared", lambda self, f: calls.append(1) or original(self, f))
+    stream.add_frame(band_clouds[3])
+    f = stream.field()
+    assert len(calls) == 3  # the new frame, once per view; the held frames' turned codes are cached
+    fresh = e.stream(window=3)
+    for c in band_clouds[1:4]:
+        fresh.add_frame(c)
+    assert fresh.field().view == f.view
+    np.testing.assert_allclose(fresh.mesh(24).mesh.vertices, stream.mesh(24).mesh.vertices, atol=1e-6)
