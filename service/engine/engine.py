@@ -52,7 +52,7 @@ from parco.service.engine.errors import (
 )
 from parco.service.engine.refine import RefineConfig, refine_path
 from parco.service.engine.timing import Timings
-from parco.service.engine.views import outside_distance, view_rotations
+from parco.service.engine.views import beyond_cube, view_rotations
 
 MIN_POINTS = 16
 """Fewest points a frame may have (inside the domain); raised to the encoder's k-NN size if larger."""
@@ -379,7 +379,7 @@ class SDFField:
         if self.rotation is None:
             return self.sdf_local(x)
         y, h = self.local(x), self.engine.frame.half_extent
-        d = outside_distance(y, h)
+        d = beyond_cube(y, h)[1]
         out = d > 0
         if not out.any():
             return self.sdf_local(y)
@@ -393,8 +393,7 @@ class SDFField:
         if self.rotation is None:
             return self.sdf_and_grad_local(x)
         y, h = self.local(x), self.engine.frame.half_extent
-        excess = np.maximum(np.abs(y) - h, 0.0)
-        d = np.linalg.norm(excess, axis=1)
+        excess, d = beyond_cube(y, h)
         f, g = self.sdf_and_grad_local(np.clip(y, -h, h))
         g[excess > 0] = 0.0  # the clamped coordinates do not move g
         box = (d > 0) & (d > f)  # beyond the view's cube, where the distance to it is the larger
@@ -732,9 +731,8 @@ class Engine:
         test-time view (``EngineConfig.views``) encoded, aggregated, modulated and refined towards the
         newest frame, and of those the one with the lowest median residual there (the first on a tie).
         ``codes``: per view, the window's codes (T', d) when a stream has them cached (None: encode
-        them here). Stages ``encode``,
-        ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with several views) ``views``, the
-        choice, go into ``timings``, summed over the views."""
+        them here). Stages ``encode``, ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with
+        several views) ``views``, the choice, go into ``timings``, summed over the views."""
         t = Timings() if timings is None else timings
         best: tuple[float, SDFField] | None = None
         for v in range(len(self.rotations)):

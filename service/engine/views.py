@@ -45,9 +45,11 @@ def view_rotations(n: int, seed: int = VIEW_SEED) -> np.ndarray:
     return np.concatenate([np.eye(3)[None], r.reshape(-1, 3, 3)], axis=0)
 
 
-def outside_distance(y: np.ndarray, half_extent: float) -> np.ndarray:
-    """(Q,) Euclidean distance of points (Q, 3) to the cube [-h, h]^3 (0 inside)."""
-    return np.linalg.norm(np.maximum(np.abs(y) - half_extent, 0.0), axis=1)
+def beyond_cube(y: np.ndarray, half_extent: float) -> tuple[np.ndarray, np.ndarray]:
+    """How far points (Q, 3) lie beyond the cube [-h, h]^3: per coordinate (Q, 3) and as the Euclidean
+    distance to the cube (Q,), both 0 inside."""
+    excess = np.maximum(np.abs(y) - half_extent, 0.0)
+    return excess, np.linalg.norm(excess, axis=1)
 
 
-__all__ = ["MAX_VIEWS", "VIEW_SEED", "outside_distance", "view_rotations"]
+__all__ = ["MAX_VIEWS", "VIEW_SEED", "beyond_cube", "view_rotations"]
