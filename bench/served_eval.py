@@ -79,6 +79,8 @@ class Served:
     held_out_median_mm: float | None = None
     """The median at the newest frame's held-out points (None where there were none, or over HTTP)."""
     held_out_p90_mm: float | None = None
+    surface_variation: float | None = None
+    """The newest cloud's surface variation (``parco.core.layer``): ~0 for a surface, ~0.2 for a volume."""
 
 
 class Refused(Exception):
@@ -162,6 +164,7 @@ class EngineBackend:
             r.view,
             r.held_out_median_mm,
             r.held_out_p90_mm,
+            r.surface_variation,
         )
 
 
@@ -207,6 +210,7 @@ class HttpBackend:
             info.feedforward_residual_mm,
             info.refinement,
             info.view,
+            surface_variation=info.surface_variation,
         )
 
 
@@ -291,7 +295,7 @@ def evaluate_served(
                 row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
-                row.update(refinement=None, view=None)
+                row.update(refinement=None, view=None, surface_variation=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -307,6 +311,7 @@ def evaluate_served(
                     feedforward_residual_mm=served.feedforward_median_mm,
                     refinement=served.refinement,
                     view=served.view,
+                    surface_variation=served.surface_variation,
                 )
             per.append(row)
             if w in to_plot:
@@ -363,6 +368,7 @@ def evaluate_negatives(backend: Backend, resolution: int = 128, seed: int = 0) -
             "fits": served.fits,
             "held_out_median_mm": served.held_out_median_mm,
             "held_out_p90_mm": served.held_out_p90_mm,
+            "surface_variation": served.surface_variation,
             "feedforward_median_mm": served.feedforward_median_mm,
             "genus": topo.genus if topo else None,
             "empty": served.mesh.is_empty,

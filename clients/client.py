@@ -151,6 +151,9 @@ class MeshInfo:
     None from a server that does not say."""
     view: int | None = None
     """Which test-time view was served (0: the window as sent); None from a server that does not say."""
+    surface_variation: float | None = None
+    """Median surface variation of the newest cloud: near 0 when its points sample a surface, about 0.2
+    and more when they fill a volume (then ``fits`` is False); None from a server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -163,6 +166,7 @@ class MeshInfo:
         med, p90, fit = (h.get(f"parco-observation-{k}") for k in ("residual-mm", "residual-p90-mm", "fit"))
         center = h.get("parco-domain-center")
         ff = h.get("parco-observation-residual-feedforward-mm")
+        sv = h.get("parco-observation-surface-variation")
         return cls(
             empty=h.get("parco-empty") == "true",
             genus=int(h.get("parco-genus", 0)),
@@ -181,6 +185,7 @@ class MeshInfo:
             feedforward_residual_mm=None if ff is None else float(ff),
             refinement=h.get("parco-refinement"),
             view=None if h.get("parco-view") is None else int(h["parco-view"]),
+            surface_variation=None if sv is None else float(sv),
         )
 
 

@@ -163,6 +163,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         anchor=engine.anchor_mode,
         residual_alarm_mm=engine.cfg.residual_alarm_mm,
         residual_p90_alarm_mm=engine.cfg.residual_p90_alarm_mm,
+        volume_alarm=engine.cfg.volume_alarm,
         refine_steps=engine.cfg.refine.steps,
         refine_guard_resolution=engine.cfg.refine.guard_resolution,
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),

@@ -79,6 +79,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         max_points=settings.max_points,
         residual_alarm_mm=settings.residual_alarm_mm,
         residual_p90_alarm_mm=settings.residual_p90_alarm_mm,
+        volume_alarm=settings.volume_alarm,
         reanchor_m=settings.reanchor_m,
         views=settings.views,
         refine=dataclasses.replace(

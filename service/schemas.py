@@ -114,8 +114,9 @@ class ObservationResidual(BaseModel):
     median_mm: float = Field(description="Median |SDF| (mm) over the newest frame's points in the domain.")
     p90_mm: float = Field(description="90th percentile of the same (mm).")
     fits: bool = Field(
-        description="median_mm and p90_mm are within the server's residual alarms (false: e.g. a blob "
-        "of points, not a band)."
+        description="median_mm and p90_mm (and the held-out residuals) are within the server's residual "
+        "alarms and the newest cloud samples a surface (surface_variation within volume_alarm); false: "
+        "e.g. a blob of points, not a band."
     )
     held_out_median_mm: float | None = Field(
         None,
@@ -124,6 +125,12 @@ class ObservationResidual(BaseModel):
         "alarms too, so a surface refined through the N points it was given is not taken for a fit.",
     )
     held_out_p90_mm: float | None = Field(None, description="90th percentile of the same (mm).")
+    surface_variation: float | None = Field(
+        None,
+        description="Median surface variation of the newest frame's points (smallest eigenvalue of each "
+        "point's 32-neighbourhood covariance over their sum): near 0 when they sample a surface, about 0.2 "
+        "and more when they fill a volume; fits needs it within the server's volume_alarm.",
+    )
     feedforward_median_mm: float | None = Field(
         None,
         description="The median before test-time refinement (mm); absent when the server does not refine.",
@@ -199,6 +206,10 @@ class ModelInfo(BaseModel):
     )
     residual_p90_alarm_mm: float = Field(
         description="90th-percentile observation residual (mm) above which a surface is flagged too."
+    )
+    volume_alarm: float = Field(
+        description="Surface variation of the newest cloud above which it is taken for a volume of points, "
+        "not a band's surface, and flagged fits: false."
     )
     refine_steps: int = Field(description="Test-time refinement steps per window (0: feed-forward only).")
     refine_guard_resolution: int = Field(

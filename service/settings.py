@@ -195,6 +195,13 @@ class Settings(BaseSettings):
         description="... and so is one whose 90th-percentile distance exceeds this (mm): a volume of points "
         "(a blob) leaves many of them off any surface.",
     )
+    volume_alarm: float = Field(
+        0.14,
+        gt=0,
+        le=1 / 3,
+        description="... and so is a newest cloud whose surface variation exceeds this (0 for points on a "
+        "surface, 1/3 at most): a cloud that fills a volume is not a band, whatever surface fits it.",
+    )
     reanchor_m: float = Field(
         0.01,
         ge=0,

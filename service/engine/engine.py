@@ -25,12 +25,14 @@ from __future__ import annotations
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from parco.core.frames import ModelFrame, observation_anchor
+from parco.core.layer import surface_variation
 from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
 from parco.core.mesh import FORMATS, Mesh
 from parco.core.meshing import MeshingStats, dense_grid, mesh_sdf
@@ -112,6 +114,13 @@ class EngineConfig:
     residual_p90_alarm_mm: float = 8.0
     """... and so is one whose 90th-percentile residual exceeds this: a cloud that fills a volume (a
     blob of points) leaves many points off any surface even after refinement."""
+    volume_alarm: float = 0.14
+    """... and so is a newest cloud whose surface variation (``core/layer.py``: 0 for points on a
+    surface, about 0.2 and more for a volume) exceeds this, whatever the residual: the refinement and the
+    views can pass a surface through a few hundred points of a blob. Measured on the prepared points
+    (the N the network sees and the held-out ones): at most 0.104 on 2,479 camera and masking clouds of
+    the training data, ``data/select`` and both suites, at least 0.187 on 40 blobs and boxes
+    (``python -m parco.bench.layer``, ``results/v2/layer.json``)."""
     refine: RefineConfig = RefineConfig(
         steps=40, reference_points=512, guard_resolution=48, fallback_steps=(20, 10), open_ratio=0.5
     )
@@ -143,6 +152,14 @@ class PreparedFrame:
     the cloud from one refined to pass through the N_trained points it was given. None when the frame
     has no more points (or after a re-centring: only the newest frame's are used)."""
 
+    @cached_property
+    def surface_variation(self) -> float:
+        """Surface variation (``core/layer.py``) of the frame's N points and its held-out ones, the most
+        of the cloud the engine keeps: near 0 when they sample a surface, about 0.2 and more when they
+        fill a volume. Unchanged by a view's rotation."""
+        pts = self.points if self.held_out is None else np.concatenate([self.points, self.held_out])
+        return surface_variation(pts)
+
 
 @dataclass(frozen=True)
 class Residual:
@@ -153,9 +170,11 @@ class Residual:
     p90_mm: float
     """90th percentile of the same."""
     fits: bool
-    """``median_mm`` and ``p90_mm`` are within the engine's alarms: the surface passes through the
-    observations. False for a volume of points (a blob: not a band) or a band the model cannot
-    explain. A surface-like cloud that is not a band (a plane, a rod) can still fit."""
+    """``median_mm`` and ``p90_mm`` (and the held-out residuals) are within the engine's alarms, so the
+    surface passes through the observations, and the newest cloud samples a surface (its
+    ``surface_variation`` is within ``volume_alarm``). False for a volume of points (a blob: not a
+    band) or a band the model cannot explain. A surface-like cloud that is not a band (a plane, a rod)
+    can still fit."""
     feedforward_median_mm: float | None = None
     """The same median before test-time refinement (None when the field was not refined)."""
     refinement: str = "off"
@@ -167,12 +186,18 @@ class Residual:
     refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
     held_out_p90_mm: float | None = None
     """90th percentile of the same."""
+    surface_variation: float | None = None
+    """Median surface variation of the newest frame's prepared points (``core/layer.py``): near 0 when
+    they sample a surface, about 0.2 and more when they fill a volume; ``fits`` needs it within the
+    engine's ``volume_alarm``. None where it was not measured (the guard's weighing of a refinement)."""
 
     def to_dict(self) -> dict[str, Any]:
         d = {"median_mm": round(self.median_mm, 3), "p90_mm": round(self.p90_mm, 3), "fits": self.fits}
         if self.held_out_median_mm is not None and self.held_out_p90_mm is not None:
             d["held_out_median_mm"] = round(self.held_out_median_mm, 3)
             d["held_out_p90_mm"] = round(self.held_out_p90_mm, 3)
+        if self.surface_variation is not None:
+            d["surface_variation"] = round(self.surface_variation, 4)
         if self.feedforward_median_mm is not None:
             d["feedforward_median_mm"] = round(self.feedforward_median_mm, 3)
         d["refinement"] = self.refinement
@@ -634,9 +659,10 @@ class Engine:
         self, sdf_field: SDFField, frame: PreparedFrame, params: siren.SirenParams | None = None
     ) -> Residual:
         """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre),
-        and at its held-out points; ``fits`` needs both within the alarms. ``params``: other sine-MLP
-        parameters for that field (numpy evaluator), as the guard weighs them: at the frame's points
-        alone, those the refinement fitted to."""
+        and at its held-out points; ``fits`` needs both within the alarms, and the frame's surface
+        variation within ``volume_alarm`` (a cloud that fills a volume is not a band). ``params``: other
+        sine-MLP parameters for that field (numpy evaluator), as the guard weighs them: at the frame's
+        points alone, those the refinement fitted to (no volume test there)."""
         f = (
             sdf_field.sdf(frame.points)
             if params is None
@@ -646,19 +672,23 @@ class Engine:
         d = np.abs(f).astype(np.float64) * mm
         med, p90 = float(np.median(d)), float(np.percentile(d, 90))
         within = med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm
-        h_med = h_p90 = None
+        h_med = h_p90 = variation = None
         if params is None and frame.held_out is not None and len(frame.held_out):
             h = np.abs(sdf_field.sdf(frame.held_out)).astype(np.float64) * mm
             h_med, h_p90 = float(np.median(h)), float(np.percentile(h, 90))
             within = (
                 within and h_med <= self.cfg.residual_alarm_mm and h_p90 <= self.cfg.residual_p90_alarm_mm
             )
+        if params is None:
+            variation = frame.surface_variation
+            within = within and variation <= self.cfg.volume_alarm
         return Residual(
             median_mm=med,
             p90_mm=p90,
             fits=within,
             held_out_median_mm=h_med,
             held_out_p90_mm=h_p90,
+            surface_variation=variation,
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
             refinement=sdf_field.refinement,
             view=sdf_field.view,

@@ -160,6 +160,8 @@ def residual(r: Residual | None) -> pb.ObservationResidual | None:
     )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm
+    if r.surface_variation is not None:
+        msg.surface_variation = r.surface_variation
     return msg
 
 

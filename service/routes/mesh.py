@@ -44,8 +44,11 @@ OBSERVATION_HEADERS = {
     "the surface's genus or components, a shorter one did not) or reverted (every stretch changed them, "
     "so the feed-forward surface is served).",
     "Parco-View": "Which test-time view was served (0: the window as sent; the server's views setting).",
-    "Parco-Observation-Fit": "false when the median residual exceeds the server's residual_alarm_mm "
-    "(e.g. a cloud that is not a band), else true.",
+    "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
+    "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
+    "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "
+    "residual_p90_alarm_mm) or the newest cloud fills a volume (surface variation above volume_alarm): "
+    "e.g. a cloud that is not a band; else true.",
     "Parco-Domain-Center": "x,y,z meters: the centre of the model domain used (it follows the band for "
     "canonical models unless a centre was given).",
 }
@@ -59,6 +62,8 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         headers["Parco-Observation-Residual-P90-Mm"] = f"{residual.p90_mm:.3f}"
         if residual.feedforward_median_mm is not None:
             headers["Parco-Observation-Residual-Feedforward-Mm"] = f"{residual.feedforward_median_mm:.3f}"
+        if residual.surface_variation is not None:
+            headers["Parco-Observation-Surface-Variation"] = f"{residual.surface_variation:.4f}"
         headers["Parco-Observation-Fit"] = str(bool(residual.fits)).lower()
         headers["Parco-Refinement"] = residual.refinement
         headers["Parco-View"] = str(int(residual.view))

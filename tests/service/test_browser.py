@@ -137,6 +137,12 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             assert page.text_content("#fact-frame") == "2"
             assert page.text_content("#fact-mesh-ms").endswith(" ms")
             assert page.text_content("#fact-residual").endswith(" mm")
+            variation = mesh.headers["parco-observation-surface-variation"]
+            assert page.text_content("#fact-variation") == variation
+            assert (
+                page.text_content("#fact-fit")
+                == {"true": "yes", "false": "no"}[mesh.headers["parco-observation-fit"]]
+            )
 
             # a new frame is announced over the event stream, and the page fetches and shows it
             push(url, sid, band_clouds[3], 3)

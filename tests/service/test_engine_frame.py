@@ -114,7 +114,14 @@ def test_residual_is_the_sdf_at_the_newest_points_and_flags_poor_fits(canonical,
     assert r.median_mm == pytest.approx(float(np.median(d)), rel=1e-5)
     assert r.p90_mm == pytest.approx(float(np.percentile(d, 90)), rel=1e-5)
     cfg = canonical.cfg
-    assert r.fits == (r.median_mm <= cfg.residual_alarm_mm and r.p90_mm <= cfg.residual_p90_alarm_mm)
+    assert r.surface_variation == frames[-1].surface_variation < 0.1  # a band's camera cloud: a surface
+    assert r.fits == (
+        r.median_mm <= cfg.residual_alarm_mm
+        and r.p90_mm <= cfg.residual_p90_alarm_mm
+        and r.held_out_median_mm <= cfg.residual_alarm_mm
+        and r.held_out_p90_mm <= cfg.residual_p90_alarm_mm
+        and r.surface_variation <= cfg.volume_alarm
+    )
     strict = Engine.load(service_bundle, EngineConfig(workers=1, encoder_threads=1, residual_alarm_mm=0.0))
     try:
         strict.anchor_mode = "observed_median"

@@ -177,6 +177,8 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
     expected = replica.residual()
     alarm = service_engine.cfg.residual_alarm_mm
     p90_alarm = service_engine.cfg.residual_p90_alarm_mm
+    assert expected.surface_variation is not None and expected.surface_variation < 0.1  # a band's surface
+    layer = expected.surface_variation <= service_engine.cfg.volume_alarm
     with ParcoClient(server.url) as c, httpx.Client(base_url=server.url) as http:
         s = c.create_session()
         for cloud in clouds:
@@ -190,8 +192,9 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         assert info.residual_p90_mm >= info.residual_median_mm > 0
         held_out = expected.held_out_median_mm <= alarm and expected.held_out_p90_mm <= p90_alarm
         assert info.fits is (
-            info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm and held_out
+            info.residual_median_mm <= alarm and info.residual_p90_mm <= p90_alarm and held_out and layer
         )
+        assert info.surface_variation == pytest.approx(expected.surface_variation, abs=1e-4)
         assert info.center == center
         assert info.refinement == expected.refinement and info.refinement in (
             "applied",
@@ -219,6 +222,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
             assert got_center == center
             assert r.headers["parco-refinement"] == info.refinement
             assert r.headers["parco-view"] == "0" and info.view == 0  # one view: the window as sent
+            assert float(r.headers["parco-observation-surface-variation"]) == info.surface_variation
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
@@ -228,6 +232,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "p90_mm": info.residual_p90_mm,
                 "held_out_median_mm": round(expected.held_out_median_mm, 3),
                 "held_out_p90_mm": round(expected.held_out_p90_mm, 3),
+                "surface_variation": round(expected.surface_variation, 4),
                 "fits": info.fits,
                 "feedforward_median_mm": info.feedforward_residual_mm,
                 "refinement": info.refinement,
@@ -237,7 +242,10 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
         assert rec.center == list(service_engine.frame.center)  # a fixed-anchor model
         assert rec.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
-        assert rec.fits is (rec.residual_median_mm <= alarm and rec.residual_p90_mm <= p90_alarm and held_out)
+        assert rec.fits is (
+            rec.residual_median_mm <= alarm and rec.residual_p90_mm <= p90_alarm and held_out and layer
+        )
+        assert rec.surface_variation == pytest.approx(expected.surface_variation, abs=1e-4)
         r = http.post("/v1/reconstruct", json=[cl.tolist() for cl in clouds], params={"resolution": 16})
         assert observed(r.headers)[0] == pytest.approx(expected.median_mm, abs=1e-3)
 
@@ -290,14 +298,24 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
     monkeypatch.setenv("PARCO_REFINE_STEPS", "7")
     monkeypatch.setenv("PARCO_REFINE_FALLBACK_STEPS", "[3]")
     monkeypatch.setenv("PARCO_REFINE_OPEN_RATIO", "0.25")
+    monkeypatch.setenv("PARCO_VOLUME_ALARM", "0.2")
     cfg = engine_config(Settings())
+    assert cfg.volume_alarm == 0.2
     assert (cfg.residual_alarm_mm, cfg.reanchor_m) == (2.5, 0.03)
     assert (cfg.residual_p90_alarm_mm, cfg.refine.steps) == (6.0, 7)
     assert (cfg.refine.fallback_steps, cfg.refine.open_ratio) == ((3,), 0.25)
-    for name in ("RESIDUAL_P90_ALARM_MM", "REFINE_STEPS", "REFINE_FALLBACK_STEPS", "REFINE_OPEN_RATIO"):
+    for name in (
+        "RESIDUAL_P90_ALARM_MM",
+        "REFINE_STEPS",
+        "REFINE_FALLBACK_STEPS",
+        "REFINE_OPEN_RATIO",
+        "VOLUME_ALARM",
+    ):
         monkeypatch.delenv("PARCO_" + name)
     with pytest.raises(ValueError, match="residual_alarm_mm"):
         Settings(residual_alarm_mm=0)
+    with pytest.raises(ValueError, match="volume_alarm"):
+        Settings(volume_alarm=0.5)  # above 1/3, the most a neighbourhood's surface variation can be
     monkeypatch.delenv("PARCO_RESIDUAL_ALARM_MM")
     monkeypatch.delenv("PARCO_REANCHOR_M")
 
@@ -306,6 +324,7 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
         c.wait_ready(timeout=60)
         m = c.model()
         assert (m["residual_alarm_mm"], m["reanchor_m"]) == (1e-9, 0.02)
+        assert m["volume_alarm"] == EngineConfig.volume_alarm
         with c.create_session() as s:
             s.push(band_clouds[0])
             info = s.mesh_with_info("ply", 16)[1]
@@ -316,10 +335,18 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
         service_bundle,
         EngineConfig(workers=1, encoder_threads=1, residual_alarm_mm=1e9, residual_p90_alarm_mm=1e9),
     )
+    blob = np.random.default_rng(0).normal(lenient.frame.center, 0.03, (2000, 3))  # the README's example
     try:
-        with live_server(engine=lenient) as srv, ParcoClient(srv.url) as c, c.create_session() as s:
-            s.push(band_clouds[0])
-            assert s.mesh_with_info("ply", 16)[1].fits is True
+        with live_server(engine=lenient) as srv, ParcoClient(srv.url) as c:
+            with c.create_session() as s:
+                s.push(band_clouds[0])
+                info = s.mesh_with_info("ply", 16)[1]
+                assert info.fits is True and info.surface_variation < lenient.cfg.volume_alarm
+            # residual alarms nothing fails, yet a volume of points is still flagged: not a band
+            with c.create_session() as s:
+                s.push(blob)
+                info = s.mesh_with_info("ply", 16)[1]
+                assert info.fits is False and info.surface_variation > lenient.cfg.volume_alarm
     finally:
         lenient.close()
 

@@ -85,7 +85,11 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
             v["held_out_median_mm"] <= cfg.residual_alarm_mm
             and v["held_out_p90_mm"] <= cfg.residual_p90_alarm_mm
         )
-        assert v["fits"] == (within and held_out)
+        layer = v["surface_variation"] <= cfg.volume_alarm
+        assert v["fits"] == (within and held_out and layer)
+    for name in ("gaussian_blob", "uniform_box"):  # volumes of points: flagged whatever surface fits them
+        v = summary["negatives"][name]
+        assert v["surface_variation"] > backend.engine.cfg.volume_alarm and v["fits"] is False
 
 
 def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):

@@ -177,20 +177,22 @@ class FrameAck(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame_idx: _Optional[int] = ..., frames_held: _Optional[int] = ..., window: _Optional[int] = ..., frames_seen: _Optional[int] = ..., points_received: _Optional[int] = ..., points_inside: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
 
 class ObservationResidual(_message.Message):
-    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement", "view")
+    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement", "view", "surface_variation")
     MEDIAN_MM_FIELD_NUMBER: _ClassVar[int]
     P90_MM_FIELD_NUMBER: _ClassVar[int]
     FITS_FIELD_NUMBER: _ClassVar[int]
     FEEDFORWARD_MEDIAN_MM_FIELD_NUMBER: _ClassVar[int]
     REFINEMENT_FIELD_NUMBER: _ClassVar[int]
     VIEW_FIELD_NUMBER: _ClassVar[int]
+    SURFACE_VARIATION_FIELD_NUMBER: _ClassVar[int]
     median_mm: float
     p90_mm: float
     fits: bool
     feedforward_median_mm: float
     refinement: Refinement
     view: int
-    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ..., view: _Optional[int] = ...) -> None: ...
+    surface_variation: float
+    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ..., view: _Optional[int] = ..., surface_variation: _Optional[float] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("stage", "ms")

@@ -224,6 +224,7 @@ function showFacts(h) {
     residual_mm: h.get('Parco-Observation-Residual-Mm'),
     residual_p90_mm: h.get('Parco-Observation-Residual-P90-Mm'),
     fits: h.get('Parco-Observation-Fit'),
+    surface_variation: h.get('Parco-Observation-Surface-Variation'),
     vertices: h.get('Parco-Vertices'),
     empty: h.get('Parco-Empty') === 'true',
     mesh_ms: meshMs,
@@ -235,6 +236,7 @@ function showFacts(h) {
   $('fact-watertight').textContent = facts.watertight === null ? '–' : (facts.watertight === 'true' ? 'yes' : 'no');
   $('fact-residual').textContent = mm(facts.residual_mm);
   $('fact-residual-p90').textContent = mm(facts.residual_p90_mm);
+  $('fact-variation').textContent = facts.surface_variation ?? '–';
   $('fact-fit').textContent = facts.fits === null ? '–' : (facts.fits === 'true' ? 'yes' : 'no');
   $('fact-vertices').textContent = facts.vertices ?? '–';
   $('fact-mesh-ms').textContent = meshMs === null ? '–' : `${meshMs.toFixed(0)} ms`;
