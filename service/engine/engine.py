@@ -316,6 +316,9 @@ class SDFField:
         (every stretch did, so the feed-forward field stays)."""
         self.refine_steps = 0
         """Refinement steps the served biases took (0: feed-forward)."""
+        self.guard_topology: tuple[int, int] | None = None
+        """(genus, components) of the served parameters' surface at the guard's resolution, as the guard
+        measured it; None where no guard ran (no refinement, or ``guard_resolution`` 0)."""
 
     def refine_to(self, frame: PreparedFrame, timings: Timings | None = None) -> SDFField:
         """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place,
@@ -337,12 +340,14 @@ class SDFField:
         if cfg.guard_resolution:
             with t.stage("guard"):
                 reference = self._topology(self.params, cfg.guard_resolution)
-                passing = (
-                    (s, q)
+                measured = (
+                    (s, q, self._topology(q, cfg.guard_resolution))
                     for s, q in zip(reversed(at), reversed(path), strict=True)
-                    if self._passes_guard(q, reference, frame)
                 )
-                steps, p = next(passing, (0, self.params))
+                passing = (
+                    (s, q, topo) for s, q, topo in measured if self._passes_guard(q, topo, reference, frame)
+                )
+                steps, p, self.guard_topology = next(passing, (0, self.params, reference))
             if steps == 0:
                 self.refinement = "reverted"
                 return self
@@ -356,21 +361,32 @@ class SDFField:
         return self
 
     @property
+    def holeless(self) -> bool:
+        """Whether the guard measured this field's served surface without a hole (genus 0), which a
+        band's surface almost never is (a ring has genus 1, a contact adds more; 1 of the 420 true
+        surfaces of both suites and ``data/select`` has none, a tight twist). False where no guard ran."""
+        return self.guard_topology is not None and self.guard_topology[0] == 0
+
+    @property
     def refined(self) -> bool:
         """Whether ``refine_to`` moved the biases (both evaluators then use the refined ones)."""
         return self.refine_steps > 0
 
     def _passes_guard(
-        self, params: siren.SirenParams, reference: tuple[int, int], frame: PreparedFrame
+        self,
+        params: siren.SirenParams,
+        topology: tuple[int, int],
+        reference: tuple[int, int],
+        frame: PreparedFrame,
     ) -> bool:
-        """Whether refined parameters may be served: their surface has the feed-forward (genus,
-        components) ``reference``, or it opens the ring's hole in a feed-forward surface that has none
+        """Whether refined parameters may be served: their surface's (genus, components) ``topology``
+        is the feed-forward ``reference``, or it opens the ring's hole in a feed-forward surface that has none
         (genus 0 -> one connected surface of genus 1, as a band is) and that opening is what the
         points ask for: the refined field fits them within the alarms and its median residual is at
         most ``open_ratio`` of the feed-forward one. (Not genus 2 or more in one go: that is how
         refinement wraps surfaces around clouds that are not bands, a blob or a box of points.)"""
         cfg = self.engine.cfg
-        genus, components = self._topology(params, cfg.refine.guard_resolution)
+        genus, components = topology
         if (genus, components) == reference:
             return True
         if not (cfg.refine.open_ratio > 0 and reference[0] == 0 and genus == 1 and components == 1):
@@ -759,12 +775,14 @@ class Engine:
     ) -> SDFField:
         """A prepared window (oldest first, around one centre) -> the field the engine serves: each
         test-time view (``EngineConfig.views``) encoded, aggregated, modulated and refined towards the
-        newest frame, and of those the one with the lowest median residual there (the first on a tie).
+        newest frame, and of those the one with the lowest median residual there (the first on a tie)
+        among the views whose surface has a hole as the guard measured it (``holeless``): a band's
+        surface almost always has one, so a view without is served only when every view is without.
         ``codes``: per view, the window's codes (T', d) when a stream has them cached (None: encode
         them here). Stages ``encode``, ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with
         several views) ``views``, the choice, go into ``timings``, summed over the views."""
         t = Timings() if timings is None else timings
-        best: tuple[float, SDFField] | None = None
+        best: tuple[tuple[bool, float], SDFField] | None = None
         for v in range(len(self.rotations)):
             with t.stage("encode"):
                 if codes is not None and codes[v] is not None:
@@ -779,9 +797,9 @@ class Engine:
             if len(self.rotations) == 1:
                 return f
             with t.stage("views"):
-                m = self.residual(f, frames[-1]).median_mm
-            if best is None or m < best[0]:
-                best = (m, f)
+                key = (f.holeless, self.residual(f, frames[-1]).median_mm)
+            if best is None or key < best[0]:
+                best = (key, f)
         assert best is not None
         return best[1]
 

@@ -120,6 +120,12 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
             stream.add_frame(cl)
         f = stream.field()
         assert f.refinement == "reverted" and not f.refined and stream.field() is f
+        # the guard's measure of what is served: here the feed-forward surface, meshed at its resolution
+        assert f.guard_topology == (ff.mesh.topology.genus, ff.mesh.topology.components)
+        plain = engines["plain"].stream(window=3)
+        for cl in clouds:
+            plain.add_frame(cl)
+        assert plain.field().guard_topology is None  # no refinement, no guard
         # With fallback steps the guard tries the shorter stretches, longest first, before reverting.
         fallback = engines["fallback"]
         shift["by"] = 10.0
@@ -146,6 +152,7 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
             stream.add_frame(cl)
         g = stream.field()
         assert g.refinement == "shortened" and g.refined and g.refine_steps == 3
+        assert g.guard_topology == (short.mesh.topology.genus, short.mesh.topology.components)
         np.testing.assert_array_equal(stream.mesh(24).mesh.vertices, short.mesh.vertices)
     finally:
         for e in engines.values():
@@ -182,12 +189,10 @@ def test_engine_refines_once_per_window_and_both_backends_agree(service_bundle, 
             e.close()
 
 
-def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle, band_clouds, monkeypatch):
+def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle, band_clouds):
     """A feed-forward surface without a hole (genus 0: no band has one) may be given the ring's hole
     by the refinement (genus 1, one connected surface), when the refined field explains the points: within the
     alarms, and at most ``open_ratio`` of the feed-forward residual. Closing a hole never passes."""
-    import parco.service.engine.engine as engine_module
-
     cfg = EngineConfig(
         workers=1,
         encoder_threads=1,
@@ -202,14 +207,11 @@ def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle
         field = e.field(e.aggregate(np.stack([e.encode_prepared(f) for f in frames])))
         frame = frames[-1]
         ff_mm = e.residual(field, frame).median_mm
-        topology = {"refined": (1, 1)}
-        monkeypatch.setattr(engine_module.SDFField, "_topology", lambda self, p, r: topology["refined"])
         q = field.params  # its residual is the feed-forward one: the ratio decides
 
         def passes(reference, ff_residual_mm, refined=(1, 1)):
-            topology["refined"] = refined
             field.feedforward_residual_mm = ff_residual_mm
-            return field._passes_guard(q, reference, frame)
+            return field._passes_guard(q, refined, reference, frame)
 
         assert passes((0, 1), ff_residual_mm=3 * ff_mm)  # opens a hole, explains the points 3x better
         assert not passes((0, 1), ff_residual_mm=1.5 * ff_mm)  # only 1.5x better: not asked for

@@ -120,6 +120,37 @@ def test_the_engine_serves_the_view_that_fits_the_newest_frame_best(engines, ban
     np.testing.assert_allclose(got.mesh.vertices, rec.mesh.vertices, atol=1e-5)
 
 
+def test_a_view_whose_surface_has_no_hole_is_served_only_when_every_view_has_none(
+    service_bundle, band_clouds, monkeypatch
+):
+    import parco.service.engine.engine as engine_module
+
+    guarded = dataclasses.replace(CFG, views=3, refine=dataclasses.replace(CFG.refine, guard_resolution=16))
+    e = Engine.load(service_bundle, guarded)
+    try:
+        genus = {v: 1 for v in range(3)}  # what the patched guard measures of each view's surface
+        monkeypatch.setattr(engine_module.SDFField, "_topology", lambda self, p, r: (genus[self.view], 1))
+        frames = e.prepare_window(band_clouds[:3])
+        residuals = [e.residual(_view(e, frames, v), frames[-1]).median_mm for v in range(3)]
+        best = int(np.argmin(residuals))
+
+        def served() -> int:
+            rec = e.reconstruct(band_clouds[:3], resolution=16)
+            assert rec.residual.refinement == "applied"  # the same topology before and after: kept
+            return rec.residual.view
+
+        assert served() == best  # every view has a hole: the closest to the newest frame
+        genus[best] = 0
+        others = [v for v in range(3) if v != best]
+        assert served() == min(others, key=lambda v: residuals[v])  # the closest with a hole wins
+        genus.update({v: 0 for v in others})
+        assert served() == best  # none has a hole: the closest again
+        genus.update({v: 2 for v in others})  # a contact's extra handle is a hole too
+        assert served() == min(others, key=lambda v: residuals[v])
+    finally:
+        e.close()
+
+
 def test_views_is_a_setting_reported_and_served_over_http(
     service_bundle, live_server, band_clouds, monkeypatch
 ):
