@@ -226,7 +226,8 @@ class ModelInfo(BaseModel):
     )
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "
-        "and the one that fits the newest frame best is served (1: the window as sent).",
+        "and the one that fits the newest frame best is served, preferring those whose surface has a "
+        "hole (1: the window as sent).",
     )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."

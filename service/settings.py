@@ -246,8 +246,9 @@ class Settings(BaseSettings):
         le=8,
         description="Test-time views: each window is encoded, modulated and refined in this many "
         "orientations (the first is the window as sent; the others a fixed seeded set of rotations) and "
-        "the one whose surface passes closest to the newest frame is served (Parco-View). Each view costs "
-        "one encoding and one refinement; 1: the window as sent, alone.",
+        "the one whose surface passes closest to the newest frame is served (Parco-View), preferring views "
+        "whose surface has a hole (a band's does). Each view costs one encoding and one refinement; 1: "
+        "the window as sent, alone.",
     )
 
     @property
