@@ -325,18 +325,16 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
         out["guard_resolution"] = refine.guard_resolution
         out["guard_ratio"] = t / out["without_guard_seconds"]
     views = engine.cfg.views
-    other = 1 if views > 1 else 3
-    alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, views=other))
-    try:
-        t_other = timed(alt)[0]
-    finally:
-        alt.close()
     out["views"] = views
-    out["views_compared"] = {
-        "views": other,
-        "seconds": t_other,
-        "ratio": t / t_other if views > 1 else t_other / t,
-    }
+    out["views_compared"] = []  # the engine's setting against one view and three (or three, from one)
+    for other in [v for v in (1, 3) if v != views and (views > 1 or v > 1)]:
+        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, views=other))
+        try:
+            t_other = timed(alt)[0]
+        finally:
+            alt.close()
+        ratio = t / t_other if views > other else t_other / t  # more views over fewer
+        out["views_compared"].append({"views": other, "seconds": t_other, "ratio": ratio})
     return out
 
 
@@ -477,12 +475,11 @@ def format_table(r: dict) -> str:
             f"    without the refinement's topology guard ({e['guard_resolution']}^3): "
             f"{1e3 * e['without_guard_seconds']:.0f} ms; with / without {e['guard_ratio']:.2f}x"
         )
-    if "views_compared" in e:
-        v = e["views_compared"]
-        many, one = (e["views"], v["views"]) if e["views"] > 1 else (v["views"], e["views"])
+    for v in e.get("views_compared", []):
+        many, few = sorted((e["views"], v["views"]), reverse=True)
         lines.append(
             f"    test-time views: the engine's {e['views']}; with {v['views']}: "
-            f"{1e3 * v['seconds']:.0f} ms; {many} views / {one}: {v['ratio']:.2f}x"
+            f"{1e3 * v['seconds']:.0f} ms; {many} views / {few}: {v['ratio']:.2f}x"
         )
     if "transport" in r:
         from parco.bench.transport import format_transport

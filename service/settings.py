@@ -241,7 +241,7 @@ class Settings(BaseSettings):
     )
 
     views: int = Field(
-        3,
+        5,
         ge=1,
         le=8,
         description="Test-time views: each window is encoded, modulated and refined in this many "

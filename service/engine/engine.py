@@ -127,7 +127,7 @@ class EngineConfig:
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
     shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
     a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
-    views: int = 3
+    views: int = 5
     """Test-time views (``views.py``): the window is encoded, modulated and refined in this many
     orientations (the first is the window as sent) and the view with the lowest median residual at
     the newest frame is served; 1: the window as sent, alone. Each view costs one encoding of the

@@ -47,10 +47,12 @@ def test_bench_reports_every_part(tmp_path):
     assert e["without_guard_seconds"] > 0 and e["guard_ratio"] == e["seconds"] / e["without_guard_seconds"]
     assert e["refinement"] in ("applied", "shortened", "reverted")
     # The test-time views' cost is measured beside the engine's own setting.
-    v = e["views_compared"]
-    assert e["views"] >= 1 and v["views"] != e["views"] and v["seconds"] > 0
-    many, few = (e["seconds"], v["seconds"]) if e["views"] > 1 else (v["seconds"], e["seconds"])
-    assert v["ratio"] == many / few
+    compared = e["views_compared"]
+    assert compared and e["views"] >= 1
+    for v in compared:
+        assert v["views"] in (1, 3) and v["views"] != e["views"] and v["seconds"] > 0
+        many, few = (e["seconds"], v["seconds"]) if e["views"] > v["views"] else (v["seconds"], e["seconds"])
+        assert v["ratio"] == many / few
     # The meshing targets are stated at R = 128 and 256 only, which this small run does not mesh.
     assert set(r["targets"]) == {"ingest_independent_of_T", "decoder_share_of_sgemm_peak"}
     assert all(isinstance(t["met"], bool) for t in r["targets"].values())
