@@ -129,9 +129,10 @@ class EngineConfig:
     a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
     views: int = 5
     """Test-time views (``views.py``): the window is encoded, modulated and refined in this many
-    orientations (the first is the window as sent) and the view with the lowest median residual at
-    the newest frame is served; 1: the window as sent, alone. Each view costs one encoding of the
-    window and one refinement (and its guard)."""
+    orientations (the first is the window as sent) and, of the views whose surface has a hole, the one
+    with the lowest median residual at the newest frame is served (``served_field``); 1: the window as
+    sent, alone. Each view costs one encoding of the window and one refinement (and its guard); 5 was
+    chosen over 3 on ``data/select`` (CD 6.97 -> 6.70 mm) for about 1.3-1.5x the end-to-end time."""
 
 
 @dataclass(frozen=True)
