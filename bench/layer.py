@@ -5,10 +5,11 @@ band gives and of clouds that fill a volume, measured on the points the engine k
 
 For each dataset, every STRIDE-th window end of SPLIT (default ``val``, stride 4: the windows
 ``parco evaluate`` scores) gives its newest cloud, camera and masking, drawn exactly as the served
-evaluation draws them (``served_eval.world_clouds``), prepared by the engine (crop, anchor, the N
-points and the held-out ones). The negatives are ``served_eval.negative_clouds`` over ``--draws``
-seeded draws. The report gives each group's quantiles and how many of its clouds lie above the
-engine's ``volume_alarm``. Only the engine's preparation runs (no network), so it takes seconds.
+evaluation draws them (``served_eval.window_clouds``), prepared by the engine (crop, anchor, the N
+points and the held-out ones). The negatives are the newest clouds of ``served_eval.negative_windows``
+(what the served evaluation sends) over ``--draws`` seeded draws. The report gives each group's
+quantiles and how many of its clouds lie above the engine's ``volume_alarm``. Only the engine's
+preparation runs (no network), so it takes seconds.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from parco.bench.served_eval import negative_clouds, world_clouds
+from parco.bench.served_eval import negative_windows, window_clouds
 from parco.model.data.dataset import BandDataset
 from parco.service.engine import Engine, EngineConfig, EngineError
 
@@ -48,8 +49,7 @@ def dataset_variations(engine: Engine, spec: str, seed: int = 1234) -> dict[str,
     for kind in out:
         for s in data.split(split):
             for t in range(T - 1, len(s), int(stride)):
-                rng = np.random.default_rng([seed, s.index, t])
-                newest = world_clouds(data, s, range(t - T + 1, t + 1), kind, rng)[-1]
+                newest = window_clouds(data, s, t, T, kind, seed)[-1]
                 if len(newest) < engine.min_points:
                     continue  # the service would refuse it: no flag to set
                 try:
@@ -60,14 +60,12 @@ def dataset_variations(engine: Engine, spec: str, seed: int = 1234) -> dict[str,
 
 
 def negative_variations(engine: Engine, draws: int) -> dict[str, list[float]]:
-    """Each negative cloud's surface variation over ``draws`` seeded draws (with the served evaluation's
-    1 mm jitter of the newest copy)."""
+    """Each negative cloud's surface variation over ``draws`` seeded draws: the newest cloud of the
+    window the served evaluation sends (``served_eval.negative_windows``)."""
     out: dict[str, list[float]] = {}
     for seed in range(draws):
-        rng = np.random.default_rng(seed)
-        for name, cloud in negative_clouds(rng).items():
-            jittered = cloud + rng.normal(0.0, 0.001, cloud.shape)
-            out.setdefault(name, []).append(engine.prepare(jittered).surface_variation)
+        for name, window in negative_windows(seed, engine.window).items():
+            out.setdefault(name, []).append(engine.prepare(window[-1]).surface_variation)
     return out
 
 

@@ -228,6 +228,15 @@ def world_clouds(
     return out
 
 
+def window_clouds(
+    data: BandDataset, seq: Sequence, end: int, window: int, kind: str, seed: int
+) -> list[np.ndarray]:
+    """The raw clouds of the ``window`` frames ending at ``end``, oldest first, exactly as the
+    evaluation sends them (the masking drawn from a seed of this window's own)."""
+    rng = np.random.default_rng([seed, seq.index, end])
+    return world_clouds(data, seq, range(end - window + 1, end + 1), kind, rng)
+
+
 def tilt_bin(tilt: float) -> str:
     i = int(np.clip(np.searchsorted(TILT_BINS, tilt, side="right") - 1, 0, len(TILT_BINS) - 2))
     return f"{TILT_BINS[i]:.0f}-{TILT_BINS[i + 1]:.0f}"
@@ -272,8 +281,7 @@ def evaluate_served(
             set(np.linspace(0, len(ends) - 1, cfg.plots).round().astype(int).tolist()) if cfg.plots else set()
         )
         for w, (s, t) in enumerate(tqdm(ends, desc=f"served/{kind}", disable=not progress)):
-            rng = np.random.default_rng([cfg.seed, s.index, t])
-            clouds = world_clouds(data, s, range(t - T + 1, t + 1), kind, rng)
+            clouds = window_clouds(data, s, t, T, kind, cfg.seed)
             row: dict[str, Any] = {
                 "observation": kind,
                 "sequence": s.index,
@@ -350,12 +358,19 @@ def negative_clouds(rng: np.random.Generator, n: int = 2000) -> dict[str, np.nda
     }
 
 
+def negative_windows(seed: int, window: int) -> dict[str, list[np.ndarray]]:
+    """Each of ``negative_clouds`` as a window of ``window`` copies with 1 mm of noise, seeded."""
+    rng = np.random.default_rng(seed)
+    return {
+        name: [cloud + rng.normal(0.0, 0.001, cloud.shape) for _ in range(window)]
+        for name, cloud in negative_clouds(rng).items()
+    }
+
+
 def evaluate_negatives(backend: Backend, resolution: int = 128, seed: int = 0) -> dict[str, Any]:
     """Each negative cloud as a window of T noisy copies: the residual and flag the service returns."""
-    rng = np.random.default_rng(seed)
     out = {}
-    for name, cloud in negative_clouds(rng).items():
-        window = [cloud + rng.normal(0.0, 0.001, cloud.shape) for _ in range(backend.window)]
+    for name, window in negative_windows(seed, backend.window).items():
         try:
             served = backend.reconstruct(window, resolution)
         except Refused as e:

@@ -312,9 +312,7 @@ class RedisSession(Session):
 
 def _frame_points(frame: PreparedFrame) -> np.ndarray:
     """A frame's ``p:<idx>``: its N points, then its held-out points (float32 rows of 3)."""
-    if frame.held_out is None:
-        return np.ascontiguousarray(frame.points, np.float32)
-    return np.ascontiguousarray(np.concatenate([frame.points, frame.held_out]), np.float32)
+    return np.ascontiguousarray(frame.kept_points, np.float32)
 
 
 def _prepared(data: bytes, n: int, received: int, inside: int, center: np.ndarray) -> PreparedFrame:

@@ -119,7 +119,7 @@ class EngineConfig:
     surface, about 0.2 and more for a volume) exceeds this, whatever the residual: the refinement and the
     views can pass a surface through a few hundred points of a blob. Measured on the prepared points
     (the N the network sees and the held-out ones): at most 0.104 on 2,479 camera and masking clouds of
-    the training data, ``data/select`` and both suites, at least 0.187 on 40 blobs and boxes
+    the training data, ``data/select`` and both suites, at least 0.189 on 40 blobs and boxes
     (``python -m parco.bench.layer``, ``results/v2/layer.json``)."""
     refine: RefineConfig = RefineConfig(
         steps=40, reference_points=512, guard_resolution=48, fallback_steps=(20, 10), open_ratio=0.5
@@ -153,13 +153,19 @@ class PreparedFrame:
     the cloud from one refined to pass through the N_trained points it was given. None when the frame
     has no more points (or after a re-centring: only the newest frame's are used)."""
 
+    @property
+    def kept_points(self) -> np.ndarray:
+        """(N + H, 3) float32: the frame's N points, then its held-out ones: all of the cloud the engine
+        keeps (and a store persists)."""
+        if self.held_out is None:
+            return self.points
+        return np.concatenate([self.points, self.held_out])
+
     @cached_property
     def surface_variation(self) -> float:
-        """Surface variation (``core/layer.py``) of the frame's N points and its held-out ones, the most
-        of the cloud the engine keeps: near 0 when they sample a surface, about 0.2 and more when they
-        fill a volume. Unchanged by a view's rotation."""
-        pts = self.points if self.held_out is None else np.concatenate([self.points, self.held_out])
-        return surface_variation(pts)
+        """Surface variation (``core/layer.py``) of ``kept_points``: near 0 when they sample a surface,
+        about 0.2 and more when they fill a volume. Unchanged by a view's rotation."""
+        return surface_variation(self.kept_points)
 
 
 @dataclass(frozen=True)
@@ -381,8 +387,8 @@ class SDFField:
         frame: PreparedFrame,
     ) -> bool:
         """Whether refined parameters may be served: their surface's (genus, components) ``topology``
-        is the feed-forward ``reference``, or it opens the ring's hole in a feed-forward surface that has none
-        (genus 0 -> one connected surface of genus 1, as a band is) and that opening is what the
+        is the feed-forward ``reference``, or it opens the ring's hole in a feed-forward surface that has
+        none (genus 0 -> one connected surface of genus 1, as a band is) and that opening is what the
         points ask for: the refined field fits them within the alarms and its median residual is at
         most ``open_ratio`` of the feed-forward one. (Not genus 2 or more in one go: that is how
         refinement wraps surfaces around clouds that are not bands, a blob or a box of points.)"""
@@ -659,11 +665,8 @@ class Engine:
             )
         rng = np.random.default_rng(self.cfg.seed)  # fresh per frame: the same cloud gives the same subset
         x, rest = split_count(x[inside] if n_inside < len(x) else x, self.points_per_frame, rng)
-        if len(rest) > self.points_per_frame:
-            pick = np.random.default_rng(self.cfg.seed + 1).choice(
-                len(rest), self.points_per_frame, replace=False
-            )
-            rest = rest[np.sort(pick)]
+        if len(rest) > self.points_per_frame:  # held out: at most N more, their own seeded subset
+            rest = fixed_count(rest, self.points_per_frame, np.random.default_rng(self.cfg.seed + 1))
         return PreparedFrame(
             points=np.ascontiguousarray(x, np.float32),
             n_input=len(p),
@@ -686,17 +689,18 @@ class Engine:
             else siren.evaluate(self.pool, params, sdf_field.local(frame.points), self.cfg.block)
         )
         mm = self.frame.scale * 1000.0
-        d = np.abs(f).astype(np.float64) * mm
-        med, p90 = float(np.median(d)), float(np.percentile(d, 90))
-        within = med <= self.cfg.residual_alarm_mm and p90 <= self.cfg.residual_p90_alarm_mm
+
+        def spread(sdf: np.ndarray) -> tuple[float, float, bool]:  # median, p90 (mm), within the alarms
+            d = np.abs(sdf).astype(np.float64) * mm
+            m, p = float(np.median(d)), float(np.percentile(d, 90))
+            return m, p, m <= self.cfg.residual_alarm_mm and p <= self.cfg.residual_p90_alarm_mm
+
+        med, p90, within = spread(f)
         h_med = h_p90 = variation = None
-        if params is None and frame.held_out is not None and len(frame.held_out):
-            h = np.abs(sdf_field.sdf(frame.held_out)).astype(np.float64) * mm
-            h_med, h_p90 = float(np.median(h)), float(np.percentile(h, 90))
-            within = (
-                within and h_med <= self.cfg.residual_alarm_mm and h_p90 <= self.cfg.residual_p90_alarm_mm
-            )
         if params is None:
+            if frame.held_out is not None and len(frame.held_out):
+                h_med, h_p90, held_within = spread(sdf_field.sdf(frame.held_out))
+                within = within and held_within
             variation = frame.surface_variation
             within = within and variation <= self.cfg.volume_alarm
         return Residual(
