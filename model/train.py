@@ -18,6 +18,7 @@ config's, and rank 0 alone logs, validates and writes the same files a single pr
 from __future__ import annotations
 
 import dataclasses
+import gc
 import hashlib
 import json
 import math
@@ -535,6 +536,12 @@ def train(
         dist.all_gather_object(digests, weights_digest(model))
         if ranks.main:
             tqdm.write(f"weights sha256 by rank: {', '.join(map(str, digests))}")
+        # DDP's reducer holds the process group: drop it first, so that destroying the group stops
+        # gloo's threads here rather than whenever the last reference goes. (Once in CI, rank 0 aborted
+        # at exit after a finished run, "terminate called without an active exception"; not reproduced
+        # in 9 runs since, so this ordering is hygiene, not a proven fix.)
+        objective = losses = None  # the last step's losses reach DDP through their graph
+        gc.collect()
         dist.destroy_process_group()
         if len(set(digests)) > 1:
             raise RuntimeError(f"the ranks' weights differ after step {step + 1}: {digests}")

@@ -33,7 +33,8 @@ def torchrun(data, out, *args: str) -> str:
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
            "-m", "parco.cli", "train", "--data", str(data), "--out", str(out), "--device", "cpu",
            "--quiet", *(f"--set={s}" for s in TINY_RUN), *args]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # faulthandler: should a rank ever abort, its Python threads' stacks are in the failure message.
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
     run = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
     return run.stdout
