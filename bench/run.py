@@ -288,7 +288,8 @@ def _streaming_cases(engine, clouds: list[np.ndarray], repeats: int) -> list[dic
 def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: str | Path) -> dict:
     """(d) clouds (world m) -> GLB bytes at 128, sparse; where the engine guards its refinement, the
     same without the guard (a second engine of the same bundle, in this process) for its cost; and the
-    same with one test-time view where the engine takes several (3 where it takes one), for theirs."""
+    same with one test-time view where the engine takes several (3 where it takes one), for theirs; and
+    where the views run side by side, the same views one after another (``view_workers=1``)."""
     import dataclasses
 
     from parco.service.engine import Engine
@@ -335,6 +336,14 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
             alt.close()
         ratio = t / t_other if views > other else t_other / t  # more views over fewer
         out["views_compared"].append({"views": other, "seconds": t_other, "ratio": ratio})
+    if engine.view_pool.workers > 1:  # the same views refined one after another, for the side-by-side gain
+        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, view_workers=1))
+        try:
+            out["views_one_by_one_seconds"] = timed(alt)[0]
+        finally:
+            alt.close()
+        out["view_workers"] = engine.view_pool.workers
+        out["views_side_by_side_speedup"] = out["views_one_by_one_seconds"] / t
     return out
 
 
@@ -480,6 +489,12 @@ def format_table(r: dict) -> str:
         lines.append(
             f"    test-time views: the engine's {e['views']}; with {v['views']}: "
             f"{1e3 * v['seconds']:.0f} ms; {many} views / {few}: {v['ratio']:.2f}x"
+        )
+    if "views_side_by_side_speedup" in e:
+        lines.append(
+            f"    the views one after another instead of side by side on {e['view_workers']} threads: "
+            f"{1e3 * e['views_one_by_one_seconds']:.0f} ms; "
+            f"side by side {e['views_side_by_side_speedup']:.2f}x faster"
         )
     if "transport" in r:
         from parco.bench.transport import format_transport

@@ -92,6 +92,9 @@ class EngineConfig:
     """SDF evaluator: "numpy" (fast path) or "onnxruntime" (decoder.onnx, the reference)."""
     workers: int = 0
     """Threads evaluating SDF blocks (0: min(2, cpu count))."""
+    view_workers: int = 0
+    """Threads refining and guarding a window's test-time views side by side (0: as many as ``workers``,
+    at most one per view; 1: one view after another). The served field is the same either way."""
     block: int = siren.DEFAULT_BLOCK
     """Query rows per numpy task."""
     ort_block: int = 8192
@@ -539,6 +542,11 @@ class Engine:
         self.sessions.update({role: bundle.session(role, 1) for role in (DECODER, DECODER_GRAD)})
         self.rotations = view_rotations(cfg.views)
         """(views, 3, 3) the test-time views' rotations, the identity first."""
+        self.view_pool = siren.BlockPool(min(len(self.rotations), cfg.view_workers or self.pool.workers))
+        """Threads that refine and guard the views of one window side by side (``served_field``),
+        each with one BLAS thread, as the block pool's: a refinement's products are small, and one thread
+        of multi-threaded BLAS left a core idle in its sin and cos (1.6x measured for five views on two
+        cores, the same bits). Its tasks use the block pool, never their own."""
 
     @classmethod
     def load(cls, directory: str | Path = DEFAULT_MODEL_DIR, cfg: EngineConfig = EngineConfig()) -> Engine:
@@ -546,6 +554,7 @@ class Engine:
         return cls(load_bundle(directory), cfg)
 
     def close(self) -> None:
+        self.view_pool.close()
         self.pool.close()
 
     # ---- inputs ------------------------------------------------------------------------------------
@@ -783,11 +792,13 @@ class Engine:
         newest frame, and of those the one with the lowest median residual there (the first on a tie)
         among the views whose surface has a hole as the guard measured it (``holeless``): a band's
         surface almost always has one, so a view without is served only when every view is without.
-        ``codes``: per view, the window's codes (T', d) when a stream has them cached (None: encode
-        them here). Stages ``encode``, ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with
-        several views) ``views``, the choice, go into ``timings``, summed over the views."""
+        The views' refinements and guards run side by side on ``view_pool``; each view's result does
+        not depend on the others or on the threads. ``codes``: per view, the window's codes (T', d)
+        when a stream has them cached (None: encode them here). Stages ``encode``, ``aggregate``,
+        ``modulate``, ``refine``, ``guard`` and (with several views) ``views``, the choice, go into
+        ``timings``, summed over the views (so with views side by side, more than the wall time)."""
         t = Timings() if timings is None else timings
-        best: tuple[tuple[bool, float], SDFField] | None = None
+        fields = []
         for v in range(len(self.rotations)):
             with t.stage("encode"):
                 if codes is not None and codes[v] is not None:
@@ -797,16 +808,25 @@ class Engine:
             with t.stage("aggregate"):
                 z = self.aggregate(c)
             with t.stage("modulate"):
-                f = self.field(z, frames[-1].center, v)
-            f.refine_to(frames[-1], t)
-            if len(self.rotations) == 1:
-                return f
-            with t.stage("views"):
-                key = (f.holeless, self.residual(f, frames[-1]).median_mm)
-            if best is None or key < best[0]:
-                best = (key, f)
-        assert best is not None
-        return best[1]
+                fields.append(self.field(z, frames[-1].center, v))
+        newest = frames[-1]
+        if len(fields) == 1:
+            return fields[0].refine_to(newest, t)
+        _ = newest.surface_variation  # computed once here, not by each view's residual at once
+
+        def finish(f: SDFField) -> tuple[tuple[bool, float], Timings]:
+            own = Timings()
+            f.refine_to(newest, own)
+            with own.stage("views"):
+                return (f.holeless, self.residual(f, newest).median_mm), own
+
+        finished = self.view_pool.each(finish, fields)
+        for _, own in finished:
+            for stage in own:
+                if stage != "total":
+                    t.add(stage, own[stage])
+        keys = [key for key, _ in finished]
+        return fields[min(range(len(fields)), key=keys.__getitem__)]
 
     def view_frame(self, frame: PreparedFrame, view: int) -> PreparedFrame:
         """A prepared frame as test-time view ``view`` shows it to the network (its points turned)."""

@@ -16,10 +16,14 @@ import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
 from parco.service.engine import blas
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 DEFAULT_BLOCK = 1024
 """Query rows per pool task (L2-sized activations; measured best of 512/1024/2048/4096 on this machine)."""
@@ -144,6 +148,15 @@ class BlockPool:
         futures = [self._pool.submit(fn, s, min(s + block, n)) for s in range(0, n, block)]
         for fut in futures:
             fut.result()  # re-raises a worker's exception here
+
+    def each(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+        """``[fn(item) for item in items]``, the items on the pool's threads (in the calling thread when
+        there is one item or one worker). ``fn`` must not use this pool itself: a worker waiting on its
+        own pool can wait forever."""
+        if len(items) <= 1 or self.workers == 1:
+            return [fn(item) for item in items]
+        futures = [self._pool.submit(fn, item) for item in items]
+        return [fut.result() for fut in futures]
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)

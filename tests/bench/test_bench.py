@@ -1,6 +1,7 @@
 """The benchmark runs end to end on a small bundle and reports every figure the issue asks for."""
 
 import json
+import os
 
 import torch
 
@@ -53,6 +54,10 @@ def test_bench_reports_every_part(tmp_path):
         assert v["views"] in (1, 3) and v["views"] != e["views"] and v["seconds"] > 0
         many, few = (e["seconds"], v["seconds"]) if e["views"] > v["views"] else (v["seconds"], e["seconds"])
         assert v["ratio"] == many / few
+    # Where the views run side by side, the same views one after another are timed beside them.
+    if e["views"] > 1 and min(2, os.cpu_count() or 1) > 1:  # the engine's default workers
+        assert e["view_workers"] > 1 and e["views_one_by_one_seconds"] > 0
+        assert e["views_side_by_side_speedup"] == e["views_one_by_one_seconds"] / e["seconds"]
     # The meshing targets are stated at R = 128 and 256 only, which this small run does not mesh.
     assert set(r["targets"]) == {"ingest_independent_of_T", "decoder_share_of_sgemm_peak"}
     assert all(isinstance(t["met"], bool) for t in r["targets"].values())

@@ -232,3 +232,58 @@ def test_a_stream_encodes_each_new_frame_once_per_view(engines, band_clouds, mon
         fresh.add_frame(c)
     assert fresh.field().view == f.view
     np.testing.assert_allclose(fresh.mesh(24).mesh.vertices, stream.mesh(24).mesh.vertices, atol=1e-6)
+
+
+def test_the_views_are_refined_side_by_side_with_the_same_result(service_bundle, band_clouds, monkeypatch):
+    """With two workers the views' refinements and guards run on the view pool's threads, and the served
+    field is bit for bit the one an engine refining one view after another (``view_workers=1``) serves."""
+    import threading
+
+    from parco.service.engine.engine import SDFField
+
+    cfg = dataclasses.replace(
+        CFG, workers=2, views=3, refine=dataclasses.replace(CFG.refine, guard_resolution=16)
+    )
+    side_by_side, one_by_one = (
+        Engine.load(service_bundle, dataclasses.replace(cfg, view_workers=n)) for n in (0, 1)
+    )
+    try:
+        assert (side_by_side.view_pool.workers, one_by_one.view_pool.workers) == (2, 1)
+        frames = side_by_side.prepare_window(band_clouds[:3])
+        threads = []
+        refine_to = SDFField.refine_to
+        monkeypatch.setattr(
+            SDFField,
+            "refine_to",
+            lambda self, *a: threads.append(threading.current_thread().name) or refine_to(self, *a),
+        )
+        parallel = side_by_side.served_field(frames)
+        assert len(threads) == 3 and all(name.startswith("parco-sdf") for name in threads)
+        sequential = one_by_one.served_field(frames)
+        assert threads[3:] == [threading.current_thread().name] * 3
+        assert parallel.view == sequential.view and parallel.refinement == sequential.refinement
+        for a, b in zip(parallel.params.biases, sequential.params.biases, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert parallel.params.b_out == sequential.params.b_out
+        assert parallel.guard_topology == sequential.guard_topology
+    finally:
+        side_by_side.close()
+        one_by_one.close()
+
+
+def test_block_pool_each_keeps_the_order_and_runs_inline_when_it_cannot_share():
+    import threading
+
+    from parco.service.engine import siren
+
+    two, one = siren.BlockPool(2), siren.BlockPool(1)
+    try:
+        assert two.each(lambda x: x * x, list(range(7))) == [x * x for x in range(7)]
+        here = threading.current_thread().name
+        assert one.each(lambda _: threading.current_thread().name, [0, 1]) == [here, here]
+        assert two.each(lambda _: threading.current_thread().name, [0]) == [here]  # one item: no hand-off
+        with pytest.raises(ZeroDivisionError):
+            two.each(lambda x: 1 // x, [1, 0, 2])  # a task's exception reaches the caller
+    finally:
+        two.close()
+        one.close()
