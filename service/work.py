@@ -25,14 +25,26 @@ deadline has passed by the time it is admitted or reaches its worker is not star
 ``deadline-exceeded``, gRPC DEADLINE_EXCEEDED), so the session is left as it was. Work already running
 when the deadline passes runs to its end: a push may then have landed, and a retry with the same
 ``frame_idx`` replays its answer.
+
+Work whose client has gone is not started either. An HTTP request passes ``disconnected`` (its
+``Request.is_disconnected``): from admission until the work reaches its worker, the connection is
+checked every ``DISCONNECT_POLL_S``, and work whose client closed it meanwhile (a client that timed out
+waiting behind its session's earlier requests) is dropped before it starts (``ClientDisconnect``: no
+answer, 499 in the access log and the metrics), so it holds neither a worker nor its session's turn.
+Without that, one abandoned mesh delays every later request of its session by a mesh's time. (gRPC
+needs no poll: a cancelled call's handler is cancelled, and work not yet on a worker with it.)
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
+
+from starlette.requests import ClientDisconnect
 
 from parco.service.engine import Engine, InvalidInputError
 from parco.service.errors import Problem, from_engine
@@ -42,6 +54,9 @@ from parco.service.state import Service
 from parco.service.workers import Lane
 
 T = TypeVar("T")
+
+DISCONNECT_POLL_S = 0.1
+"""How often (s) a waiting HTTP request's connection is checked."""
 
 
 class Work:
@@ -53,6 +68,7 @@ class Work:
         session: Session | None = None,
         deadline: float | None = None,
         lane: Lane = "answers",
+        disconnected: Callable[[], Awaitable[bool]] | None = None,
     ):
         self.service = service
         self.session = session
@@ -64,6 +80,9 @@ class Work:
         """``time.monotonic()`` after which work not yet started is refused (None: no deadline)."""
         self.timings = service.timings()
         """The request's timing record."""
+        self.disconnected = disconnected
+        """Whether the client has closed the connection (HTTP; None: not watched)."""
+        self._gone = threading.Event()  # set by the watch; read where the work starts, on its worker
         self._admission: contextlib.AsyncExitStack | None = None
         self._admitted = False
 
@@ -90,7 +109,10 @@ class Work:
             await stack.aclose()
 
     def _check_deadline(self) -> None:
-        """408 ``deadline-exceeded`` once the work's deadline has passed (nothing has been done)."""
+        """Nothing started for a client that has gone (``ClientDisconnect``); 408 ``deadline-exceeded``
+        once the work's deadline has passed (nothing has been done)."""
+        if self._gone.is_set():
+            raise ClientDisconnect()
         if self.deadline is not None and time.monotonic() >= self.deadline:
             raise Problem(
                 408,
@@ -126,10 +148,34 @@ class Work:
             async with self:
                 return await self.run(fn, *args)
         await self._admit()
-        if self.session is None:
-            return await self._on_worker(fn, *args)
-        async with self.service.store.use(self.session):
-            return await self._on_worker(self._locked, fn, *args)
+        async with self._watching():
+            if self.session is None:
+                return await self._on_worker(fn, *args)
+            async with self.service.store.use(self.session):
+                return await self._on_worker(self._locked, fn, *args)
+
+    @contextlib.asynccontextmanager
+    async def _watching(self) -> AsyncIterator[None]:
+        """While the block runs (the wait for the session and for a worker), poll ``disconnected`` and set
+        ``_gone`` once the client has closed the connection. Only after the body is in: Starlette's
+        check reads (and drops) a message, which must not be a body chunk."""
+        if self.disconnected is None:
+            yield
+            return
+        check = self.disconnected
+
+        async def watch() -> None:
+            while not await check():
+                await asyncio.sleep(DISCONNECT_POLL_S)
+            self._gone.set()
+
+        task = asyncio.create_task(watch())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
 
     def _locked(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         assert self.session is not None

@@ -102,19 +102,19 @@ async def get_session(session_id: str, service: ServiceDep, caller: CallerDep, _
 SessionDep = Annotated[Session, Depends(get_session)]
 
 
-async def session_work(service: ServiceDep, session: SessionDep) -> Work:
-    """The request's way to run work on its session (``Work``)."""
-    return Work(service, session)
+async def session_work(request: Request, service: ServiceDep, session: SessionDep) -> Work:
+    """The request's way to run work on its session (``Work``; dropped unstarted if the client goes)."""
+    return Work(service, session, disconnected=request.is_disconnected)
 
 
-async def frame_work(service: ServiceDep, session: SessionDep) -> Work:
+async def frame_work(request: Request, service: ServiceDep, session: SessionDep) -> Work:
     """The request's way to push a frame into its session (``Work`` on the frames lane)."""
-    return Work(service, session, lane="frames")
+    return Work(service, session, lane="frames", disconnected=request.is_disconnected)
 
 
-async def engine_work(service: ServiceDep, _: EngineDep) -> Work:
+async def engine_work(request: Request, service: ServiceDep, _: EngineDep) -> Work:
     """The request's way to run stateless work on the engine (``Work`` without a session)."""
-    return Work(service)
+    return Work(service, disconnected=request.is_disconnected)
 
 
 SessionWorkDep = Annotated[Work, Depends(session_work)]

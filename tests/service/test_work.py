@@ -94,3 +94,49 @@ def test_each_cloud_is_validated_once(server, band_clouds, monkeypatch):
             headers={"content-type": "application/octet-stream"},
         )
         assert r.status_code == 422 and "3 of 3 query points have non-finite" in r.json()["detail"]
+
+
+def test_work_whose_client_has_gone_is_not_started(live_server, band_clouds, monkeypatch):
+    """A mesh that waits behind its session's running mesh, and whose client gives up and closes the
+    connection, is dropped before it starts: it costs no worker time and does not delay the session's
+    next request; the access log and the metrics count it as 499."""
+    import threading
+
+    from parco.service.session import Session
+
+    release, started = threading.Event(), []
+    original = Session.mesh
+
+    def mesh(self, *args, **kwargs):
+        started.append(threading.current_thread().name)
+        if len(started) == 1:
+            assert release.wait(30)  # the first mesh holds the session until the test lets it go
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Session, "mesh", mesh)
+    with live_server() as srv, httpx.Client(base_url=srv.url) as http:
+        sid = http.post("/v1/sessions").json()["id"]
+        assert http.post(f"/v1/sessions/{sid}/frames", json={"points": band_clouds[0].tolist()}).is_success
+        first: dict[str, int] = {}
+        holder = threading.Thread(
+            target=lambda: first.update(
+                status=httpx.get(f"{srv.url}/v1/sessions/{sid}/mesh?resolution=16", timeout=60).status_code
+            )
+        )
+        holder.start()
+        while not started:  # the first mesh is on its worker, holding the session
+            threading.Event().wait(0.01)
+        try:
+            httpx.get(f"{srv.url}/v1/sessions/{sid}/mesh?resolution=16", timeout=0.5)
+            raise AssertionError("the second mesh should have waited past the client's timeout")
+        except httpx.ReadTimeout:
+            pass  # the client closed its connection while its mesh waited for the session
+        threading.Event().wait(0.5)  # a few polls: the server notices the closed connection
+        release.set()
+        holder.join(30)
+        assert first == {"status": 200}
+        r = http.get(f"/v1/sessions/{sid}/mesh", params={"resolution": 16})
+        assert r.status_code == 200
+        assert len(started) == 2  # the first and the last: the abandoned one never ran
+        metrics = http.get("/metrics").text
+        assert re.search(r'parco_requests_total\{method="GET",route="[^"]*mesh",status="499"\} 1', metrics)
