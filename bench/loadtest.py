@@ -25,6 +25,7 @@ import argparse
 import io
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -276,6 +277,18 @@ def _percentiles(xs: list[float]) -> dict[str, float | int | None]:
     return {"n": len(xs), "p50_ms": p50, "p95_ms": p95, "p99_ms": p99, "max_ms": float(a.max())}
 
 
+def closed_by_client(url: str) -> dict[str, int]:
+    """The server's count of requests answered 499 (the client closed the connection first: work dropped
+    before it started, or a body cut short), per route, from ``/metrics``."""
+    text = httpx.get(f"{url}/metrics", timeout=10).text
+    counts: Counter[str] = Counter()
+    for m in re.finditer(r"parco_requests_total\{([^}]*)\} ([0-9.e+]+)", text):
+        labels = dict(re.findall(r'(\w+)="([^"]*)"', m.group(1)))
+        if labels.get("status") == "499":
+            counts[labels.get("route", "?")] += int(float(m.group(2)))
+    return dict(counts)
+
+
 def run_load(url: str, cfg: LoadConfig, pid: int | None = None) -> dict[str, Any]:
     """Run the load against ``url`` (loopback only) and return the report."""
     host = urlparse(url).hostname
@@ -284,6 +297,7 @@ def run_load(url: str, cfg: LoadConfig, pid: int | None = None) -> dict[str, Any
     bodies = [npy_bytes(c) for c in band_clouds()]
     tally = Tally()
     rss0 = rss_mb(pid)
+    closed0 = closed_by_client(url)
     t0 = time.monotonic()
     stop_at = t0 + cfg.duration_s
     threads = [
@@ -296,6 +310,7 @@ def run_load(url: str, cfg: LoadConfig, pid: int | None = None) -> dict[str, Any
         t.join(cfg.duration_s + 10 * cfg.timeout_s)
     wall = time.monotonic() - t0
     errors = {k: v for k, v in tally.status.items() if not k.endswith((" 200", " 201"))}
+    closed = {k: n - closed0.get(k, 0) for k, n in closed_by_client(url).items() if n > closed0.get(k, 0)}
     return {
         "config": asdict(cfg),
         "url": url,
@@ -308,6 +323,7 @@ def run_load(url: str, cfg: LoadConfig, pid: int | None = None) -> dict[str, Any
         "status": dict(sorted(tally.status.items())),
         "errors": dict(sorted(errors.items())),
         "rss_mb": {"start": rss0, "end": rss_mb(pid)},
+        "closed_by_client": closed,
         "cpus": os.cpu_count(),
     }
 
@@ -363,6 +379,7 @@ def format_report(r: dict[str, Any]) -> str:
         row("mesh", r["mesh"]),
         f"  pushes/s {r['pushes_per_s']:.1f}, frames behind schedule {r['late_frames']}",
         f"  errors: {r['errors'] or 'none'}",
+        f"  closed by the client before an answer (499), by route: {r.get('closed_by_client') or 'none'}",
     ]
     if rss["start"] is not None:
         lines.append(f"  server RSS {rss['start']:.0f} MB -> {rss['end']:.0f} MB")

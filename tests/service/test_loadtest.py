@@ -14,7 +14,8 @@ def test_loadtest_counts_every_request_and_reports_percentiles(server):
     assert r["mesh"]["n"] == r["status"].get("mesh 200", 0) >= 1
     assert r["requests"] == sum(r["status"].values())
     assert r["push"]["p50_ms"] <= r["push"]["p95_ms"] <= r["push"]["p99_ms"] <= r["push"]["max_ms"]
-    assert "push" in format_report(r)
+    assert r["closed_by_client"] == {}  # no client gave up: the server dropped nothing unstarted
+    assert "push" in format_report(r) and "closed by the client" in format_report(r)
 
 
 def test_loadtest_refuses_a_remote_service():
