@@ -28,6 +28,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.refine_fallback,
                 args.refine_open_ratio,
                 args.views,
+                args.blend,
             )
             if args.bundle
             else HttpBackend(args.url)
@@ -129,6 +130,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="--bundle: test-time views per window (the engine serves the one that fits the newest frame "
         "best; default: the engine's)",
+    )
+    e.add_argument(
+        "--blend",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--bundle: test-time views averaged into the served surface (default: the engine's)",
     )
     e.add_argument(
         "--observations",

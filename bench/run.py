@@ -289,7 +289,8 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
     """(d) clouds (world m) -> GLB bytes at 128, sparse; where the engine guards its refinement, the
     same without the guard (a second engine of the same bundle, in this process) for its cost; and the
     same with one test-time view where the engine takes several (3 where it takes one), for theirs; and
-    where the views run side by side, the same views one after another (``view_workers=1``)."""
+    where the views run side by side, the same views one after another (``view_workers=1``); where the
+    engine blends views, the chosen view alone (``blend=1``)."""
     import dataclasses
 
     from parco.service.engine import Engine
@@ -336,6 +337,14 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
             alt.close()
         ratio = t / t_other if views > other else t_other / t  # more views over fewer
         out["views_compared"].append({"views": other, "seconds": t_other, "ratio": ratio})
+    out["blend"] = engine.cfg.blend
+    if engine.cfg.blend > 1:  # the chosen view alone, for the blend's cost
+        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, blend=1))
+        try:
+            out["without_blend_seconds"] = timed(alt)[0]
+        finally:
+            alt.close()
+        out["blend_ratio"] = t / out["without_blend_seconds"]
     if engine.view_pool.workers > 1:  # the same views refined one after another, for the side-by-side gain
         alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, view_workers=1))
         try:
@@ -489,6 +498,11 @@ def format_table(r: dict) -> str:
         lines.append(
             f"    test-time views: the engine's {e['views']}; with {v['views']}: "
             f"{1e3 * v['seconds']:.0f} ms; {many} views / {few}: {v['ratio']:.2f}x"
+        )
+    if "blend_ratio" in e:
+        lines.append(
+            f"    the engine's blend of {e['blend']} views against the chosen view alone: "
+            f"{1e3 * e['without_blend_seconds']:.0f} ms; with / without {e['blend_ratio']:.2f}x"
         )
     if "views_side_by_side_speedup" in e:
         lines.append(

@@ -81,6 +81,8 @@ class Served:
     held_out_p90_mm: float | None = None
     surface_variation: float | None = None
     """The newest cloud's surface variation (``parco.core.layer``): ~0 for a surface, ~0.2 for a volume."""
+    blend: int | None = None
+    """How many test-time views the served surface averages (1: the served view alone)."""
 
 
 class Refused(Exception):
@@ -108,6 +110,7 @@ class EngineBackend:
         fallback_steps: tuple[int, ...] | None = None,
         open_ratio: float | None = None,
         views: int | None = None,
+        blend: int | None = None,
     ):
         import dataclasses
 
@@ -125,6 +128,8 @@ class EngineBackend:
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         if views is not None:
             cfg = dataclasses.replace(cfg, views=views)
+        if blend is not None:
+            cfg = dataclasses.replace(cfg, blend=blend)
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
         if guard and refine.shorter_steps:
@@ -132,6 +137,7 @@ class EngineBackend:
         if guard and refine.open_ratio:
             guard += f", open {refine.open_ratio:g}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
+        shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
@@ -165,6 +171,7 @@ class EngineBackend:
             r.held_out_median_mm,
             r.held_out_p90_mm,
             r.surface_variation,
+            r.blend,
         )
 
 
@@ -211,6 +218,7 @@ class HttpBackend:
             info.refinement,
             info.view,
             surface_variation=info.surface_variation,
+            blend=info.blend,
         )
 
 
@@ -303,7 +311,7 @@ def evaluate_served(
                 row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
-                row.update(refinement=None, view=None, surface_variation=None)
+                row.update(refinement=None, view=None, surface_variation=None, blend=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -320,6 +328,7 @@ def evaluate_served(
                     refinement=served.refinement,
                     view=served.view,
                     surface_variation=served.surface_variation,
+                    blend=served.blend,
                 )
             per.append(row)
             if w in to_plot:
@@ -464,6 +473,10 @@ def summarise_served(rows: list[dict[str, Any]], seconds: float) -> dict[str, An
         "views_served": {
             str(v): sum(r.get("view") == v for r in rows)
             for v in sorted({r["view"] for r in rows if r.get("view") is not None})
+        },
+        "blends_served": {
+            str(b): sum(r.get("blend") == b for r in rows)
+            for b in sorted({r["blend"] for r in rows if r.get("blend") is not None})
         },
         "by_tilt": by_tilt,
     }

@@ -151,6 +151,9 @@ class MeshInfo:
     None from a server that does not say."""
     view: int | None = None
     """Which test-time view was served (0: the window as sent); None from a server that does not say."""
+    blend: int | None = None
+    """How many test-time views the surface averages (1: the served view alone); None from a server that
+    does not say."""
     surface_variation: float | None = None
     """Median surface variation of the newest cloud: near 0 when its points sample a surface, about 0.2
     and more when they fill a volume (then ``fits`` is False); None from a server that does not say."""
@@ -185,6 +188,7 @@ class MeshInfo:
             feedforward_residual_mm=None if ff is None else float(ff),
             refinement=h.get("parco-refinement"),
             view=None if h.get("parco-view") is None else int(h["parco-view"]),
+            blend=None if h.get("parco-blend") is None else int(h["parco-blend"]),
             surface_variation=None if sv is None else float(sv),
         )
 

@@ -119,6 +119,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
         ),
         refinement=None if r is None else REFINEMENT_NAMES.get(r.refinement),
         view=None if r is None else int(r.view),
+        blend=None if r is None or not r.blend else int(r.blend),
         surface_variation=(
             r.surface_variation if r is not None and r.HasField("surface_variation") else None
         ),

@@ -169,6 +169,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,
         views=engine.cfg.views,
+        blend=engine.cfg.blend,
         reanchor_m=engine.cfg.reanchor_m,
         opset=m.opset,
         created_at=m.created_at,

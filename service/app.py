@@ -82,6 +82,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         volume_alarm=settings.volume_alarm,
         reanchor_m=settings.reanchor_m,
         views=settings.views,
+        blend=settings.blend,
         refine=dataclasses.replace(
             EngineConfig.refine,
             steps=settings.refine_steps,

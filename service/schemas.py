@@ -229,6 +229,9 @@ class ModelInfo(BaseModel):
         "and the one that fits the newest frame best is served, preferring those whose surface has a "
         "hole (1: the window as sent).",
     )
+    blend: int = Field(
+        description="Test-time views averaged into the served surface (1: the chosen view alone).",
+    )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."
     )

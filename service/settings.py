@@ -250,6 +250,16 @@ class Settings(BaseSettings):
         "whose surface has a hole (a band's does). Each view costs one encoding and one refinement; 1: "
         "the window as sent, alone.",
     )
+    blend: int = Field(
+        1,
+        ge=1,
+        le=8,
+        description="Test-time views averaged into the served surface: the chosen view and up to blend - 1 "
+        "more whose surface has its topology, closest to the newest frame first (the mean of their signed "
+        "distances, served where its surface keeps that topology and fits the newest frame as the chosen "
+        "view does; Parco-Blend says how many). Each blended view costs one more evaluation of every SDF "
+        "value; 1: the chosen view alone. At most the views there are can be blended.",
+    )
 
     @property
     def max_drain_bytes(self) -> int:

@@ -130,6 +130,10 @@ class EngineConfig:
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
     shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
     a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
+    blend: int = 1
+    """Test-time views averaged into the served field (``BlendedField``): the chosen view and up to
+    ``blend`` - 1 more whose guarded surface has its topology, closest to the newest frame first, served
+    where the mean's surface keeps that topology at the guard's resolution; 1: the chosen view alone."""
     views: int = 5
     """Test-time views (``views.py``): the window is encoded, modulated and refined in this many
     orientations (the first is the window as sent) and, of the views whose surface has a hole, the one
@@ -190,7 +194,10 @@ class Residual:
     refinement: str = "off"
     """What refinement did (``SDFField.refinement``): "off", "applied", "shortened" or "reverted"."""
     view: int = 0
-    """Which test-time view was served (``EngineConfig.views``; 0: the window as sent)."""
+    """Which test-time view was served (``EngineConfig.views``; 0: the window as sent); with a blend,
+    the chosen one (the closest of those with a hole)."""
+    blend: int = 1
+    """How many views the served surface averages (``EngineConfig.blend``; 1: the view alone)."""
     held_out_median_mm: float | None = None
     """Median |SDF| at the newest frame's held-out points (``PreparedFrame.held_out``), which the
     refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
@@ -212,6 +219,7 @@ class Residual:
             d["feedforward_median_mm"] = round(self.feedforward_median_mm, 3)
         d["refinement"] = self.refinement
         d["view"] = self.view
+        d["blend"] = self.blend
         return d
 
 
@@ -515,6 +523,56 @@ class SDFField:
         return Grid(grid, lo, f.world_voxel_size(int(resolution)), as_point(self.center))
 
 
+class BlendedField(SDFField):
+    """The mean of several test-time views' signed distances, in the window's frame (``EngineConfig.
+    blend``): each view is a guess of the side nobody saw, and their mean is a better one on average
+    than the closest view's alone. The first member is the view the engine chose (``served_field``);
+    the blend reports its facts (view, refinement, feed-forward residual, guard topology), and is
+    served only where its own surface keeps that view's topology and fits the newest frame where that
+    view does. Evaluation only: nothing to refine."""
+
+    def __init__(self, members: Sequence[SDFField]):
+        if len(members) < 2:
+            raise ValueError("a blend needs at least two views")
+        first = members[0]
+        self.members = tuple(members)
+        self.engine, self.center, self.rotation, self.view = first.engine, first.center, None, first.view
+        self.feedforward_residual_mm = first.feedforward_residual_mm
+        self.refinement, self.refine_steps = first.refinement, first.refine_steps
+        self.guard_topology = first.guard_topology
+
+    @property
+    def views(self) -> tuple[int, ...]:
+        """The blended views, the chosen one first."""
+        return tuple(m.view for m in self.members)
+
+    def refine_to(self, frame: PreparedFrame, timings: Timings | None = None) -> SDFField:
+        return self  # its members were refined before they were blended
+
+    def sdf_local(self, points: np.ndarray) -> np.ndarray:
+        """(Q, 3) in the window's frame (a blend is not turned) -> the members' mean signed distance."""
+        x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        out = self.members[0].sdf(x)
+        for m in self.members[1:]:
+            out += m.sdf(x)
+        return out / np.float32(len(self.members))
+
+    def sdf_and_grad_local(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(Q, 3) -> the mean f (Q,) and its gradient, the mean of the members' (Q, 3)."""
+        f, g = self.members[0].sdf_and_grad(points)
+        for m in self.members[1:]:
+            fm, gm = m.sdf_and_grad(points)
+            f, g = f + fm, g + gm
+        n = np.float32(len(self.members))
+        return f / n, g / n
+
+    def topology(self, resolution: int) -> tuple[int, int]:
+        """(genus, components) of the blend's surface at ``resolution`` (as the guard measures a view's)."""
+        e = self.engine
+        mesh, _ = mesh_sdf(self.sdf_local, e.frame, resolution, chunk=e.cfg.chunk)
+        return mesh.topology.genus, mesh.topology.components
+
+
 class Engine:
     """Loads a bundle once; then encodes frames, aggregates windows and meshes their surfaces.
 
@@ -722,6 +780,7 @@ class Engine:
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
             refinement=sdf_field.refinement,
             view=sdf_field.view,
+            blend=len(sdf_field.members) if isinstance(sdf_field, BlendedField) else 1,
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -826,7 +885,30 @@ class Engine:
                 if stage != "total":
                     t.add(stage, own[stage])
         keys = [key for key, _ in finished]
-        return fields[min(range(len(fields)), key=keys.__getitem__)]
+        order = sorted(range(len(fields)), key=keys.__getitem__)  # stable: the first on a tie
+        chosen = fields[order[0]]
+        if self.cfg.blend < 2:
+            return chosen
+        with t.stage("blend"):
+            return self._blend(chosen, [fields[i] for i in order[1:]], newest)
+
+    def _blend(self, chosen: SDFField, others: Sequence[SDFField], newest: PreparedFrame) -> SDFField:
+        """The chosen view blended with up to ``blend`` - 1 of the ``others`` (closest to the newest frame
+        first) whose guarded surface has the chosen one's topology, if the blend's surface has it too at
+        the guard's resolution (averaging can open or close a hole the members agree on) and it still
+        fits the newest frame within the alarms where the chosen view does (a member far from the points
+        somewhere can pull the mean off them); else the chosen view alone. Without a guard, topology is
+        not known and nothing is blended."""
+        resolution = self.cfg.refine.guard_resolution
+        if not resolution or chosen.guard_topology is None:
+            return chosen
+        alike = [f for f in others if f.guard_topology == chosen.guard_topology][: self.cfg.blend - 1]
+        if not alike:
+            return chosen
+        blend = BlendedField([chosen, *alike])
+        if self.residual(chosen, newest).fits and not self.residual(blend, newest).fits:
+            return chosen
+        return blend if blend.topology(resolution) == chosen.guard_topology else chosen
 
     def view_frame(self, frame: PreparedFrame, view: int) -> PreparedFrame:
         """A prepared frame as test-time view ``view`` shows it to the network (its points turned)."""

@@ -157,6 +157,7 @@ def residual(r: Residual | None) -> pb.ObservationResidual | None:
         fits=bool(r.fits),
         refinement=REFINEMENTS[r.refinement],
         view=int(r.view),
+        blend=int(r.blend),
     )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm

@@ -44,6 +44,8 @@ OBSERVATION_HEADERS = {
     "the surface's genus or components, a shorter one did not) or reverted (every stretch changed them, "
     "so the feed-forward surface is served).",
     "Parco-View": "Which test-time view was served (0: the window as sent; the server's views setting).",
+    "Parco-Blend": "How many test-time views the surface averages (1: the served view alone; the server's "
+    "blend setting, where the views agree on the topology).",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "
@@ -67,6 +69,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         headers["Parco-Observation-Fit"] = str(bool(residual.fits)).lower()
         headers["Parco-Refinement"] = residual.refinement
         headers["Parco-View"] = str(int(residual.view))
+        headers["Parco-Blend"] = str(int(residual.blend))
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers

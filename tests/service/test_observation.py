@@ -237,6 +237,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "feedforward_median_mm": info.feedforward_residual_mm,
                 "refinement": info.refinement,
                 "view": 0,
+                "blend": 1,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)

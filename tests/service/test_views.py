@@ -287,3 +287,100 @@ def test_block_pool_each_keeps_the_order_and_runs_inline_when_it_cannot_share():
     finally:
         two.close()
         one.close()
+
+
+def test_a_blend_averages_the_views_that_agree_on_the_topology(service_bundle, band_clouds, monkeypatch):
+    """``blend`` = 3: the chosen view and the next closest ones whose guarded surface has its topology
+    are averaged (SDF and gradient), served only where the mean's surface keeps that topology; a view
+    with another topology is left out, and the chosen view is served alone when the blend would change
+    the topology. The blend reports the chosen view and how many it averages."""
+    import parco.service.engine.engine as engine_module
+    from parco.service.engine.engine import BlendedField
+
+    guarded = dataclasses.replace(
+        CFG, views=4, blend=3, refine=dataclasses.replace(CFG.refine, guard_resolution=16)
+    )
+    e = Engine.load(service_bundle, guarded)
+    try:
+        genus = {v: 1 for v in range(4)}
+        monkeypatch.setattr(engine_module.SDFField, "_topology", lambda self, p, r: (genus[self.view], 1))
+        blend_genus = [1]  # what the patched guard measures of the blend's surface
+        monkeypatch.setattr(BlendedField, "topology", lambda self, r: (blend_genus[0], 1))
+        frames = e.prepare_window(band_clouds[:3])
+        by_hand = [_view(e, frames, v) for v in range(4)]
+        residuals = [e.residual(f, frames[-1]).median_mm for f in by_hand]
+        order = [int(v) for v in np.argsort(residuals, kind="stable")]
+
+        served = e.served_field(frames)
+        assert isinstance(served, BlendedField) and served.views == tuple(order[:3])
+        assert served.view == order[0] and served.rotation is None
+        x = np.random.default_rng(1).uniform(-0.5, 0.5, (64, 3)).astype(np.float32)
+        mean = np.mean([by_hand[v].sdf(x) for v in order[:3]], axis=0)
+        np.testing.assert_allclose(served.sdf(x), mean, atol=1e-5)
+        f, g = served.sdf_and_grad(x)
+        np.testing.assert_allclose(f, mean, atol=1e-5)
+        grad = np.mean([by_hand[v].sdf_and_grad(x)[1] for v in order[:3]], axis=0)
+        np.testing.assert_allclose(g, grad, atol=1e-4)
+        rec = e.reconstruct(band_clouds[:3], resolution=16)
+        assert (rec.residual.view, rec.residual.blend) == (order[0], 3)
+        assert rec.residual.to_dict()["blend"] == 3
+        assert rec.residual.median_mm == pytest.approx(e.residual(served, frames[-1]).median_mm, abs=1e-6)
+
+        genus[order[1]] = 2  # another topology: not blended; the next alike view takes its place
+        assert e.served_field(frames).views == (order[0], order[2], order[3])
+        genus.update({v: 0 for v in order[1:]})
+        alone = e.served_field(frames)  # no other view has the chosen one's topology
+        assert not isinstance(alone, BlendedField) and alone.view == order[0]
+
+        genus.update({v: 1 for v in range(4)})
+        blend_genus[0] = 0  # the mean closes the hole the views agree on
+        alone = e.served_field(frames)
+        assert not isinstance(alone, BlendedField) and alone.view == order[0]
+        assert e.reconstruct(band_clouds[:3], resolution=16).residual.blend == 1
+
+        blend_genus[0] = 1
+        residual = Engine.residual
+
+        def off_the_points(self, f, frame, params=None):  # the blend misses the points, the view does not
+            r = residual(self, f, frame, params)
+            return dataclasses.replace(r, fits=not isinstance(f, BlendedField))
+
+        monkeypatch.setattr(Engine, "residual", off_the_points)
+        alone = e.served_field(frames)
+        assert not isinstance(alone, BlendedField) and alone.view == order[0]
+        monkeypatch.setattr(
+            Engine,
+            "residual",
+            lambda self, f, frame, params=None: dataclasses.replace(
+                residual(self, f, frame, params), fits=False
+            ),
+        )  # neither fits: the blend is no worse
+        assert isinstance(e.served_field(frames), BlendedField)
+    finally:
+        e.close()
+
+
+def test_blend_is_a_setting_within_the_views_and_reported_over_http(service_bundle, live_server, band_clouds):
+    for bad in (0, MAX_VIEWS + 1):
+        with pytest.raises(ValueError, match="blend"):
+            Settings(model_dir=service_bundle, blend=bad)
+    assert Settings(model_dir=service_bundle, views=1, blend=3).blend == 3  # one view: nothing to blend
+    p = argparse.ArgumentParser(prog="parco")
+    add_parser(p.add_subparsers(dest="command"))
+    assert settings_from_args(p.parse_args(["serve", "--blend", "2"])).blend == 2
+    guard = dataclasses.replace(CFG.refine, guard_resolution=16)
+    cfg = dataclasses.replace(CFG, views=3, blend=2, refine=guard)
+    engine = Engine.load(service_bundle, cfg)
+    try:
+        with live_server(engine=engine, views=3, blend=2) as srv, ParcoClient(srv.url) as c:
+            with httpx.Client(base_url=srv.url) as http:
+                assert http.get("/v1/model").json()["blend"] == 2
+            s = c.create_session()
+            for cloud in band_clouds[:3]:
+                s.push(cloud)
+            _, info = s.mesh_with_info("ply", 24)
+            expected = engine.reconstruct(band_clouds[:3], resolution=24).residual
+            assert (info.view, info.blend) == (expected.view, expected.blend)
+            assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
+    finally:
+        engine.close()
