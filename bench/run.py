@@ -290,7 +290,7 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
     same without the guard (a second engine of the same bundle, in this process) for its cost; and the
     same with one test-time view where the engine takes several (3 where it takes one), for theirs; and
     where the views run side by side, the same views one after another (``view_workers=1``); where the
-    engine blends views, the chosen view alone (``blend=1``)."""
+    engine blends views, the chosen view alone (``blend=1``), else a blend of three."""
     import dataclasses
 
     from parco.service.engine import Engine
@@ -338,13 +338,15 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
         ratio = t / t_other if views > other else t_other / t  # more views over fewer
         out["views_compared"].append({"views": other, "seconds": t_other, "ratio": ratio})
     out["blend"] = engine.cfg.blend
-    if engine.cfg.blend > 1:  # the chosen view alone, for the blend's cost
-        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, blend=1))
+    if views > 1:  # the engine's blend against the chosen view alone (or a blend of 3, from none)
+        other = 1 if engine.cfg.blend > 1 else min(3, views)
+        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, blend=other))
         try:
-            out["without_blend_seconds"] = timed(alt)[0]
+            t_other = timed(alt)[0]
         finally:
             alt.close()
-        out["blend_ratio"] = t / out["without_blend_seconds"]
+        ratio = t / t_other if engine.cfg.blend > other else t_other / t  # the blend over the view alone
+        out["blend_compared"] = {"blend": other, "seconds": t_other, "ratio": ratio}
     if engine.view_pool.workers > 1:  # the same views refined one after another, for the side-by-side gain
         alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, view_workers=1))
         try:
@@ -499,10 +501,11 @@ def format_table(r: dict) -> str:
             f"    test-time views: the engine's {e['views']}; with {v['views']}: "
             f"{1e3 * v['seconds']:.0f} ms; {many} views / {few}: {v['ratio']:.2f}x"
         )
-    if "blend_ratio" in e:
+    if "blend_compared" in e:
+        b = e["blend_compared"]
         lines.append(
-            f"    the engine's blend of {e['blend']} views against the chosen view alone: "
-            f"{1e3 * e['without_blend_seconds']:.0f} ms; with / without {e['blend_ratio']:.2f}x"
+            f"    blended views: the engine's {e['blend']}; with {b['blend']}: {1e3 * b['seconds']:.0f} ms; "
+            f"blend / chosen view alone: {b['ratio']:.2f}x"
         )
     if "views_side_by_side_speedup" in e:
         lines.append(

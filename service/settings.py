@@ -251,7 +251,7 @@ class Settings(BaseSettings):
         "the window as sent, alone.",
     )
     blend: int = Field(
-        1,
+        3,
         ge=1,
         le=8,
         description="Test-time views averaged into the served surface: the chosen view and up to blend - 1 "

@@ -130,10 +130,13 @@ class EngineConfig:
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
     shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
     a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
-    blend: int = 1
+    blend: int = 3
     """Test-time views averaged into the served field (``BlendedField``): the chosen view and up to
     ``blend`` - 1 more whose guarded surface has its topology, closest to the newest frame first, served
-    where the mean's surface keeps that topology at the guard's resolution; 1: the chosen view alone."""
+    where the mean's surface keeps that topology at the guard's resolution and fits the newest frame
+    where the chosen view does; 1: the chosen view alone. 3 was chosen over 1 on ``data/select`` (CD
+    6.70 -> 6.45 mm, F +0.009, one window's genus lost) for one evaluation per blended view of every SDF
+    value."""
     views: int = 5
     """Test-time views (``views.py``): the window is encoded, modulated and refined in this many
     orientations (the first is the window as sent) and, of the views whose surface has a hole, the one

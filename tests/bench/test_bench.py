@@ -54,10 +54,11 @@ def test_bench_reports_every_part(tmp_path):
         assert v["views"] in (1, 3) and v["views"] != e["views"] and v["seconds"] > 0
         many, few = (e["seconds"], v["seconds"]) if e["views"] > v["views"] else (v["seconds"], e["seconds"])
         assert v["ratio"] == many / few
-    # Where the engine blends views, the chosen view alone is timed beside it.
-    assert e["blend"] >= 1 and (("blend_ratio" in e) == (e["blend"] > 1))
-    if e["blend"] > 1:
-        assert e["blend_ratio"] == e["seconds"] / e["without_blend_seconds"]
+    # A blend of views is timed beside the chosen view alone (whichever the engine serves).
+    b = e["blend_compared"]
+    assert e["blend"] >= 1 and b["blend"] != e["blend"] and b["seconds"] > 0
+    many, few = (e["seconds"], b["seconds"]) if e["blend"] > b["blend"] else (b["seconds"], e["seconds"])
+    assert b["ratio"] == many / few
     # Where the views run side by side, the same views one after another are timed beside them.
     if e["views"] > 1 and min(2, os.cpu_count() or 1) > 1:  # the engine's default workers
         assert e["view_workers"] > 1 and e["views_one_by_one_seconds"] > 0

@@ -211,8 +211,8 @@ def test_center_translates_the_mesh(engine):
     b = engine.reconstruct(moved, center=c, resolution=40)
     shift = np.broadcast_to(c - np.asarray(FRAME.center), a.mesh.vertices.shape)
     np.testing.assert_allclose(b.mesh.vertices - a.mesh.vertices, shift, atol=1e-5)
-    stages = {"encode", "aggregate", "modulate", "refine", "guard", "views", "mesh", "total"}
-    assert set(a.timings) == stages  # the default engine: 3 test-time views, the best one chosen
+    stages = {"encode", "aggregate", "modulate", "refine", "guard", "views", "blend", "mesh", "total"}
+    assert set(a.timings) == stages  # the default engine: 5 test-time views, one chosen, a blend tried
 
 
 def test_field_without_surface_gives_an_empty_mesh(engine, field):

@@ -17,7 +17,8 @@ from parco.service.engine.refine import RefineConfig
 from parco.service.engine.views import MAX_VIEWS, view_rotations
 from parco.service.settings import Settings
 
-CFG = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=10, reference_points=128))
+# blend=1: the views' tests are about the view served; the blend's tests set it.
+CFG = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=10, reference_points=128), blend=1)
 
 
 @pytest.fixture(scope="module")
