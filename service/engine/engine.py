@@ -303,6 +303,12 @@ def _unit(g: np.ndarray) -> np.ndarray:
     return g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
 
 
+def _level_set_topology(sdf_fn: Any, engine: Engine, resolution: int) -> tuple[int, int]:
+    """(genus, components) of an SDF's zero level set over the model domain at ``resolution``."""
+    mesh, _ = mesh_sdf(sdf_fn, engine.frame, resolution, chunk=engine.cfg.chunk)
+    return mesh.topology.genus, mesh.topology.components
+
+
 class SDFField:
     """One window's signed distance function; model units in, model units out."""
 
@@ -418,13 +424,11 @@ class SDFField:
     def _topology(self, params: siren.SirenParams, resolution: int) -> tuple[int, int]:
         """(genus, components) of the zero level set of this field with other sine-MLP parameters."""
         e = self.engine
-        mesh, _ = mesh_sdf(
+        return _level_set_topology(
             lambda x: siren.evaluate(e.pool, params, np.ascontiguousarray(x, np.float32), e.cfg.block),
-            e.frame,
+            e,
             resolution,
-            chunk=e.cfg.chunk,
         )
-        return mesh.topology.genus, mesh.topology.components
 
     def local(self, points: np.ndarray) -> np.ndarray:
         """(Q, 3) model units of the window -> the same points in this view's frame (R x), float32."""
@@ -571,9 +575,7 @@ class BlendedField(SDFField):
 
     def topology(self, resolution: int) -> tuple[int, int]:
         """(genus, components) of the blend's surface at ``resolution`` (as the guard measures a view's)."""
-        e = self.engine
-        mesh, _ = mesh_sdf(self.sdf_local, e.frame, resolution, chunk=e.cfg.chunk)
-        return mesh.topology.genus, mesh.topology.components
+        return _level_set_topology(self.sdf_local, self.engine, resolution)
 
 
 class Engine:
@@ -876,32 +878,34 @@ class Engine:
             return fields[0].refine_to(newest, t)
         _ = newest.surface_variation  # computed once here, not by each view's residual at once
 
-        def finish(f: SDFField) -> tuple[tuple[bool, float], Timings]:
+        def finish(f: SDFField) -> tuple[Residual, Timings]:
             own = Timings()
             f.refine_to(newest, own)
             with own.stage("views"):
-                return (f.holeless, self.residual(f, newest).median_mm), own
+                return self.residual(f, newest), own
 
         finished = self.view_pool.each(finish, fields)
         for _, own in finished:
             for stage in own:
                 if stage != "total":
                     t.add(stage, own[stage])
-        keys = [key for key, _ in finished]
+        keys = [(f.holeless, r.median_mm) for f, (r, _) in zip(fields, finished, strict=True)]
         order = sorted(range(len(fields)), key=keys.__getitem__)  # stable: the first on a tie
         chosen = fields[order[0]]
         if self.cfg.blend < 2:
             return chosen
         with t.stage("blend"):
-            return self._blend(chosen, [fields[i] for i in order[1:]], newest)
+            return self._blend(chosen, finished[order[0]][0], [fields[i] for i in order[1:]], newest)
 
-    def _blend(self, chosen: SDFField, others: Sequence[SDFField], newest: PreparedFrame) -> SDFField:
+    def _blend(
+        self, chosen: SDFField, fit: Residual, others: Sequence[SDFField], newest: PreparedFrame
+    ) -> SDFField:
         """The chosen view blended with up to ``blend`` - 1 of the ``others`` (closest to the newest frame
         first) whose guarded surface has the chosen one's topology, if the blend's surface has it too at
         the guard's resolution (averaging can open or close a hole the members agree on) and it still
         fits the newest frame within the alarms where the chosen view does (a member far from the points
         somewhere can pull the mean off them); else the chosen view alone. Without a guard, topology is
-        not known and nothing is blended."""
+        not known and nothing is blended. ``fit``: the chosen view's residual at ``newest``."""
         resolution = self.cfg.refine.guard_resolution
         if not resolution or chosen.guard_topology is None:
             return chosen
@@ -909,7 +913,7 @@ class Engine:
         if not alike:
             return chosen
         blend = BlendedField([chosen, *alike])
-        if self.residual(chosen, newest).fits and not self.residual(blend, newest).fits:
+        if fit.fits and not self.residual(blend, newest).fits:
             return chosen
         return blend if blend.topology(resolution) == chosen.guard_topology else chosen
 

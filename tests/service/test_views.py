@@ -163,18 +163,27 @@ def test_views_is_a_setting_reported_and_served_over_http(
     assert settings_from_args(p.parse_args(["serve", "--views", "1"])).views == 1
     monkeypatch.setenv("PARCO_VIEWS", "5")
     assert Settings().views == 5
-    engine = Engine.load(service_bundle, dataclasses.replace(CFG, views=3))
+    model, info, expected = _served_over_http(
+        service_bundle, live_server, band_clouds[:3], dataclasses.replace(CFG, views=3), views=3
+    )
+    assert model["views"] == 3
+    assert info.view == expected.view
+    assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
+
+
+def _served_over_http(service_bundle, live_server, clouds, cfg: EngineConfig, **settings):
+    """A live server on an engine of ``cfg``: its /v1/model, the facts of a session's mesh of ``clouds``
+    (24^3) and the residual the engine itself gives the same window."""
+    engine = Engine.load(service_bundle, cfg)
     try:
-        with live_server(engine=engine, views=3) as srv, ParcoClient(srv.url) as c:
+        with live_server(engine=engine, **settings) as srv, ParcoClient(srv.url) as c:
             with httpx.Client(base_url=srv.url) as http:
-                assert http.get("/v1/model").json()["views"] == 3
+                model = http.get("/v1/model").json()
             s = c.create_session()
-            for cloud in band_clouds[:3]:
+            for cloud in clouds:
                 s.push(cloud)
             _, info = s.mesh_with_info("ply", 24)
-            expected = engine.reconstruct(band_clouds[:3], resolution=24).residual
-            assert info.view == expected.view
-            assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
+            return model, info, engine.reconstruct(clouds, resolution=24).residual
     finally:
         engine.close()
 
@@ -371,17 +380,9 @@ def test_blend_is_a_setting_within_the_views_and_reported_over_http(service_bund
     assert settings_from_args(p.parse_args(["serve", "--blend", "2"])).blend == 2
     guard = dataclasses.replace(CFG.refine, guard_resolution=16)
     cfg = dataclasses.replace(CFG, views=3, blend=2, refine=guard)
-    engine = Engine.load(service_bundle, cfg)
-    try:
-        with live_server(engine=engine, views=3, blend=2) as srv, ParcoClient(srv.url) as c:
-            with httpx.Client(base_url=srv.url) as http:
-                assert http.get("/v1/model").json()["blend"] == 2
-            s = c.create_session()
-            for cloud in band_clouds[:3]:
-                s.push(cloud)
-            _, info = s.mesh_with_info("ply", 24)
-            expected = engine.reconstruct(band_clouds[:3], resolution=24).residual
-            assert (info.view, info.blend) == (expected.view, expected.blend)
-            assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
-    finally:
-        engine.close()
+    model, info, expected = _served_over_http(
+        service_bundle, live_server, band_clouds[:3], cfg, views=3, blend=2
+    )
+    assert model["blend"] == 2
+    assert (info.view, info.blend) == (expected.view, expected.blend)
+    assert info.residual_median_mm == pytest.approx(expected.median_mm, abs=1e-3)
