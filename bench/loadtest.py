@@ -25,7 +25,6 @@ import argparse
 import io
 import json
 import os
-import re
 import socket
 import subprocess
 import sys
@@ -40,6 +39,7 @@ from urllib.parse import urlparse
 
 import httpx
 import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
 
 from parco.clients.client import npy_bytes
 
@@ -280,12 +280,17 @@ def _percentiles(xs: list[float]) -> dict[str, float | int | None]:
 def closed_by_client(url: str) -> dict[str, int]:
     """The server's count of requests answered 499 (the client closed the connection first: work dropped
     before it started, or a body cut short), per route, from ``/metrics``."""
-    text = httpx.get(f"{url}/metrics", timeout=10).text
+    return count_499(httpx.get(f"{url}/metrics", timeout=10).text)
+
+
+def count_499(exposition: str) -> dict[str, int]:
+    """``parco_requests_total`` samples with status 499, per route, from a Prometheus exposition text
+    (parsed by prometheus-client: route templates carry braces, ``/v1/sessions/{session_id}/mesh``)."""
     counts: Counter[str] = Counter()
-    for m in re.finditer(r"parco_requests_total\{([^}]*)\} ([0-9.e+]+)", text):
-        labels = dict(re.findall(r'(\w+)="([^"]*)"', m.group(1)))
-        if labels.get("status") == "499":
-            counts[labels.get("route", "?")] += int(float(m.group(2)))
+    for family in text_string_to_metric_families(exposition):
+        for s in family.samples:
+            if s.name == "parco_requests_total" and s.labels.get("status") == "499":
+                counts[s.labels.get("route", "?")] += int(s.value)
     return dict(counts)
 
 

@@ -18,6 +18,20 @@ def test_loadtest_counts_every_request_and_reports_percentiles(server):
     assert "push" in format_report(r) and "closed by the client" in format_report(r)
 
 
+def test_loadtest_counts_the_servers_499s_per_route_template():
+    """The report's ``closed_by_client`` reads the server's own 499 counter, whose route labels are
+    templates with braces (a pattern that stopped at the first brace counted none)."""
+    from parco.bench.loadtest import count_499
+    from parco.service.metrics import Metrics
+
+    m = Metrics()
+    mesh = "/v1/sessions/{session_id}/mesh"
+    m.requests.inc(2, route=mesh, method="GET", status="499")
+    m.requests.inc(route="/v1/reconstruct", method="POST", status="499")
+    m.requests.inc(5, route=mesh, method="GET", status="200")
+    assert count_499(m.render()) == {mesh: 2, "/v1/reconstruct": 1}
+
+
 def test_loadtest_refuses_a_remote_service():
     with pytest.raises(ValueError, match="only runs against loopback"):
         run_load("http://example.com:8000", LoadConfig(duration_s=0.1))
