@@ -154,6 +154,9 @@ class MeshInfo:
     blend: int | None = None
     """How many test-time views the surface averages (1: the served view alone); None from a server that
     does not say."""
+    views: int | None = None
+    """How many test-time views were refined to choose from (the call's ``views``, or the server's);
+    None from a server that does not say."""
     surface_variation: float | None = None
     """Median surface variation of the newest cloud: near 0 when its points sample a surface, about 0.2
     and more when they fill a volume (then ``fits`` is False); None from a server that does not say."""
@@ -189,6 +192,7 @@ class MeshInfo:
             refinement=h.get("parco-refinement"),
             view=None if h.get("parco-view") is None else int(h["parco-view"]),
             blend=None if h.get("parco-blend") is None else int(h["parco-blend"]),
+            views=None if h.get("parco-views") is None else int(h["parco-views"]),
             surface_variation=None if sv is None else float(sv),
         )
 
@@ -211,6 +215,12 @@ def _pose(pose: Any) -> np.ndarray:
 def pose_param(pose: Any) -> str:
     """The ``sensor_pose`` query parameter: 16 comma-separated numbers, row-major (exact round trip)."""
     return ",".join(repr(float(v)) for v in _pose(pose).ravel())
+
+
+def quality_params(views: int | None, blend: int | None) -> dict[str, int]:
+    """The query parameters of a call's test-time quality: ``views`` (1 up to the server's) and ``blend``
+    (1 up to the server's); None leaves each at the server's."""
+    return {k: int(v) for k, v in (("views", views), ("blend", blend)) if v is not None}
 
 
 def npy_bytes(a: np.ndarray) -> bytes:
@@ -277,8 +287,12 @@ class Conveniences:
         center: Sequence[float] | None = None,
         as_trimesh: bool = False,
         sensor_pose: Any = None,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> Any:
-        """The newest frame's surface from a whole window of clouds: bytes, or a trimesh if ``as_trimesh``."""
+        """The newest frame's surface from a whole window of clouds: bytes, or a trimesh if ``as_trimesh``.
+        ``views`` / ``blend``: fewer test-time views or less blending than the server's, for a faster
+        answer (None: the server's)."""
         data, _ = self.reconstruct_with_info(
             frames,
             format=format,
@@ -286,6 +300,8 @@ class Conveniences:
             method=method,
             center=center,
             sensor_pose=sensor_pose,
+            views=views,
+            blend=blend,
         )
         return load_trimesh(data, format) if as_trimesh else data
 
@@ -295,7 +311,13 @@ class SessionConveniences:
     gives ``mesh_with_info`` and ``close``; a session is a context manager that deletes it on exit."""
 
     def mesh_with_info(
-        self, format: str = "glb", resolution: int | None = None, method: str = "sparse"
+        self,
+        format: str = "glb",
+        resolution: int | None = None,
+        method: str = "sparse",
+        *,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> tuple[bytes, MeshInfo]:
         raise NotImplementedError  # pragma: no cover
 
@@ -308,11 +330,15 @@ class SessionConveniences:
         resolution: int | None = None,
         as_trimesh: bool = False,
         method: str = "sparse",
+        *,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> Any:
         """The current window's surface: GLB / PLY / OBJ bytes, or a ``trimesh.Trimesh`` if ``as_trimesh``.
 
-        ``resolution`` None: the server's default (128)."""
-        data, _ = self.mesh_with_info(format, resolution, method)
+        ``resolution`` None: the server's default (128). ``views`` / ``blend``: fewer test-time views or
+        less blending than the server's, for a faster answer (None: the server's)."""
+        data, _ = self.mesh_with_info(format, resolution, method, views=views, blend=blend)
         return load_trimesh(data, format) if as_trimesh else data
 
     def __enter__(self) -> Any:
@@ -469,16 +495,21 @@ class ParcoClient(Conveniences):
         method: str = "sparse",
         center: Sequence[float] | None = None,
         sensor_pose: Any = None,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> tuple[bytes, MeshInfo]:
         """``POST /v1/reconstruct`` with an .npz of the clouds (oldest first): mesh bytes and facts.
 
-        ``sensor_pose``: the clouds are in that sensor's frame (4x4 world-from-sensor)."""
+        ``sensor_pose``: the clouds are in that sensor's frame (4x4 world-from-sensor). ``views`` /
+        ``blend``: the call's test-time quality (None: the server's)."""
         arrays = {f"frame_{i:04d}": _points(f, f"frames[{i}]") for i, f in enumerate(frames)}
         if center is not None:
             arrays["center"] = np.asarray(center, dtype=np.float64)
         buf = io.BytesIO()
         np.savez(buf, **arrays)
-        params = {"format": format, "method": method, **({"resolution": resolution} if resolution else {})}
+        params: dict[str, Any] = {"format": format, "method": method, **quality_params(views, blend)}
+        if resolution:
+            params["resolution"] = resolution
         if sensor_pose is not None:
             params["sensor_pose"] = pose_param(sensor_pose)
         r = self._request(
@@ -524,28 +555,38 @@ class Session(SessionConveniences):
         return _from_dict(FrameAck, {**r.json(), "replayed": r.headers.get("parco-replayed") == "true"})
 
     def mesh_with_info(
-        self, format: str = "glb", resolution: int | None = None, method: str = "sparse"
+        self,
+        format: str = "glb",
+        resolution: int | None = None,
+        method: str = "sparse",
+        *,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> tuple[bytes, MeshInfo]:
-        """The current window's surface as file bytes, and its facts (genus, frame index, residual ...)."""
-        params = {"format": format, "method": method, **({"resolution": resolution} if resolution else {})}
+        """The current window's surface as file bytes, and its facts (genus, frame index, residual ...);
+        ``views`` / ``blend``: the call's test-time quality (None: the server's)."""
+        params: dict[str, Any] = {"format": format, "method": method, **quality_params(views, blend)}
+        if resolution:
+            params["resolution"] = resolution
         r = self.client._request("GET", f"{self.path}/mesh", idempotent=True, params=params)
         return r.content, MeshInfo.from_headers(r.headers)
 
-    def sdf_grid(self, resolution: int = 64) -> tuple[np.ndarray, np.ndarray, float]:
+    def sdf_grid(
+        self, resolution: int = 64, *, views: int | None = None, blend: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """(grid (R, R, R) float32 meters indexed [ix, iy, iz], origin (3,) meters, voxel size meters)."""
-        r = self.client._request(
-            "GET", f"{self.path}/sdf", idempotent=True, params={"resolution": resolution, "format": "npy"}
-        )
+        params = {"resolution": resolution, "format": "npy", **quality_params(views, blend)}
+        r = self.client._request("GET", f"{self.path}/sdf", idempotent=True, params=params)
         origin = np.array([float(v) for v in r.headers["parco-origin"].split(",")])
         return load_npy(r.content), origin, float(r.headers["parco-voxel-size"])
 
-    def query(self, points: Any) -> np.ndarray:
+    def query(self, points: Any, *, views: int | None = None, blend: int | None = None) -> np.ndarray:
         """Signed distances (Q,) float32, meters (negative inside), at (Q, 3) world points."""
         r = self.client._request(
             "POST",
             f"{self.path}/sdf",
             idempotent=True,
-            params={"format": "npy"},
+            params={"format": "npy", **quality_params(views, blend)},
             content=npy_bytes(_points(points)),
             headers={"Content-Type": NPY},
         )

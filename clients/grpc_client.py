@@ -120,6 +120,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
         refinement=None if r is None else REFINEMENT_NAMES.get(r.refinement),
         view=None if r is None else int(r.view),
         blend=None if r is None or not r.blend else int(r.blend),
+        views=None if r is None or not r.views else int(r.views),
         surface_variation=(
             r.surface_variation if r is not None and r.HasField("surface_variation") else None
         ),
@@ -342,14 +343,19 @@ class ParcoGrpcClient(Conveniences):
         method: str = "sparse",
         center: Sequence[float] | None = None,
         sensor_pose: Any = None,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> tuple[bytes, MeshInfo]:
-        """``Reconstruct``: the newest frame's surface from a whole window of clouds (oldest first)."""
+        """``Reconstruct``: the newest frame's surface from a whole window of clouds (oldest first);
+        ``views`` / ``blend``: the call's test-time quality (None: the server's)."""
         req = pb.ReconstructRequest(
             clouds=[cloud(f, f"frames[{i}]") for i, f in enumerate(frames)],
             format=MESH_FORMATS[format],
             resolution=resolution or 0,
             method=MESH_METHODS[method],
             center=[] if center is None else [float(c) for c in center],
+            views=views or 0,
+            blend=blend or 0,
         )
         if sensor_pose is not None:
             req.sensor_pose.CopyFrom(pose_msg(sensor_pose))
@@ -357,12 +363,21 @@ class ParcoGrpcClient(Conveniences):
         return m.data, mesh_info(m)
 
 
-def _mesh_request(session_id: str, format: str, resolution: int | None, method: str) -> pb.GetMeshRequest:
+def _mesh_request(
+    session_id: str,
+    format: str,
+    resolution: int | None,
+    method: str,
+    views: int | None = None,
+    blend: int | None = None,
+) -> pb.GetMeshRequest:
     return pb.GetMeshRequest(
         session_id=session_id,
         format=MESH_FORMATS[format],
         resolution=resolution or 0,
         method=MESH_METHODS[method],
+        views=views or 0,
+        blend=blend or 0,
     )
 
 
@@ -399,32 +414,49 @@ class GrpcSession(SessionConveniences):
         return frame_ack(self.client.call("PushFrame", req, idempotent=frame_idx is not None))
 
     def mesh_with_info(
-        self, format: str = "glb", resolution: int | None = None, method: str = "sparse"
+        self,
+        format: str = "glb",
+        resolution: int | None = None,
+        method: str = "sparse",
+        *,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> tuple[bytes, MeshInfo]:
-        m = self.client.call("GetMesh", _mesh_request(self.id, format, resolution, method), idempotent=True)
+        req = _mesh_request(self.id, format, resolution, method, views, blend)
+        m = self.client.call("GetMesh", req, idempotent=True)
         return m.data, mesh_info(m)
 
-    def sdf_grid(self, resolution: int = 64) -> tuple[np.ndarray, np.ndarray, float]:
+    def sdf_grid(
+        self, resolution: int = 64, *, views: int | None = None, blend: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """(grid (R, R, R) float32 meters indexed [ix, iy, iz], origin (3,) meters, voxel size meters)."""
-        g = self.client.call(
-            "GetSdfGrid", pb.GetSdfGridRequest(session_id=self.id, resolution=resolution), idempotent=True
+        req = pb.GetSdfGridRequest(
+            session_id=self.id, resolution=resolution, views=views or 0, blend=blend or 0
         )
+        g = self.client.call("GetSdfGrid", req, idempotent=True)
         r = g.resolution
         return np.frombuffer(g.sdf, "<f4").reshape(r, r, r).copy(), np.array(g.origin), g.voxel_size
 
-    def query(self, points: Any) -> np.ndarray:
+    def query(self, points: Any, *, views: int | None = None, blend: int | None = None) -> np.ndarray:
         """Signed distances (Q,) float32, meters (negative inside), at (Q, 3) world points."""
-        v = self.client.call(
-            "QuerySdf", pb.QuerySdfRequest(session_id=self.id, points=cloud(points)), idempotent=True
-        )
+        req = pb.QuerySdfRequest(session_id=self.id, points=cloud(points), views=views or 0, blend=blend or 0)
+        v = self.client.call("QuerySdf", req, idempotent=True)
         return np.frombuffer(v.sdf, "<f4").copy()
 
     def stream(
-        self, mesh_every: int = 0, format: str = "glb", resolution: int | None = None, method: str = "sparse"
+        self,
+        mesh_every: int = 0,
+        format: str = "glb",
+        resolution: int | None = None,
+        method: str = "sparse",
+        *,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> FrameStream:
         """A bidirectional ``StreamFrames`` call on this session (a context manager); with ``mesh_every``
-        the server sends a mesh after every that many accepted frames (``FrameStream.meshes``)."""
-        return FrameStream(self, mesh_every, _mesh_request(self.id, format, resolution, method))
+        the server sends a mesh after every that many accepted frames (``FrameStream.meshes``), at the
+        test-time quality ``views`` / ``blend`` (None: the server's)."""
+        return FrameStream(self, mesh_every, _mesh_request(self.id, format, resolution, method, views, blend))
 
     def close(self) -> None:
         """``DeleteSession`` (idempotent; a session that already ended is fine)."""
@@ -482,9 +514,16 @@ class FrameStream:
         return frame_ack(self._expect("ack"))
 
     def mesh_with_info(
-        self, format: str = "glb", resolution: int | None = None, method: str = "sparse"
+        self,
+        format: str = "glb",
+        resolution: int | None = None,
+        method: str = "sparse",
+        *,
+        views: int | None = None,
+        blend: int | None = None,
     ) -> tuple[bytes, MeshInfo]:
-        self._requests.put(pb.StreamFramesRequest(mesh=_mesh_request("", format, resolution, method)))
+        req = _mesh_request("", format, resolution, method, views, blend)
+        self._requests.put(pb.StreamFramesRequest(mesh=req))
         m = self._expect("mesh")
         return m.data, mesh_info(m)
 

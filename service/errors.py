@@ -24,6 +24,7 @@ from parco.service.engine.errors import (
     InvalidInputError,
     InvalidMeshRequestError,
     InvalidPointsError,
+    InvalidQualityError,
     InvalidSensorPoseError,
     InvalidWindowError,
     NonFinitePointsError,
@@ -118,6 +119,8 @@ def from_engine(e: InvalidInputError) -> Problem:
         return unprocessable("invalid-window", str(e))
     if isinstance(e, InvalidMeshRequestError):
         return unprocessable("invalid-mesh-request", str(e))
+    if isinstance(e, InvalidQualityError):
+        return unprocessable("invalid-" + e.what, str(e))
     return unprocessable("invalid-input", str(e))
 
 

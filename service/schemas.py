@@ -146,6 +146,16 @@ class ObservationResidual(BaseModel):
         0,
         description="Which test-time view was served (0: the window as sent; see the model's views).",
     )
+    blend: int = Field(
+        1,
+        description="How many test-time views the surface averages (1: the served view alone; at most the "
+        "request's or the model's blend, fewer where the views disagree on the topology).",
+    )
+    views: int = Field(
+        1,
+        description="How many test-time views were refined to choose from (the request's views, or the "
+        "model's).",
+    )
 
 
 class SdfQuery(BaseModel):
@@ -227,10 +237,11 @@ class ModelInfo(BaseModel):
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "
         "and the one that fits the newest frame best is served, preferring those whose surface has a "
-        "hole (1: the window as sent).",
+        "hole (1: the window as sent). The default of a request's views, and the most it may ask for.",
     )
     blend: int = Field(
-        description="Test-time views averaged into the served surface (1: the chosen view alone).",
+        description="Test-time views averaged into the served surface (1: the chosen view alone). The "
+        "default of a request's blend, and the most it may ask for.",
     )
     reanchor_m: float = Field(
         description="observed_median: a session re-centres when the band's median moves farther (m)."

@@ -25,7 +25,7 @@ from datetime import UTC, datetime
 
 import numpy as np
 
-from parco.service.engine import FrameStream, Grid, Reconstruction, Residual, SdfValues, Timings
+from parco.service.engine import FrameStream, Grid, Quality, Reconstruction, Residual, SdfValues, Timings
 from parco.service.engine.engine import WindowState, as_point
 from parco.service.errors import Problem
 from parco.service.schemas import FrameAck, SessionInfo, SessionSummary
@@ -299,31 +299,35 @@ class Session:
         return self.last_frame_idx
 
     def mesh(
-        self, resolution: int, method: str, fmt: str, *, timings: Timings
+        self, resolution: int, method: str, fmt: str, quality: Quality | None = None, *, timings: Timings
     ) -> tuple[Reconstruction, bytes, int]:
-        """The current window's surface (world meters, with its residual), its file in ``fmt`` and the
-        newest frame's index; the surface and its files are cached until the next frame."""
+        """The current window's surface at ``quality`` (default the engine's; world meters, with its
+        residual), its file in ``fmt`` and the newest frame's index; the surface and its files are
+        cached until the next frame."""
         idx = self._newest()
-        rec = self.stream.mesh(resolution, method, timings)
+        rec = self.stream.mesh(resolution, method, timings, quality)
         return rec, rec.file(fmt, timings), idx
 
-    def sdf_grid(self, resolution: int, *, timings: Timings) -> tuple[Grid, int, Residual]:
-        """The current window's SDF on a ``resolution``^3 lattice over the domain (meters), the newest
-        frame's index and the window's observation residual."""
+    def sdf_grid(
+        self, resolution: int, quality: Quality | None = None, *, timings: Timings
+    ) -> tuple[Grid, int, Residual]:
+        """The current window's SDF at ``quality`` on a ``resolution``^3 lattice over the domain (meters),
+        the newest frame's index and the window's observation residual."""
         idx = self._newest()
         with timings.stage("sdf_grid"):
-            grid = self.stream.field().grid(resolution)
-        return grid, idx, self.stream.residual()
+            grid = self.stream.field(quality).grid(resolution)
+        return grid, idx, self.stream.residual(quality)
 
     def sdf(
-        self, points: np.ndarray, max_points: int, *, timings: Timings
+        self, points: np.ndarray, max_points: int, quality: Quality | None = None, *, timings: Timings
     ) -> tuple[SdfValues, int, Residual]:
-        """Signed distances (meters) of the current window's SDF at (Q, 3) world points (validated by
-        the engine, at most ``max_points``), the newest frame's index and the window's residual."""
+        """Signed distances (meters) of the current window's SDF at ``quality`` at (Q, 3) world points
+        (validated by the engine, at most ``max_points``), the newest frame's index and the window's
+        residual."""
         idx = self._newest()
         with timings.stage("query"):
-            values = self.stream.field().query(points, max_points)
-        return values, idx, self.stream.residual()
+            values = self.stream.field(quality).query(points, max_points)
+        return values, idx, self.stream.residual(quality)
 
     def observed_points(self, *, timings: Timings) -> tuple[np.ndarray, int]:
         """The newest frame's points as the model saw them (inside the domain, at its trained count),

@@ -44,6 +44,7 @@ from parco.service.engine.errors import (
     InvalidCenterError,
     InvalidMeshRequestError,
     InvalidPointsError,
+    InvalidQualityError,
     InvalidSensorPoseError,
     InvalidWindowError,
     NonFinitePointsError,
@@ -179,6 +180,19 @@ class PreparedFrame:
 
 
 @dataclass(frozen=True)
+class Quality:
+    """How much test-time work one reconstruction gets: the first ``views`` of the engine's test-time
+    views are refined and guarded, and the served surface averages up to ``blend`` of them
+    (``Engine.served_field``). The engine's own (``EngineConfig.views``, ``blend``) is the default and
+    the most a request may ask for (``Engine.quality``): fewer views and no blend answer faster."""
+
+    views: int
+    """Test-time views refined (the first is the window as sent)."""
+    blend: int
+    """Most views averaged into the served surface (at most ``views``; 1: the chosen view alone)."""
+
+
+@dataclass(frozen=True)
 class Residual:
     """How well a reconstruction explains what was seen: |SDF| at the newest frame's points (mm)."""
 
@@ -201,6 +215,8 @@ class Residual:
     the chosen one (the closest of those with a hole)."""
     blend: int = 1
     """How many views the served surface averages (``EngineConfig.blend``; 1: the view alone)."""
+    views: int = 1
+    """How many test-time views were refined to choose from (``Quality.views``)."""
     held_out_median_mm: float | None = None
     """Median |SDF| at the newest frame's held-out points (``PreparedFrame.held_out``), which the
     refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
@@ -223,6 +239,7 @@ class Residual:
         d["refinement"] = self.refinement
         d["view"] = self.view
         d["blend"] = self.blend
+        d["views"] = self.views
         return d
 
 
@@ -748,13 +765,18 @@ class Engine:
         )
 
     def residual(
-        self, sdf_field: SDFField, frame: PreparedFrame, params: siren.SirenParams | None = None
+        self,
+        sdf_field: SDFField,
+        frame: PreparedFrame,
+        params: siren.SirenParams | None = None,
+        views: int = 1,
     ) -> Residual:
         """|SDF| (mm) of a field at a prepared frame's points (model units around the field's centre),
         and at its held-out points; ``fits`` needs both within the alarms, and the frame's surface
         variation within ``volume_alarm`` (a cloud that fills a volume is not a band). ``params``: other
         sine-MLP parameters for that field (numpy evaluator), as the guard weighs them: at the frame's
-        points alone, those the refinement fitted to (no volume test there)."""
+        points alone, those the refinement fitted to (no volume test there). ``views``: how many test-time
+        views the field was chosen from (``Quality.views``), as reported."""
         f = (
             sdf_field.sdf(frame.points)
             if params is None
@@ -786,6 +808,7 @@ class Engine:
             refinement=sdf_field.refinement,
             view=sdf_field.view,
             blend=len(sdf_field.members) if isinstance(sdf_field, BlendedField) else 1,
+            views=int(views),
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -845,60 +868,112 @@ class Engine:
         r = self.rotations[view] if view else None
         return SDFField(self, z, self.sessions[MODULATOR].run(None, {"z": z}), center, r, view)
 
+    @property
+    def default_quality(self) -> Quality:
+        """The engine's own test-time quality (``EngineConfig.views`` and ``blend``): what a request gets
+        unless it asks for less, and the most it may ask for."""
+        views = len(self.rotations)
+        return Quality(views, max(1, min(int(self.cfg.blend), views)))
+
+    def quality(self, views: Any = None, blend: Any = None) -> Quality:
+        """A request's test-time quality: the engine's own (``default_quality``) unless it asks for fewer
+        views or less blending. More than the engine's own is refused (``InvalidQualityError``): each
+        view costs an encoding of the window and a refinement, each blended view one evaluation per SDF
+        value, and the engine's setting is what its operator budgeted for. A blend beyond the views asked
+        for is the views (as the engine's setting is)."""
+        d = self.default_quality
+
+        def whole(name: str, value: Any, most: int) -> int | None:
+            if value is None:
+                return None
+            ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+            if not ok or not 1 <= int(value) <= most:
+                raise InvalidQualityError(
+                    f"{name} must be a whole number between 1 and {most} (this server's {name}), "
+                    f"got {value!r}",
+                    name,
+                )
+            return int(value)
+
+        v = whole("views", views, d.views)
+        b = whole("blend", blend, d.blend)
+        v = d.views if v is None else v
+        return Quality(v, min(d.blend if b is None else b, v))
+
     def served_field(
         self,
         frames: Sequence[PreparedFrame],
         codes: Sequence[np.ndarray | None] | None = None,
         timings: Timings | None = None,
+        quality: Quality | None = None,
+        refined: dict[int, tuple[SDFField, Residual | None]] | None = None,
     ) -> SDFField:
         """A prepared window (oldest first, around one centre) -> the field the engine serves: each
-        test-time view (``EngineConfig.views``) encoded, aggregated, modulated and refined towards the
-        newest frame, and of those the one with the lowest median residual there (the first on a tie)
-        among the views whose surface has a hole as the guard measured it (``holeless``): a band's
-        surface almost always has one, so a view without is served only when every view is without.
-        The views' refinements and guards run side by side on ``view_pool``; each view's result does
-        not depend on the others or on the threads. ``codes``: per view, the window's codes (T', d)
-        when a stream has them cached (None: encode them here). Stages ``encode``, ``aggregate``,
-        ``modulate``, ``refine``, ``guard`` and (with several views) ``views``, the choice, go into
-        ``timings``, summed over the views (so with views side by side, more than the wall time)."""
+        test-time view (the first ``quality.views`` of the engine's; default ``default_quality``)
+        encoded, aggregated, modulated and refined towards the newest frame, and of those the one with
+        the lowest median residual there (the first on a tie) among the views whose surface has a hole
+        as the guard measured it (``holeless``): a band's surface almost always has one, so a view
+        without is served only when every view is without; then blended with up to ``quality.blend`` - 1
+        others (``_blend``). The views' refinements and guards run side by side on ``view_pool``; each
+        view's result does not depend on the others, on the threads or on how many views were asked for.
+        ``codes``: per view, the window's codes (T', d) when a stream has them cached (None: encode them
+        here). ``refined``: the window's views refined so far, by index, with their residuals at the
+        newest frame (None where not measured), read and filled in (a stream's cache: a later request
+        of the same window with more views refines only those it lacks). Stages ``encode``,
+        ``aggregate``, ``modulate``, ``refine``, ``guard`` and (with several views) ``views``, the
+        choice, go into ``timings``, summed over the views (so with views side by side, more than the
+        wall time)."""
         t = Timings() if timings is None else timings
-        fields = []
-        for v in range(len(self.rotations)):
+        q = self.default_quality if quality is None else quality
+        done: dict[int, tuple[SDFField, Residual | None]] = {} if refined is None else refined
+        newest = frames[-1]
+        fresh = []
+        for v in range(q.views):
+            if v in done:
+                continue
             with t.stage("encode"):
-                if codes is not None and codes[v] is not None:
+                if codes is not None and v < len(codes) and codes[v] is not None:
                     c = np.asarray(codes[v], np.float32)
                 else:
                     c = self.encode_frames([self.view_frame(f, v) for f in frames])
             with t.stage("aggregate"):
                 z = self.aggregate(c)
             with t.stage("modulate"):
-                fields.append(self.field(z, frames[-1].center, v))
-        newest = frames[-1]
-        if len(fields) == 1:
-            return fields[0].refine_to(newest, t)
+                fresh.append(self.field(z, newest.center, v))
+        if q.views == 1:
+            if fresh:
+                done[0] = (fresh[0].refine_to(newest, t), None)
+            return done[0][0]
         _ = newest.surface_variation  # computed once here, not by each view's residual at once
 
         def finish(f: SDFField) -> tuple[Residual, Timings]:
             own = Timings()
-            f.refine_to(newest, own)
+            f.refine_to(newest, own)  # nothing to do for a view refined before
             with own.stage("views"):
                 return self.residual(f, newest), own
 
-        finished = self.view_pool.each(finish, fields)
-        for _, own in finished:
+        unscored = [done[v][0] for v in range(q.views) if v in done and done[v][1] is None]
+        todo = [*fresh, *unscored]
+        for f, (r, own) in zip(todo, self.view_pool.each(finish, todo), strict=True):
+            done[f.view] = (f, r)
             for stage in own:
                 if stage != "total":
                     t.add(stage, own[stage])
-        keys = [(f.holeless, r.median_mm) for f, (r, _) in zip(fields, finished, strict=True)]
-        order = sorted(range(len(fields)), key=keys.__getitem__)  # stable: the first on a tie
-        chosen = fields[order[0]]
-        if self.cfg.blend < 2:
+        scored: list[tuple[SDFField, Residual]] = []
+        for v in range(q.views):
+            f, r = done[v]
+            assert r is not None  # every view was scored above
+            scored.append((f, r))
+        keys = [(f.holeless, r.median_mm) for f, r in scored]
+        order = sorted(range(q.views), key=keys.__getitem__)  # stable: the first on a tie
+        chosen, fit = scored[order[0]]
+        if q.blend < 2:
             return chosen
         with t.stage("blend"):
-            return self._blend(chosen, finished[order[0]][0], [fields[i] for i in order[1:]], newest)
+            return self._blend(chosen, fit, [scored[i][0] for i in order[1:]], newest, q.blend)
 
     def _blend(
-        self, chosen: SDFField, fit: Residual, others: Sequence[SDFField], newest: PreparedFrame
+        self, chosen: SDFField, fit: Residual, others: Sequence[SDFField], newest: PreparedFrame, blend: int
     ) -> SDFField:
         """The chosen view blended with up to ``blend`` - 1 of the ``others`` (closest to the newest frame
         first) whose guarded surface has the chosen one's topology, if the blend's surface has it too at
@@ -909,13 +984,13 @@ class Engine:
         resolution = self.cfg.refine.guard_resolution
         if not resolution or chosen.guard_topology is None:
             return chosen
-        alike = [f for f in others if f.guard_topology == chosen.guard_topology][: self.cfg.blend - 1]
+        alike = [f for f in others if f.guard_topology == chosen.guard_topology][: blend - 1]
         if not alike:
             return chosen
-        blend = BlendedField([chosen, *alike])
-        if fit.fits and not self.residual(blend, newest).fits:
+        blended = BlendedField([chosen, *alike])
+        if fit.fits and not self.residual(blended, newest).fits:
             return chosen
-        return blend if blend.topology(resolution) == chosen.guard_topology else chosen
+        return blended if blended.topology(resolution) == chosen.guard_topology else chosen
 
     def view_frame(self, frame: PreparedFrame, view: int) -> PreparedFrame:
         """A prepared frame as test-time view ``view`` shows it to the network (its points turned)."""
@@ -972,23 +1047,26 @@ class Engine:
         sensor_pose: Any = None,
         max_points: int | None = None,
         timings: Timings | None = None,
+        quality: Quality | None = None,
     ) -> Reconstruction:
         """A window of clouds (oldest first; world meters, or the sensor's frame with ``sensor_pose``;
         each at most ``max_points`` as well as the engine's limit) -> the newest frame's surface, world
         meters, with its observation residual. Its stages go into ``timings`` (default a new record),
-        which becomes the reconstruction's."""
+        which becomes the reconstruction's. ``quality``: test-time views and blend (``Engine.quality``;
+        default the engine's own)."""
         t = Timings() if timings is None else timings
+        q = self.default_quality if quality is None else quality
         stages = Timings()  # the views' stages summed, then recorded once each (one metric per request)
         with stages.stage("encode"):
             frames = self.prepare_window(clouds, center, sensor_pose, max_points)
-        f = self.served_field(frames, timings=stages)
+        f = self.served_field(frames, timings=stages, quality=q)
         for name in stages:
             if name != "total":
                 t.add(name, stages[name])
         with t.stage("mesh"):
             rec = self.mesh(f, resolution, method, frames[-1].center)
         rec.timings = t
-        rec.residual = self.residual(f, frames[-1])
+        rec.residual = self.residual(f, frames[-1], views=q.views)
         return rec
 
     def stream(
@@ -1021,16 +1099,35 @@ class WindowState:
 
 
 @dataclass
-class _Window:
-    """What a stream derives from its current window, each computed on first use: the one cache of a
-    session's products, dropped whole when the window changes."""
+class _Served:
+    """What a stream serves its current window at one quality, each computed on first use."""
 
+    quality: Quality
+    """The test-time views and blend it was served with."""
     field: SDFField
-    """The window's (refined) SDF."""
+    """The window's served (refined, chosen, maybe blended) SDF."""
     residual: Residual | None = None
     """Its observation residual at the newest frame."""
     surface: tuple[tuple[int, str], Reconstruction] | None = None
     """((resolution, method), the surface) last asked for; the reconstruction keeps its files."""
+
+
+QUALITIES_KEPT = 2
+"""Qualities (``Quality``) whose products a stream keeps for its current window, the most recently asked
+for: the engine's own and one other (a client mixing quick previews with full meshes), so a session
+holds at most two surfaces whatever its clients ask."""
+
+
+@dataclass
+class _Window:
+    """What a stream derives from its current window: the one cache of a session's products, dropped
+    whole when the window changes."""
+
+    views: dict[int, tuple[SDFField, Residual | None]] = field(default_factory=dict)
+    """The test-time views refined so far, by index, with their residuals (``Engine.served_field``):
+    shared by every quality, so asking for more views refines only the views not yet refined."""
+    served: dict[Quality, _Served] = field(default_factory=dict)
+    """Per quality, least recently used first (at most ``QUALITIES_KEPT``)."""
 
 
 class FrameStream:
@@ -1161,18 +1258,31 @@ class FrameStream:
                 self._state = state
                 self._window = None
 
-    def _current(self) -> _Window:
-        """The current window's cache, its field made on first use (under ``_lock``)."""
+    def _current(self, quality: Quality | None = None) -> _Served:
+        """The current window's products at ``quality`` (default the engine's), its field made on first
+        use (under ``_lock``)."""
+        e = self.engine
+        q = e.default_quality if quality is None else quality
         if self._window is None:
             s = self._state
             if not s.codes:
                 raise InvalidWindowError("the stream has no frames yet; add a frame first")
-            e = self.engine
-            turned = [np.stack([self._view_code(f, v) for f in s.frames]) for v in range(1, len(e.rotations))]
-            self._window = _Window(e.served_field(s.frames, [np.stack(s.codes), *turned]))
             held = {id(f) for f in s.frames}
             self._view_codes = {k: c for k, c in self._view_codes.items() if k[0] in held}
-        return self._window
+            self._window = _Window()
+        w, s = self._window, self._state
+        served = w.served.pop(q, None)  # put back last: the most recently used
+        if served is None:
+            turned = [
+                None if v in w.views else np.stack([self._view_code(f, v) for f in s.frames])
+                for v in range(1, q.views)
+            ]
+            codes = [np.stack(s.codes), *turned]
+            served = _Served(q, e.served_field(s.frames, codes, quality=q, refined=w.views))
+        w.served[q] = served
+        while len(w.served) > QUALITIES_KEPT:
+            del w.served[next(iter(w.served))]
+        return served
 
     def _view_code(self, frame: PreparedFrame, view: int) -> np.ndarray:
         """The code of a held frame as a turned view sees it, encoded once per frame (the stream's own
@@ -1182,31 +1292,37 @@ class FrameStream:
             self._view_codes[key] = (frame, self.engine.encode_prepared(self.engine.view_frame(frame, view)))
         return self._view_codes[key][1]
 
-    def _residual(self, w: _Window) -> Residual:
+    def _residual(self, w: _Served) -> Residual:
         if w.residual is None:
-            w.residual = self.engine.residual(w.field, self._state.frames[-1])
+            w.residual = self.engine.residual(w.field, self._state.frames[-1], views=w.quality.views)
         return w.residual
 
-    def field(self) -> SDFField:
-        """The current window's SDF (aggregated, modulated and refined once per new frame)."""
+    def field(self, quality: Quality | None = None) -> SDFField:
+        """The current window's SDF at ``quality`` (default the engine's; aggregated, modulated and
+        refined once per new frame)."""
         with self._lock:
-            return self._current().field
+            return self._current(quality).field
 
-    def residual(self) -> Residual:
+    def residual(self, quality: Quality | None = None) -> Residual:
         """Observation residual of the current window at its newest frame (once per new frame)."""
         with self._lock:
-            return self._residual(self._current())
+            return self._residual(self._current(quality))
 
     def mesh(
-        self, resolution: int = 128, method: str = "sparse", timings: Timings | None = None
+        self,
+        resolution: int = 128,
+        method: str = "sparse",
+        timings: Timings | None = None,
+        quality: Quality | None = None,
     ) -> Reconstruction:
-        """The current window's surface in world meters, with its observation residual; the last one
-        asked for is kept until the next frame. Stages ``aggregate`` (the field) and ``mesh`` go into
-        ``timings``, taken whether or not they were cached."""
+        """The current window's surface in world meters at ``quality`` (default the engine's), with its
+        observation residual; the last one asked for at each quality kept is kept until the next frame.
+        Stages ``aggregate`` (the field) and ``mesh`` go into ``timings``, taken whether or not they were
+        cached."""
         t = Timings() if timings is None else timings
         with self._lock:
             with t.stage("aggregate"):
-                w = self._current()
+                w = self._current(quality)
             with t.stage("mesh"):
                 key = (resolution, method)
                 if w.surface is None or w.surface[0] != key:

@@ -58,6 +58,15 @@ class InvalidMeshRequestError(InvalidInputError):
     """Unknown meshing method or format, or a resolution outside the supported range."""
 
 
+class InvalidQualityError(InvalidInputError):
+    """A request's test-time views or blend is not a whole number between 1 and the engine's own."""
+
+    def __init__(self, message: str, what: str = "views"):
+        super().__init__(message)
+        self.what = what
+        """Which one: "views" or "blend"."""
+
+
 class BundleError(EngineError):
     """A model bundle is missing, malformed, or not loadable by onnxruntime."""
 
@@ -74,6 +83,7 @@ __all__ = [
     "InvalidInputError",
     "InvalidMeshRequestError",
     "InvalidPointsError",
+    "InvalidQualityError",
     "InvalidSensorPoseError",
     "InvalidWindowError",
     "NoPointsError",

@@ -158,6 +158,7 @@ def residual(r: Residual | None) -> pb.ObservationResidual | None:
         refinement=REFINEMENTS[r.refinement],
         view=int(r.view),
         blend=int(r.blend),
+        views=int(r.views),
     )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm

@@ -29,7 +29,7 @@ import grpc
 import numpy as np
 
 from parco.service import api
-from parco.service.engine import Engine, InvalidInputError, Timings
+from parco.service.engine import Engine, InvalidInputError, Quality, Timings
 from parco.service.errors import TYPE_PREFIX, Problem, from_engine, unprocessable
 from parco.service.grpc import convert
 from parco.service.grpc.errors import reason, retry_after, status_code, to_status
@@ -133,6 +133,10 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
     def pose(self, msg: pb.Pose, has: bool) -> np.ndarray | None:
         return api.sensor_pose(convert.pose(msg, has), POSE_FIELD)
 
+    def quality(self, request: Any) -> Quality:
+        """A request's test-time ``views`` and ``blend`` (0: the server's), validated before any work."""
+        return api.quality(self.engine(), request.views or None, request.blend or None)
+
     # ---- sessions ------------------------------------------------------------------------------------
 
     @rpc
@@ -181,8 +185,9 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
         s = self.service.settings
         resolution = api.mesh_resolution(s, convert.resolution(request.resolution))
         fmt, method = convert.mesh_format(request.format), convert.mesh_method(request.method)
+        quality = self.quality(request)
         work = self.work(context, session)
-        rec, data, idx = await work.run(Session.mesh, resolution, method, fmt)
+        rec, data, idx = await work.run(Session.mesh, resolution, method, fmt, quality)
         return convert.mesh(rec, data, fmt, work.timings, idx)
 
     @rpc
@@ -191,7 +196,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
 
     async def sdf_grid(self, request: pb.GetSdfGridRequest, session: Session, context: Any) -> pb.SdfGrid:
         resolution = api.sdf_resolution(self.service.settings, convert.resolution(request.resolution))
-        return await self.work(context, session).run(_grid, resolution)
+        return await self.work(context, session).run(_grid, resolution, self.quality(request))
 
     @rpc
     async def GetSdfGrid(self, request: pb.GetSdfGridRequest, context: Any) -> pb.SdfGrid:
@@ -202,7 +207,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
         session = self.session(request.session_id, self.caller(context))
         limit = self.service.settings.max_query_points
         points = convert.points(request.points, limit, "query points")
-        return await self.work(context, session).run(_values, points, limit)
+        return await self.work(context, session).run(_values, points, limit, self.quality(request))
 
     @rpc
     async def Reconstruct(self, request: pb.ReconstructRequest, context: Any) -> pb.Mesh:
@@ -215,6 +220,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
         pose = self.pose(request.sensor_pose, request.HasField("sensor_pose"))
         resolution = api.mesh_resolution(s, convert.resolution(request.resolution))
         fmt, method = convert.mesh_format(request.format), convert.mesh_method(request.method)
+        quality = self.quality(request)
         work = self.work(context)
         rec, data = await work.run(
             api.reconstruct,
@@ -226,6 +232,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
             method,
             fmt,
             s.max_points,
+            quality,
         )
         return convert.mesh(rec, data, fmt, work.timings, None)
 
@@ -257,6 +264,11 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
                 raise unprocessable("invalid-stream", "the first message of a stream must be 'open'")
             opened = first.open
             session = self.session(opened.session_id, caller)
+            if opened.mesh_every:  # the periodic meshes' request is checked before the stream opens
+                api.mesh_resolution(self.service.settings, convert.resolution(opened.mesh.resolution))
+                convert.mesh_format(opened.mesh.format)
+                convert.mesh_method(opened.mesh.method)
+                self.quality(opened.mesh)
             yield pb.StreamFramesResponse(opened=self.info(session))
             accepted = 0
             async for message in request_iterator:
@@ -329,14 +341,16 @@ def stream_error(problem: Problem, message: pb.StreamFramesRequest) -> pb.Stream
 # ---- work on a worker thread (under the session's lock where there is one) -------------------------
 
 
-def _grid(session: Session, resolution: int, *, timings: Timings) -> pb.SdfGrid:
-    grid, idx, residual = session.sdf_grid(resolution, timings=timings)
+def _grid(session: Session, resolution: int, quality: Quality, *, timings: Timings) -> pb.SdfGrid:
+    grid, idx, residual = session.sdf_grid(resolution, quality, timings=timings)
     with timings.stage("serialize"):
         return convert.sdf_grid(session.id, grid, idx, residual, resolution)
 
 
-def _values(session: Session, points: np.ndarray, max_points: int, *, timings: Timings) -> pb.SdfValues:
-    values, idx, residual = session.sdf(points, max_points, timings=timings)
+def _values(
+    session: Session, points: np.ndarray, max_points: int, quality: Quality, *, timings: Timings
+) -> pb.SdfValues:
+    values, idx, residual = session.sdf(points, max_points, quality, timings=timings)
     return convert.sdf_values(session.id, values, idx, residual)
 
 

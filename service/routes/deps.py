@@ -16,7 +16,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.exceptions import HTTPException
 
 from parco.service import api
-from parco.service.engine import Engine
+from parco.service.engine import Engine, Quality
 from parco.service.errors import unprocessable
 from parco.service.keys import Caller
 from parco.service.session import Session
@@ -152,6 +152,30 @@ MeshResolution = Annotated[int, Depends(mesh_resolution)]
 SdfResolution = Annotated[int, Depends(sdf_resolution)]
 
 
+async def request_quality(
+    engine: EngineDep,
+    views: Annotated[
+        int | None,
+        Query(
+            description="Test-time views to refine and choose from, 1 up to the server's views (default): "
+            "fewer answer faster (1: the window as sent, alone).",
+        ),
+    ] = None,
+    blend: Annotated[
+        int | None,
+        Query(
+            description="Most views to average into the surface, 1 up to the server's blend (default; at "
+            "most views): 1 serves the chosen view alone, faster.",
+        ),
+    ] = None,
+) -> Quality:
+    """The request's test-time quality (``api.quality``), validated before any body is read."""
+    return api.quality(engine, views, blend)
+
+
+QualityDep = Annotated[Quality, Depends(request_quality)]
+
+
 def parse_sensor_pose(text: str | None, where: str = "query parameter 'sensor_pose'") -> np.ndarray | None:
     """16 comma-separated numbers (a row-major 4x4) -> a validated world-from-sensor transform."""
     if text is None:
@@ -211,6 +235,7 @@ __all__ = [
     "MeshFormat",
     "MeshResolution",
     "Method",
+    "QualityDep",
     "Route",
     "SdfResolution",
     "SensorPoseQuery",
@@ -225,6 +250,7 @@ __all__ = [
     "get_service",
     "get_session",
     "parse_sensor_pose",
+    "request_quality",
     "require_api_key",
     "resolve_sensor_pose",
     "session_work",

@@ -23,6 +23,7 @@ from parco.service.routes.deps import (
     MeshFormat,
     MeshResolution,
     Method,
+    QualityDep,
     Route,
     SessionDep,
     SessionWorkDep,
@@ -45,7 +46,9 @@ OBSERVATION_HEADERS = {
     "so the feed-forward surface is served).",
     "Parco-View": "Which test-time view was served (0: the window as sent; the server's views setting).",
     "Parco-Blend": "How many test-time views the surface averages (1: the served view alone; the server's "
-    "blend setting, where the views agree on the topology).",
+    "blend setting or the request's blend, where the views agree on the topology).",
+    "Parco-Views": "How many test-time views were refined to choose from (the server's views setting or "
+    "the request's views).",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "
@@ -70,6 +73,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         headers["Parco-Refinement"] = residual.refinement
         headers["Parco-View"] = str(int(residual.view))
         headers["Parco-Blend"] = str(int(residual.blend))
+        headers["Parco-Views"] = str(int(residual.views))
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers
@@ -142,9 +146,10 @@ async def get_mesh(
     work: SessionWorkDep,
     session: SessionDep,
     resolution: MeshResolution,
+    quality: QualityDep,
     format: Annotated[MeshFormat, Query(description="glb (model/gltf-binary), ply or obj")] = "glb",
     method: Annotated[Method, Query(description="sparse narrow band (fast) or dense")] = "sparse",
 ) -> Response:
     """The surface of the session's current window (world meters) as GLB, PLY or OBJ."""
-    rec, data, idx = await work.run(Session.mesh, resolution, method, format)
+    rec, data, idx = await work.run(Session.mesh, resolution, method, format, quality)
     return mesh_response(rec, data, format, work.timings, f"session-{session.id}-frame-{idx}", idx)

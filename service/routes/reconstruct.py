@@ -17,6 +17,7 @@ from parco.service.routes.deps import (
     MeshFormat,
     MeshResolution,
     Method,
+    QualityDep,
     Route,
     SensorPoseQuery,
     WorkDep,
@@ -41,6 +42,7 @@ async def reconstruct(
     work: WorkDep,
     resolution: MeshResolution,
     sensor_pose: SensorPoseQuery,
+    quality: QualityDep,
     format: Annotated[MeshFormat, Query(description="glb, ply or obj")] = "glb",
     method: Annotated[Method, Query(description="sparse or dense")] = "sparse",
 ) -> Response:
@@ -50,6 +52,15 @@ async def reconstruct(
         body = await work.parse(read_window, request, engine.window, s.max_points, s.max_body_bytes)
         pose = resolve_sensor_pose(sensor_pose, body.sensor_pose)
         rec, data = await work.run(
-            api.reconstruct, engine, body.clouds, body.center, pose, resolution, method, format, s.max_points
+            api.reconstruct,
+            engine,
+            body.clouds,
+            body.center,
+            pose,
+            resolution,
+            method,
+            format,
+            s.max_points,
+            quality,
         )
     return mesh_response(rec, data, format, work.timings, "reconstruction")

@@ -18,9 +18,9 @@ import numpy as np
 from fastapi import APIRouter, Depends, Query, Request, Response
 
 from parco.service.bodies import openapi_points_body, read_points
-from parco.service.engine import Timings
+from parco.service.engine import Quality, Timings
 from parco.service.errors import problem_responses
-from parco.service.routes.deps import Route, SdfResolution, SessionWorkDep, require_api_key
+from parco.service.routes.deps import QualityDep, Route, SdfResolution, SessionWorkDep, require_api_key
 from parco.service.routes.mesh import OBSERVATION_HEADERS, header_docs, observation_headers
 from parco.service.schemas import SdfGrid, SdfQuery
 from parco.service.session import Session
@@ -44,9 +44,9 @@ def json_bytes(doc: dict) -> bytes:
     return json.dumps(doc, separators=(",", ":")).encode()
 
 
-def _grid(session: Session, resolution: int, fmt: str, *, timings: Timings) -> Answer:
+def _grid(session: Session, resolution: int, fmt: str, quality: Quality, *, timings: Timings) -> Answer:
     """The session's grid as a response (on the worker: R^3 floats are encoded off the event loop)."""
-    grid, idx, residual = session.sdf_grid(resolution, timings=timings)
+    grid, idx, residual = session.sdf_grid(resolution, quality, timings=timings)
     headers = {
         "Parco-Origin": ",".join(repr(float(v)) for v in grid.origin),
         "Parco-Voxel-Size": repr(grid.voxel_size),
@@ -94,16 +94,19 @@ def _grid(session: Session, resolution: int, fmt: str, *, timings: Timings) -> A
 async def get_sdf_grid(
     work: SessionWorkDep,
     resolution: SdfResolution,
+    quality: QualityDep,
     format: Annotated[ArrayFormat, Query(description="npy (default) or json")] = "npy",
 ) -> Any:
     """The SDF of the session's current window on an R^3 grid over the model domain (meters)."""
-    body, media_type, headers = await work.run(_grid, resolution, format)
+    body, media_type, headers = await work.run(_grid, resolution, format, quality)
     return Response(body, media_type=media_type, headers=headers)
 
 
-def _query(session: Session, points: np.ndarray, max_points: int, fmt: str, *, timings: Timings) -> Answer:
+def _query(
+    session: Session, points: np.ndarray, max_points: int, fmt: str, quality: Quality, *, timings: Timings
+) -> Answer:
     """The session's distances at ``points`` as a response (on the worker)."""
-    values, idx, residual = session.sdf(points, max_points, timings=timings)
+    values, idx, residual = session.sdf(points, max_points, quality, timings=timings)
     headers = {
         "Parco-Frame-Index": str(idx),
         "Parco-Outside-Domain": str(values.outside),
@@ -145,11 +148,12 @@ def _query(session: Session, points: np.ndarray, max_points: int, fmt: str, *, t
 async def query_sdf(
     request: Request,
     work: SessionWorkDep,
+    quality: QualityDep,
     format: Annotated[ArrayFormat, Query(description="json (default) or npy")] = "json",
 ) -> Any:
     """Signed distances (meters, negative inside) of the current window's SDF at query points."""
     s = work.settings
     async with work:
         body = await work.parse(read_points, request, s.max_query_points, s.max_body_bytes, "query points")
-        answer, media_type, headers = await work.run(_query, body.points, s.max_query_points, format)
+        answer, media_type, headers = await work.run(_query, body.points, s.max_query_points, format, quality)
     return Response(answer, media_type=media_type, headers=headers)

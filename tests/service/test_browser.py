@@ -155,6 +155,15 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             page.wait_for_function("window.parcoViewer.state === 'ended'", timeout=10_000)
             assert "deleted" in page.text_content("#status")
 
+            # the page's views / blend go with its mesh requests (a quicker surface)
+            sid = httpx.post(f"{url}/v1/sessions").json()["id"]
+            push(url, sid, band_clouds[0], 0)
+            asked = []
+            page.on("request", lambda req: asked.append(req.url) if "/mesh?" in req.url else None)
+            page.goto(f"{url}/viewer?session={sid}&resolution=32&views=1&blend=1")
+            page.wait_for_function("window.parcoViewer.state === 'ready'", timeout=30_000)
+            assert asked and all("views=1" in u and "blend=1" in u for u in asked), asked
+
             # an unknown session gets a clear message, not a blank page
             page.goto(f"{url}/viewer?session=no-such-session")
             page.wait_for_function("window.parcoViewer.state === 'error'", timeout=10_000)

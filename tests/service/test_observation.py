@@ -238,6 +238,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "refinement": info.refinement,
                 "view": 0,
                 "blend": 1,
+                "views": 1,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
@@ -254,7 +255,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
 def test_the_residual_is_computed_once_per_window(server, service_engine, band_clouds, monkeypatch):
     calls = []
     original = Engine.residual
-    monkeypatch.setattr(Engine, "residual", lambda self, *a: calls.append(1) or original(self, *a))
+    monkeypatch.setattr(Engine, "residual", lambda self, *a, **k: calls.append(1) or original(self, *a, **k))
     # Per window: the window's residual, and (when the server refines) the feed-forward one refinement
     # reports, both computed once.
     per_window = 1 + (service_engine.cfg.refine.steps > 0)

@@ -25,7 +25,7 @@ def test_readme_python_example_runs(live_server, band_clouds, tmp_path, monkeypa
     assert ns["n"] == len(band_clouds) and len(ns["clouds"]) == len(band_clouds)
     np.testing.assert_array_equal(ns["clouds"][-1], band_clouds[-1])
     assert ns["ack"].frame_idx == len(band_clouds) - 1
-    assert ns["glb"][:4] == b"glTF" and ns["data"].startswith(b"ply")
+    assert ns["glb"][:4] == b"glTF" and ns["data"].startswith(b"ply") and ns["preview"][:4] == b"glTF"
     assert ns["info"].frame_idx == len(band_clouds) - 1 and ns["info"].genus >= 0
     assert ns["grid"].shape == (64, 64, 64) and ns["d"].shape == (1,)
 

@@ -177,7 +177,7 @@ class FrameAck(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame_idx: _Optional[int] = ..., frames_held: _Optional[int] = ..., window: _Optional[int] = ..., frames_seen: _Optional[int] = ..., points_received: _Optional[int] = ..., points_inside: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
 
 class ObservationResidual(_message.Message):
-    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement", "view", "surface_variation", "blend")
+    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement", "view", "surface_variation", "blend", "views")
     MEDIAN_MM_FIELD_NUMBER: _ClassVar[int]
     P90_MM_FIELD_NUMBER: _ClassVar[int]
     FITS_FIELD_NUMBER: _ClassVar[int]
@@ -186,6 +186,7 @@ class ObservationResidual(_message.Message):
     VIEW_FIELD_NUMBER: _ClassVar[int]
     SURFACE_VARIATION_FIELD_NUMBER: _ClassVar[int]
     BLEND_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
     median_mm: float
     p90_mm: float
     fits: bool
@@ -194,7 +195,8 @@ class ObservationResidual(_message.Message):
     view: int
     surface_variation: float
     blend: int
-    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ..., view: _Optional[int] = ..., surface_variation: _Optional[float] = ..., blend: _Optional[int] = ...) -> None: ...
+    views: int
+    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ..., view: _Optional[int] = ..., surface_variation: _Optional[float] = ..., blend: _Optional[int] = ..., views: _Optional[int] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("stage", "ms")
@@ -205,16 +207,20 @@ class Timing(_message.Message):
     def __init__(self, stage: _Optional[str] = ..., ms: _Optional[float] = ...) -> None: ...
 
 class GetMeshRequest(_message.Message):
-    __slots__ = ("session_id", "format", "resolution", "method")
+    __slots__ = ("session_id", "format", "resolution", "method", "views", "blend")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     RESOLUTION_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    BLEND_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     format: MeshFormat
     resolution: int
     method: MeshMethod
-    def __init__(self, session_id: _Optional[str] = ..., format: _Optional[_Union[MeshFormat, str]] = ..., resolution: _Optional[int] = ..., method: _Optional[_Union[MeshMethod, str]] = ...) -> None: ...
+    views: int
+    blend: int
+    def __init__(self, session_id: _Optional[str] = ..., format: _Optional[_Union[MeshFormat, str]] = ..., resolution: _Optional[int] = ..., method: _Optional[_Union[MeshMethod, str]] = ..., views: _Optional[int] = ..., blend: _Optional[int] = ...) -> None: ...
 
 class Mesh(_message.Message):
     __slots__ = ("data", "format", "frame_idx", "empty", "genus", "components", "watertight", "vertices", "faces", "resolution", "method", "residual", "center", "timings")
@@ -249,12 +255,16 @@ class Mesh(_message.Message):
     def __init__(self, data: _Optional[bytes] = ..., format: _Optional[_Union[MeshFormat, str]] = ..., frame_idx: _Optional[int] = ..., empty: _Optional[bool] = ..., genus: _Optional[int] = ..., components: _Optional[int] = ..., watertight: _Optional[bool] = ..., vertices: _Optional[int] = ..., faces: _Optional[int] = ..., resolution: _Optional[int] = ..., method: _Optional[_Union[MeshMethod, str]] = ..., residual: _Optional[_Union[ObservationResidual, _Mapping]] = ..., center: _Optional[_Iterable[float]] = ..., timings: _Optional[_Iterable[_Union[Timing, _Mapping]]] = ...) -> None: ...
 
 class GetSdfGridRequest(_message.Message):
-    __slots__ = ("session_id", "resolution")
+    __slots__ = ("session_id", "resolution", "views", "blend")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     RESOLUTION_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    BLEND_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     resolution: int
-    def __init__(self, session_id: _Optional[str] = ..., resolution: _Optional[int] = ...) -> None: ...
+    views: int
+    blend: int
+    def __init__(self, session_id: _Optional[str] = ..., resolution: _Optional[int] = ..., views: _Optional[int] = ..., blend: _Optional[int] = ...) -> None: ...
 
 class SdfGrid(_message.Message):
     __slots__ = ("session_id", "frame_idx", "resolution", "sdf", "origin", "voxel_size", "center", "residual")
@@ -277,12 +287,16 @@ class SdfGrid(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame_idx: _Optional[int] = ..., resolution: _Optional[int] = ..., sdf: _Optional[bytes] = ..., origin: _Optional[_Iterable[float]] = ..., voxel_size: _Optional[float] = ..., center: _Optional[_Iterable[float]] = ..., residual: _Optional[_Union[ObservationResidual, _Mapping]] = ...) -> None: ...
 
 class QuerySdfRequest(_message.Message):
-    __slots__ = ("session_id", "points")
+    __slots__ = ("session_id", "points", "views", "blend")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    BLEND_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     points: PointCloud
-    def __init__(self, session_id: _Optional[str] = ..., points: _Optional[_Union[PointCloud, _Mapping]] = ...) -> None: ...
+    views: int
+    blend: int
+    def __init__(self, session_id: _Optional[str] = ..., points: _Optional[_Union[PointCloud, _Mapping]] = ..., views: _Optional[int] = ..., blend: _Optional[int] = ...) -> None: ...
 
 class SdfValues(_message.Message):
     __slots__ = ("session_id", "frame_idx", "sdf", "outside_domain", "center", "residual")
@@ -301,20 +315,24 @@ class SdfValues(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame_idx: _Optional[int] = ..., sdf: _Optional[bytes] = ..., outside_domain: _Optional[int] = ..., center: _Optional[_Iterable[float]] = ..., residual: _Optional[_Union[ObservationResidual, _Mapping]] = ...) -> None: ...
 
 class ReconstructRequest(_message.Message):
-    __slots__ = ("clouds", "format", "resolution", "center", "sensor_pose", "method")
+    __slots__ = ("clouds", "format", "resolution", "center", "sensor_pose", "method", "views", "blend")
     CLOUDS_FIELD_NUMBER: _ClassVar[int]
     FORMAT_FIELD_NUMBER: _ClassVar[int]
     RESOLUTION_FIELD_NUMBER: _ClassVar[int]
     CENTER_FIELD_NUMBER: _ClassVar[int]
     SENSOR_POSE_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    VIEWS_FIELD_NUMBER: _ClassVar[int]
+    BLEND_FIELD_NUMBER: _ClassVar[int]
     clouds: _containers.RepeatedCompositeFieldContainer[PointCloud]
     format: MeshFormat
     resolution: int
     center: _containers.RepeatedScalarFieldContainer[float]
     sensor_pose: Pose
     method: MeshMethod
-    def __init__(self, clouds: _Optional[_Iterable[_Union[PointCloud, _Mapping]]] = ..., format: _Optional[_Union[MeshFormat, str]] = ..., resolution: _Optional[int] = ..., center: _Optional[_Iterable[float]] = ..., sensor_pose: _Optional[_Union[Pose, _Mapping]] = ..., method: _Optional[_Union[MeshMethod, str]] = ...) -> None: ...
+    views: int
+    blend: int
+    def __init__(self, clouds: _Optional[_Iterable[_Union[PointCloud, _Mapping]]] = ..., format: _Optional[_Union[MeshFormat, str]] = ..., resolution: _Optional[int] = ..., center: _Optional[_Iterable[float]] = ..., sensor_pose: _Optional[_Union[Pose, _Mapping]] = ..., method: _Optional[_Union[MeshMethod, str]] = ..., views: _Optional[int] = ..., blend: _Optional[int] = ...) -> None: ...
 
 class StreamFramesRequest(_message.Message):
     __slots__ = ("open", "frame", "mesh", "sdf_grid")

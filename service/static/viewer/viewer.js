@@ -23,6 +23,8 @@ const RETRY_MS = 2000;
 const params = new URLSearchParams(window.location.search);
 const sessionId = (params.get('session') || '').trim();
 const resolution = params.get('resolution');
+// The page's test-time quality, passed on to every mesh request (1 up to the server's; default the server's).
+const quality = ['views', 'blend'].filter((k) => params.get(k)).map((k) => [k, params.get(k)]);
 
 const viewer = {
   state: sessionId ? 'loading' : 'idle',
@@ -245,6 +247,7 @@ function showFacts(h) {
 async function loadOnce() {
   const query = new URLSearchParams({ format: 'glb' });
   if (resolution) query.set('resolution', resolution);
+  for (const [k, v] of quality) query.set(k, v);
   const [meshResponse, pointsResponse] = await Promise.all([
     fetch(sessionPath(`/mesh?${query}`), { headers: headers(), cache: 'no-store' }).then(check),
     fetch(sessionPath('/points?format=npy'), { headers: headers(), cache: 'no-store' }).then(check),
