@@ -31,7 +31,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.blend,
             )
             if args.bundle
-            else HttpBackend(args.url)
+            else HttpBackend(args.url, views=args.views, blend=args.blend)
         )
         kinds = tuple(args.observations or ("camera", "masking"))
         cfg = ServedEvalConfig(
@@ -128,15 +128,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="--bundle: test-time views per window (the engine serves the one that fits the newest frame "
-        "best; default: the engine's)",
+        help="test-time views per window (the engine serves the one that fits the newest frame best; "
+        "--bundle: the engine's setting, --url: asked of each request, at most the service's; default: "
+        "theirs)",
     )
     e.add_argument(
         "--blend",
         type=int,
         default=None,
         metavar="N",
-        help="--bundle: test-time views averaged into the served surface (default: the engine's)",
+        help="test-time views averaged into the served surface (--bundle: the engine's setting, --url: "
+        "asked of each request; default: theirs)",
     )
     e.add_argument(
         "--observations",

@@ -176,14 +176,19 @@ class EngineBackend:
 
 
 class HttpBackend:
-    """A running service, through the Python client (PLY meshes, facts from the headers)."""
+    """A running service, through the Python client (PLY meshes, facts from the headers); ``views`` /
+    ``blend``: each request's test-time quality (None: the service's)."""
 
-    def __init__(self, url: str, api_key: str | None = None):
+    def __init__(
+        self, url: str, api_key: str | None = None, views: int | None = None, blend: int | None = None
+    ):
         from parco.clients import ParcoClient
 
         self.client = ParcoClient(url, api_key=api_key)
+        self.views, self.blend = views, blend
         info = self.client.model()
-        self.label = f"http:{url}"
+        asked = "".join(f", {k} {v}" for k, v in (("views", views), ("blend", blend)) if v is not None)
+        self.label = f"http:{url}{asked}"
         self.checkpoint = dict(info.get("checkpoint") or {})
         self.frame = ModelFrame.from_dict(info["frame"])
         self.min_points = int(info.get("limits", {}).get("min_points", 16))
@@ -196,7 +201,9 @@ class HttpBackend:
 
         while True:
             try:
-                data, info = self.client.reconstruct_with_info(clouds, format="ply", resolution=resolution)
+                data, info = self.client.reconstruct_with_info(
+                    clouds, format="ply", resolution=resolution, views=self.views, blend=self.blend
+                )
                 break
             except InvalidRequestError as e:
                 if len(clouds) == 1:

@@ -92,11 +92,18 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
         assert v["surface_variation"] > backend.engine.cfg.volume_alarm and v["fits"] is False
 
 
-def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path):
+def test_http_path_matches_the_engine(backend, suite, live_server, tmp_path, band_clouds):
+    from parco.service.engine import Quality
+
     engine_summary = evaluate_served(backend, suite, tmp_path / "engine", CFG, progress=False)
     with live_server(engine=backend.engine, max_resolution=64, default_resolution=24) as srv:
         http = HttpBackend(srv.url)
         assert http.window == backend.window and http.min_points == backend.min_points
+        quick = HttpBackend(srv.url, views=1, blend=1)  # each request asks for one view
+        served = quick.reconstruct(band_clouds[:3], 24)
+        want = backend.engine.reconstruct(band_clouds[:3], resolution=24, quality=Quality(1, 1)).residual
+        assert (served.view, served.blend) == (0, 1) and "views 1" in quick.label
+        assert served.residual_median_mm == pytest.approx(want.median_mm, abs=1e-3)
         http_summary = evaluate_served(http, suite, tmp_path / "http", CFG, progress=False)
     for name, v in engine_summary["negatives"].items():
         assert http_summary["negatives"][name]["residual_median_mm"] == pytest.approx(v["residual_median_mm"])
