@@ -135,6 +135,8 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             assert page.text_content("#fact-genus") == mesh.headers["parco-genus"]
             assert page.text_content("#fact-components") == mesh.headers["parco-components"]
             assert page.text_content("#fact-frame") == "2"
+            views = f"{mesh.headers['parco-views']} ({mesh.headers['parco-blend']})"
+            assert page.text_content("#fact-views") == views
             assert page.text_content("#fact-mesh-ms").endswith(" ms")
             assert page.text_content("#fact-residual").endswith(" mm")
             variation = mesh.headers["parco-observation-surface-variation"]
@@ -163,6 +165,7 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             page.goto(f"{url}/viewer?session={sid}&resolution=32&views=1&blend=1")
             page.wait_for_function("window.parcoViewer.state === 'ready'", timeout=30_000)
             assert asked and all("views=1" in u and "blend=1" in u for u in asked), asked
+            assert page.text_content("#fact-views") == "1 (1)"
 
             # an unknown session gets a clear message, not a blank page
             page.goto(f"{url}/viewer?session=no-such-session")

@@ -228,6 +228,8 @@ function showFacts(h) {
     fits: h.get('Parco-Observation-Fit'),
     surface_variation: h.get('Parco-Observation-Surface-Variation'),
     vertices: h.get('Parco-Vertices'),
+    views: h.get('Parco-Views'),
+    blend: h.get('Parco-Blend'),
     empty: h.get('Parco-Empty') === 'true',
     mesh_ms: meshMs,
   };
@@ -240,6 +242,7 @@ function showFacts(h) {
   $('fact-residual-p90').textContent = mm(facts.residual_p90_mm);
   $('fact-variation').textContent = facts.surface_variation ?? '–';
   $('fact-fit').textContent = facts.fits === null ? '–' : (facts.fits === 'true' ? 'yes' : 'no');
+  $('fact-views').textContent = facts.views === null ? '–' : `${facts.views} (${facts.blend ?? 1})`;
   $('fact-vertices').textContent = facts.vertices ?? '–';
   $('fact-mesh-ms').textContent = meshMs === null ? '–' : `${meshMs.toFixed(0)} ms`;
 }
