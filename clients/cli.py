@@ -65,7 +65,9 @@ def stream(args: argparse.Namespace) -> dict:
                 }
                 if k % args.every == args.every - 1 or k == n - 1:
                     t0 = time.perf_counter()
-                    data, info = channel.mesh_with_info(args.format, args.resolution)
+                    data, info = channel.mesh_with_info(
+                        args.format, args.resolution, views=args.views, blend=args.blend
+                    )
                     rec["mesh_s"] = time.perf_counter() - t0
                     name = out / f"mesh_{f:06d}.{args.format}"
                     name.write_bytes(data)
@@ -81,6 +83,8 @@ def stream(args: argparse.Namespace) -> dict:
                         residual_p90_mm=info.residual_p90_mm,
                         fits=info.fits,
                         center=info.center,
+                        views=info.views,
+                        blend=info.blend,
                     )
                     bar.set_postfix(
                         push_ms=f"{rec['push_s'] * 1e3:.0f}",
@@ -142,6 +146,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--resolution", type=int, default=128, help="mesh resolution (default 128)")
     s.add_argument(
         "--every", type=int, default=1, help="save a mesh every n-th frame (and the last; default 1)"
+    )
+    s.add_argument(
+        "--views",
+        type=int,
+        default=None,
+        help="test-time views per mesh, 1 up to the server's (fewer: faster; default: the server's)",
+    )
+    s.add_argument(
+        "--blend", type=int, default=None, help="most views averaged per mesh (default: the server's)"
     )
     s.add_argument("--window", type=int, default=None, help="session window (default: the model's T)")
     s.add_argument(

@@ -267,6 +267,14 @@ def test_client_cli_replays_a_recording(server, band_clouds, tmp_path, capsys):
     assert len(m.faces) == summary["records"][-1]["faces"]
     with pytest.raises(SystemExit, match="no frames"):
         client_main(["--url", server.url, "stream", str(rec), "--out", str(out), "--start", "9", "--quiet"])
+    # --views / --blend go with every mesh request (this server has one view: two are refused)
+    argv = ["--url", server.url, "stream", str(rec), "--out", str(out), "--resolution", "16", "--quiet"]
+    client_main([*argv, "--views", "1", "--blend", "1"])
+    capsys.readouterr()
+    records = json.loads((out / "stream.json").read_text())["records"]
+    assert {(r["views"], r["blend"]) for r in records if "file" in r} == {(1, 1)}
+    with pytest.raises(SystemExit, match="views must be a whole number between 1 and 1"):
+        client_main([*argv, "--views", "2"])
 
 
 def test_client_cli_replays_a_recording_in_a_sensor_frame(server, band_clouds, tmp_path, capsys):
