@@ -924,7 +924,7 @@ class Engine:
         choice, go into ``timings``, summed over the views (so with views side by side, more than the
         wall time)."""
         t = Timings() if timings is None else timings
-        q = self.default_quality if quality is None else quality
+        q = self.default_quality if quality is None else self.quality(quality.views, quality.blend)
         done: dict[int, tuple[SDFField, Residual | None]] = {} if refined is None else refined
         newest = frames[-1]
         fresh = []
@@ -1055,7 +1055,7 @@ class Engine:
         which becomes the reconstruction's. ``quality``: test-time views and blend (``Engine.quality``;
         default the engine's own)."""
         t = Timings() if timings is None else timings
-        q = self.default_quality if quality is None else quality
+        q = self.default_quality if quality is None else self.quality(quality.views, quality.blend)
         stages = Timings()  # the views' stages summed, then recorded once each (one metric per request)
         with stages.stage("encode"):
             frames = self.prepare_window(clouds, center, sensor_pose, max_points)

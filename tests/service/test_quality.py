@@ -47,6 +47,8 @@ def test_quality_is_the_engines_unless_a_request_asks_for_less(engine):
             engine.quality(**kwargs)
         assert e.value.what == what
     assert "between 1 and 3 (this server's views), got 4" in str(_error(engine, views=4))
+    with pytest.raises(InvalidQualityError, match="views must be"):  # however the quality was made
+        engine.reconstruct([np.zeros((300, 3))], quality=Quality(4, 1))
     # A blend beyond the views asked for is the views, as the engine's setting is.
     assert Engine(engine.bundle, dataclasses.replace(CFG, views=1)).default_quality == Quality(1, 1)
 
