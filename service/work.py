@@ -33,6 +33,11 @@ waiting behind its session's earlier requests) is dropped before it starts (``Cl
 answer, 499 in the access log and the metrics), so it holds neither a worker nor its session's turn.
 Without that, one abandoned mesh delays every later request of its session by a mesh's time. (gRPC
 needs no poll: a cancelled call's handler is cancelled, and work not yet on a worker with it.)
+
+Work that is already running when its client goes (or its gRPC call is cancelled) stops at its next
+checkpoint (``parco.service.engine.cancel``: between a window's test-time views, before its blend and
+before its mesh), with the same answer (499, or the cancelled call); what it finished, a window's
+refined views, is kept for the session's next request. Only reads stop early: a push runs to its end.
 """
 
 from __future__ import annotations
@@ -46,7 +51,8 @@ from typing import Any, TypeVar
 
 from starlette.requests import ClientDisconnect
 
-from parco.service.engine import Engine, InvalidInputError
+from parco.service.engine import Engine, InvalidInputError, WorkCancelledError
+from parco.service.engine.cancel import cancellable
 from parco.service.errors import Problem, from_engine
 from parco.service.session import Session
 from parco.service.settings import Settings
@@ -183,15 +189,22 @@ class Work:
             return fn(self.session, *args, **kwargs)
 
     def _in_time(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
-        """``fn(*args, **kwargs)`` unless the deadline passed while the work waited (worker thread)."""
+        """``fn(*args, **kwargs)`` unless the deadline passed while the work waited (worker thread),
+        stopped at the engine's next checkpoint once the client has gone."""
         self._check_deadline()
-        return fn(*args, **kwargs)
+        with cancellable(self._gone):
+            return fn(*args, **kwargs)
 
     async def _on_worker(self, fn: Callable[..., T], *args: Any) -> T:
         try:
             return await self.service.pool.run(self._in_time, fn, *args, lane=self.lane, timings=self.timings)
         except InvalidInputError as e:
             raise from_engine(e) from None
+        except WorkCancelledError:
+            raise ClientDisconnect() from None  # nobody to answer: 499
+        except asyncio.CancelledError:  # the caller was cancelled (a gRPC call): stop its work too
+            self._gone.set()
+            raise
 
 
 __all__ = ["Work"]

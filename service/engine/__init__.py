@@ -42,6 +42,7 @@ from parco.service.engine.errors import (
     PointsShapeError,
     TooFewPointsError,
     TooManyPointsError,
+    WorkCancelledError,
 )
 from parco.service.engine.timing import Timings
 
@@ -80,5 +81,6 @@ __all__ = [
     "Timings",
     "TooFewPointsError",
     "TooManyPointsError",
+    "WorkCancelledError",
     "load_bundle",
 ]

@@ -38,7 +38,7 @@ from parco.core.mesh import FORMATS, Mesh
 from parco.core.meshing import MeshingStats, dense_grid, mesh_sdf
 from parco.core.sampling import fixed_count, split_count
 from parco.core.topology import TopologyFacts
-from parco.service.engine import siren
+from parco.service.engine import cancel, siren
 from parco.service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
 from parco.service.engine.errors import (
     InvalidCenterError,
@@ -927,10 +927,12 @@ class Engine:
         q = self.default_quality if quality is None else self.quality(quality.views, quality.blend)
         done: dict[int, tuple[SDFField, Residual | None]] = {} if refined is None else refined
         newest = frames[-1]
+        stop = cancel.token()  # checked between the views' stages (``cancel.py``)
         fresh = []
         for v in range(q.views):
             if v in done:
                 continue
+            cancel.check(stop)
             with t.stage("encode"):
                 if codes is not None and v < len(codes) and codes[v] is not None:
                     c = np.asarray(codes[v], np.float32)
@@ -942,20 +944,23 @@ class Engine:
                 fresh.append(self.field(z, newest.center, v))
         if q.views == 1:
             if fresh:
+                cancel.check(stop)
                 done[0] = (fresh[0].refine_to(newest, t), None)
             return done[0][0]
         _ = newest.surface_variation  # computed once here, not by each view's residual at once
 
-        def finish(f: SDFField) -> tuple[Residual, Timings]:
+        def finish(f: SDFField) -> Timings:
+            """Refine and score one view, kept in ``done`` as soon as it is (a cancelled window keeps
+            the views it finished)."""
+            cancel.check(stop)
             own = Timings()
             f.refine_to(newest, own)  # nothing to do for a view refined before
             with own.stage("views"):
-                return self.residual(f, newest), own
+                done[f.view] = (f, self.residual(f, newest))
+            return own
 
         unscored = [done[v][0] for v in range(q.views) if v in done and done[v][1] is None]
-        todo = [*fresh, *unscored]
-        for f, (r, own) in zip(todo, self.view_pool.each(finish, todo), strict=True):
-            done[f.view] = (f, r)
+        for own in self.view_pool.each(finish, [*fresh, *unscored]):
             for stage in own:
                 if stage != "total":
                     t.add(stage, own[stage])
@@ -969,6 +974,7 @@ class Engine:
         chosen, fit = scored[order[0]]
         if q.blend < 2:
             return chosen
+        cancel.check(stop)
         with t.stage("blend"):
             return self._blend(chosen, fit, [scored[i][0] for i in order[1:]], newest, q.blend)
 
@@ -1063,6 +1069,7 @@ class Engine:
         for name in stages:
             if name != "total":
                 t.add(name, stages[name])
+        cancel.check(cancel.token())
         with t.stage("mesh"):
             rec = self.mesh(f, resolution, method, frames[-1].center)
         rec.timings = t
@@ -1326,6 +1333,7 @@ class FrameStream:
             with t.stage("mesh"):
                 key = (resolution, method)
                 if w.surface is None or w.surface[0] != key:
+                    cancel.check(cancel.token())
                     rec = self.engine.mesh(w.field, resolution, method, self.center)
                     rec.residual = self._residual(w)
                     w.surface = (key, rec)

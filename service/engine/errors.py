@@ -67,6 +67,11 @@ class InvalidQualityError(InvalidInputError):
         """Which one: "views" or "blend"."""
 
 
+class WorkCancelledError(EngineError):
+    """The caller withdrew the work while it ran (its client went away; ``cancel.py``): it stopped at
+    a checkpoint, keeping what it had finished (a window's refined views) for the next request."""
+
+
 class BundleError(EngineError):
     """A model bundle is missing, malformed, or not loadable by onnxruntime."""
 
@@ -91,4 +96,5 @@ __all__ = [
     "PointsShapeError",
     "TooFewPointsError",
     "TooManyPointsError",
+    "WorkCancelledError",
 ]

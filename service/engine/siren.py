@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 import threading
 from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -152,10 +152,12 @@ class BlockPool:
     def each(self, fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
         """``[fn(item) for item in items]``, the items on the pool's threads (in the calling thread when
         there is one item or one worker). ``fn`` must not use this pool itself: a worker waiting on its
-        own pool can wait forever."""
+        own pool can wait forever. Every item's call ends before this returns or raises (the first
+        item's exception, in order), so nothing of it runs on afterwards."""
         if len(items) <= 1 or self.workers == 1:
             return [fn(item) for item in items]
         futures = [self._pool.submit(fn, item) for item in items]
+        wait(futures)
         return [fut.result() for fut in futures]
 
     def close(self) -> None:

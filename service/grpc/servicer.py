@@ -19,6 +19,7 @@ goes on; an ended session, a wrong key or a malformed stream end it with their s
 
 from __future__ import annotations
 
+import asyncio
 import functools
 import logging
 import time
@@ -67,6 +68,9 @@ def rpc(
         try:
             return await fn(self, request, context)
         except grpc.aio.AbortError:
+            raise
+        except asyncio.CancelledError:  # the client cancelled the call, or its deadline passed
+            code = grpc.StatusCode.CANCELLED
             raise
         except Exception as e:
             status = failure(e, route)
