@@ -43,7 +43,7 @@ import numpy as np
 import redis
 
 from parco.service.engine import Engine, FrameStream, PreparedFrame
-from parco.service.engine.engine import WindowState
+from parco.service.engine.stream import WindowState
 from parco.service.errors import Problem
 from parco.service.keys import Caller, may_use
 from parco.service.metrics import Metrics

@@ -26,7 +26,8 @@ from datetime import UTC, datetime
 import numpy as np
 
 from parco.service.engine import FrameStream, Grid, Quality, Reconstruction, Residual, SdfValues, Timings
-from parco.service.engine.engine import WindowState, as_point
+from parco.service.engine.engine import as_point
+from parco.service.engine.stream import WindowState
 from parco.service.errors import Problem
 from parco.service.schemas import FrameAck, SessionInfo, SessionSummary
 

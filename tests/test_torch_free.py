@@ -27,6 +27,8 @@ TORCH_FREE = [
     "parco.service",
     "parco.service.engine",
     "parco.service.engine.engine",
+    "parco.service.engine.stream",
+    "parco.service.engine.cancel",
     "parco.service.engine.refine",
     "parco.bench.run",
     "parco.bench.compare_bundles",

@@ -17,7 +17,6 @@ from parco.service.engine.engine import (
     MIN_RESOLUTION,
     Engine,
     EngineConfig,
-    FrameStream,
     Grid,
     PreparedFrame,
     Quality,
@@ -44,6 +43,7 @@ from parco.service.engine.errors import (
     TooManyPointsError,
     WorkCancelledError,
 )
+from parco.service.engine.stream import FrameStream
 from parco.service.engine.timing import Timings
 
 __all__ = [

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import parco.service.engine.engine as engine_module
+import parco.service.engine.stream as stream_module
 from parco.clients import InvalidRequestError, ParcoClient, ParcoGrpcClient
 from parco.service.engine import Engine, EngineConfig, InvalidQualityError, Quality
 from parco.service.engine.refine import RefineConfig
@@ -102,7 +103,7 @@ def test_each_view_of_a_window_is_refined_once_whatever_the_qualities(engine, ba
     assert stream._window is not None
     assert (
         list(stream._window.served)
-        == [Quality(1, 1), Quality(3, 2), Quality(2, 1)][-engine_module.QUALITIES_KEPT :]
+        == [Quality(1, 1), Quality(3, 2), Quality(2, 1)][-stream_module.QUALITIES_KEPT :]
     )
     stream.add_frame(band_clouds[2])  # a new window: refined anew
     stream.field(Quality(1, 1))
