@@ -29,6 +29,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.refine_open_ratio,
                 args.views,
                 args.blend,
+                args.refine_reference_points,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -122,6 +123,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="RATIO",
         help="--bundle: the guard keeps a refinement that opens a genus-0 surface's hole when its median "
         "residual is at most RATIO of the feed-forward one; 0: never (default: the engine's)",
+    )
+    e.add_argument(
+        "--refine-reference-points",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--bundle: points over the domain whose feed-forward values each refinement step keeps "
+        "(default: the engine's)",
     )
     e.add_argument(
         "--views",

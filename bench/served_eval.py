@@ -111,6 +111,7 @@ class EngineBackend:
         open_ratio: float | None = None,
         views: int | None = None,
         blend: int | None = None,
+        reference_points: int | None = None,
     ):
         import dataclasses
 
@@ -125,6 +126,8 @@ class EngineBackend:
             refine = dataclasses.replace(refine, fallback_steps=tuple(fallback_steps))
         if open_ratio is not None:
             refine = dataclasses.replace(refine, open_ratio=open_ratio)
+        if reference_points is not None:
+            refine = dataclasses.replace(refine, reference_points=reference_points)
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         if views is not None:
             cfg = dataclasses.replace(cfg, views=views)
@@ -136,6 +139,8 @@ class EngineBackend:
             guard += f", fallback {'/'.join(map(str, refine.shorter_steps))}"
         if guard and refine.open_ratio:
             guard += f", open {refine.open_ratio:g}"
+        if refine.steps and refine.reference_points != EngineConfig.refine.reference_points:
+            guard += f", reference points {refine.reference_points}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"

@@ -182,6 +182,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         residual_p90_alarm_mm=engine.cfg.residual_p90_alarm_mm,
         volume_alarm=engine.cfg.volume_alarm,
         refine_steps=engine.cfg.refine.steps,
+        refine_reference_points=engine.cfg.refine.reference_points,
         refine_guard_resolution=engine.cfg.refine.guard_resolution,
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,

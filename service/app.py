@@ -86,6 +86,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         refine=dataclasses.replace(
             EngineConfig.refine,
             steps=settings.refine_steps,
+            reference_points=settings.refine_reference_points,
             guard_resolution=settings.refine_guard_resolution,
             fallback_steps=tuple(settings.refine_fallback_steps),
             open_ratio=settings.refine_open_ratio,

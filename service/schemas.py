@@ -222,6 +222,9 @@ class ModelInfo(BaseModel):
         "not a band's surface, and flagged fits: false."
     )
     refine_steps: int = Field(description="Test-time refinement steps per window (0: feed-forward only).")
+    refine_reference_points: int = Field(
+        description="Points over the domain whose feed-forward values each refinement step keeps."
+    )
     refine_guard_resolution: int = Field(
         description="Lattice resolution at which a refinement's topology is compared with the feed-forward "
         "field's (a change shortens or reverts it); 0: no guard."

@@ -215,6 +215,13 @@ class Settings(BaseSettings):
         description="Test-time refinement: Adam steps moving each window's FiLM shifts so the surface "
         "passes through the newest frame (0: the feed-forward field alone).",
     )
+    refine_reference_points: int = Field(
+        512,
+        ge=16,
+        le=4096,
+        description="Test-time refinement: points spread over the domain whose feed-forward values each "
+        "step keeps (with the newest frame's, the rows of every step: fewer are faster).",
+    )
     refine_guard_resolution: int = Field(
         48,
         ge=0,

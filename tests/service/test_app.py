@@ -133,6 +133,14 @@ def test_serve_flags_cover_every_setting_and_beat_the_environment(monkeypatch, c
         Settings(refine_fallback_steps=[0])
     with pytest.raises(ValidationError, match="refine_open_ratio"):
         Settings(refine_open_ratio=1.5)
+    with pytest.raises(ValidationError, match="refine_reference_points"):
+        Settings(refine_reference_points=8)
+    from parco.service.app import engine_config
+    from parco.service.engine import EngineConfig
+
+    s = settings_from_args(p.parse_args(["serve", "--refine-reference-points", "256"]))
+    assert engine_config(s).refine.reference_points == 256
+    assert engine_config(Settings()).refine == EngineConfig.refine  # the defaults are the engine's
     s = settings_from_args(
         p.parse_args(["serve", "--refine-fallback-steps", "[30, 5]", "--refine-open-ratio", "0"])
     )
