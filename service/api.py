@@ -8,7 +8,6 @@ codes) or one of the engine's typed input errors (``parco.service.errors.from_en
 - ``authenticate``: the API key a bearer token names, 401 without one on a server with keys;
 - ``mesh_resolution`` / ``sdf_resolution``: a resolution's default and range;
 - ``check_frame_idx``: a frame index within ``MAX_FRAME_IDX``;
-- ``quality``: a request's test-time views and blend, within the engine's own;
 - ``sensor_pose``: a validated world-from-sensor transform, or None;
 - ``create_session``, ``list_sessions``, ``model_info``: whole calls that need no worker;
 - ``push_frame``: a frame pushed through a request's ``Work``, counted in the frame metrics;
@@ -21,15 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from parco.service.engine import (
-    Engine,
-    InvalidInputError,
-    InvalidSensorPoseError,
-    Quality,
-    Reconstruction,
-    Timings,
-)
-from parco.service.errors import Problem, from_engine, unprocessable
+from parco.service.engine import Engine, InvalidSensorPoseError, Quality, Reconstruction, Timings
+from parco.service.errors import Problem, unprocessable
 from parco.service.keys import Caller, may_list
 from parco.service.schemas import FrameAck, ModelInfo, SessionCreate, SessionList
 from parco.service.session import Session
@@ -97,15 +89,6 @@ def sdf_resolution(settings: Settings, resolution: int | None) -> int:
     s = settings
     r = min(64, s.max_sdf_resolution) if resolution is None else resolution
     return check_resolution("resolution", r, s.min_resolution, s.max_sdf_resolution)
-
-
-def quality(engine: Engine, views: int | None, blend: int | None) -> Quality:
-    """A request's test-time views and blend (``Engine.quality``: the engine's own unless fewer are asked
-    for); 422 ``invalid-views`` / ``invalid-blend`` beyond the engine's own, before any work."""
-    try:
-        return engine.quality(views, blend)
-    except InvalidInputError as e:
-        raise from_engine(e) from None
 
 
 def check_frame_idx(frame_idx: int | None) -> int | None:
@@ -267,7 +250,6 @@ __all__ = [
     "mesh_resolution",
     "model_info",
     "push_frame",
-    "quality",
     "reconstruct",
     "require_engine",
     "sdf_resolution",

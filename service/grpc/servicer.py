@@ -139,7 +139,13 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
 
     def quality(self, request: Any) -> Quality:
         """A request's test-time ``views`` and ``blend`` (0: the server's), validated before any work."""
-        return api.quality(self.engine(), request.views or None, request.blend or None)
+        return self.engine().quality(request.views or None, request.blend or None)
+
+    def mesh_request(self, request: pb.GetMeshRequest) -> tuple[int, str, str, Quality]:
+        """A mesh request's resolution, format, method and quality, each validated (before any work)."""
+        resolution = api.mesh_resolution(self.service.settings, convert.resolution(request.resolution))
+        fmt, method = convert.mesh_format(request.format), convert.mesh_method(request.method)
+        return resolution, fmt, method, self.quality(request)
 
     # ---- sessions ------------------------------------------------------------------------------------
 
@@ -186,10 +192,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
         return await self.push(request, session, context)
 
     async def mesh(self, request: pb.GetMeshRequest, session: Session, context: Any) -> pb.Mesh:
-        s = self.service.settings
-        resolution = api.mesh_resolution(s, convert.resolution(request.resolution))
-        fmt, method = convert.mesh_format(request.format), convert.mesh_method(request.method)
-        quality = self.quality(request)
+        resolution, fmt, method, quality = self.mesh_request(request)
         work = self.work(context, session)
         rec, data, idx = await work.run(Session.mesh, resolution, method, fmt, quality)
         return convert.mesh(rec, data, fmt, work.timings, idx)
@@ -269,10 +272,7 @@ class ReconstructionServicer(pb_grpc.ReconstructionServiceServicer):
             opened = first.open
             session = self.session(opened.session_id, caller)
             if opened.mesh_every:  # the periodic meshes' request is checked before the stream opens
-                api.mesh_resolution(self.service.settings, convert.resolution(opened.mesh.resolution))
-                convert.mesh_format(opened.mesh.format)
-                convert.mesh_method(opened.mesh.method)
-                self.quality(opened.mesh)
+                self.mesh_request(opened.mesh)
             yield pb.StreamFramesResponse(opened=self.info(session))
             accepted = 0
             async for message in request_iterator:

@@ -169,8 +169,9 @@ async def request_quality(
         ),
     ] = None,
 ) -> Quality:
-    """The request's test-time quality (``api.quality``), validated before any body is read."""
-    return api.quality(engine, views, blend)
+    """The request's test-time quality (``Engine.quality``; its ``InvalidQualityError`` is a 422 through
+    the app's handler of the engine's input errors), validated before any body is read."""
+    return engine.quality(views, blend)
 
 
 QualityDep = Annotated[Quality, Depends(request_quality)]
