@@ -304,6 +304,14 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
 
         return _best(run, repeats)
 
+    def timed_with(**changes: Any) -> float:
+        """Best end-to-end seconds of another engine of the same bundle, ``engine.cfg`` with ``changes``."""
+        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, **changes))
+        try:
+            return timed(alt)[0]
+        finally:
+            alt.close()
+
     t, (rec, glb, t_glb) = timed(engine)
     out = {
         "frames": len(clouds),
@@ -317,42 +325,24 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
     }
     refine = engine.cfg.refine
     if refine.steps and refine.guard_resolution:
-        bare = Engine.load(
-            model_dir, dataclasses.replace(engine.cfg, refine=dataclasses.replace(refine, guard_resolution=0))
-        )
-        try:
-            out["without_guard_seconds"] = timed(bare)[0]
-        finally:
-            bare.close()
+        out["without_guard_seconds"] = timed_with(refine=dataclasses.replace(refine, guard_resolution=0))
         out["guard_resolution"] = refine.guard_resolution
         out["guard_ratio"] = t / out["without_guard_seconds"]
     views = engine.cfg.views
     out["views"] = views
     out["views_compared"] = []  # the engine's setting against one view and three (or three, from one)
     for other in [v for v in (1, 3) if v != views and (views > 1 or v > 1)]:
-        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, views=other))
-        try:
-            t_other = timed(alt)[0]
-        finally:
-            alt.close()
+        t_other = timed_with(views=other)
         ratio = t / t_other if views > other else t_other / t  # more views over fewer
         out["views_compared"].append({"views": other, "seconds": t_other, "ratio": ratio})
     out["blend"] = engine.cfg.blend
     if views > 1:  # the engine's blend against the chosen view alone (or a blend of 3, from none)
         other = 1 if engine.cfg.blend > 1 else min(3, views)
-        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, blend=other))
-        try:
-            t_other = timed(alt)[0]
-        finally:
-            alt.close()
+        t_other = timed_with(blend=other)
         ratio = t / t_other if engine.cfg.blend > other else t_other / t  # the blend over the view alone
         out["blend_compared"] = {"blend": other, "seconds": t_other, "ratio": ratio}
     if engine.view_pool.workers > 1:  # the same views refined one after another, for the side-by-side gain
-        alt = Engine.load(model_dir, dataclasses.replace(engine.cfg, view_workers=1))
-        try:
-            out["views_one_by_one_seconds"] = timed(alt)[0]
-        finally:
-            alt.close()
+        out["views_one_by_one_seconds"] = timed_with(view_workers=1)
         out["view_workers"] = engine.view_pool.workers
         out["views_side_by_side_speedup"] = out["views_one_by_one_seconds"] / t
     return out
