@@ -354,13 +354,18 @@ class ParcoGrpcClient(Conveniences):
             resolution=resolution or 0,
             method=MESH_METHODS[method],
             center=[] if center is None else [float(c) for c in center],
-            views=views or 0,
-            blend=blend or 0,
+            **quality_fields(views, blend),
         )
         if sensor_pose is not None:
             req.sensor_pose.CopyFrom(pose_msg(sensor_pose))
         m = self.call("Reconstruct", req, idempotent=True)
         return m.data, mesh_info(m)
+
+
+def quality_fields(views: int | None, blend: int | None) -> dict[str, int]:
+    """A call's test-time quality as the request messages' ``views`` / ``blend`` fields (0: the
+    server's), as ``quality_params`` gives the HTTP query."""
+    return {"views": views or 0, "blend": blend or 0}
 
 
 def _mesh_request(
@@ -376,8 +381,7 @@ def _mesh_request(
         format=MESH_FORMATS[format],
         resolution=resolution or 0,
         method=MESH_METHODS[method],
-        views=views or 0,
-        blend=blend or 0,
+        **quality_fields(views, blend),
     )
 
 
@@ -430,16 +434,14 @@ class GrpcSession(SessionConveniences):
         self, resolution: int = 64, *, views: int | None = None, blend: int | None = None
     ) -> tuple[np.ndarray, np.ndarray, float]:
         """(grid (R, R, R) float32 meters indexed [ix, iy, iz], origin (3,) meters, voxel size meters)."""
-        req = pb.GetSdfGridRequest(
-            session_id=self.id, resolution=resolution, views=views or 0, blend=blend or 0
-        )
+        req = pb.GetSdfGridRequest(session_id=self.id, resolution=resolution, **quality_fields(views, blend))
         g = self.client.call("GetSdfGrid", req, idempotent=True)
         r = g.resolution
         return np.frombuffer(g.sdf, "<f4").reshape(r, r, r).copy(), np.array(g.origin), g.voxel_size
 
     def query(self, points: Any, *, views: int | None = None, blend: int | None = None) -> np.ndarray:
         """Signed distances (Q,) float32, meters (negative inside), at (Q, 3) world points."""
-        req = pb.QuerySdfRequest(session_id=self.id, points=cloud(points), views=views or 0, blend=blend or 0)
+        req = pb.QuerySdfRequest(session_id=self.id, points=cloud(points), **quality_fields(views, blend))
         v = self.client.call("QuerySdf", req, idempotent=True)
         return np.frombuffer(v.sdf, "<f4").copy()
 
