@@ -3,16 +3,19 @@
     python -m parco.bench.compare_bundles OLD_BUNDLE NEW_BUNDLE --data data/suite_in --repeats 5
 
 The old bundle runs without refinement by default (as it was served), the new one with the
-engine's default refinement. Both engines get the same windows (the suite's depth-camera clouds),
-timed in alternation so that the machine's load hits both alike; the best of ``--repeats`` is kept
-per window. Reported per bundle: the median over windows of mesh extraction at 128 on its field
-(the same work whatever the weights) and of end to end (clouds in, GLB bytes out: encode,
-aggregate, modulate, refine, mesh), and the new / old ratios.
+engine's default refinement; ``--old-refine-steps N`` gives the old one the engine's refinement (its
+guard and fallbacks too) with N steps, so ``--old-refine-steps 40`` serves both as the engine does.
+Both engines get the same windows (the suite's depth-camera clouds), timed in alternation so that
+the machine's load hits both alike; the best of ``--repeats`` is kept per window. Reported per
+bundle: the median over windows of mesh extraction at 128 on its field (the same work whatever the
+weights) and of end to end (clouds in, GLB bytes out: encode, aggregate, modulate, refine, mesh),
+and the new / old ratios.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -20,7 +23,6 @@ import numpy as np
 
 from parco.model.data.dataset import BandDataset
 from parco.service.engine import Engine, EngineConfig
-from parco.service.engine.refine import RefineConfig
 
 
 def _best(fn, repeats: int) -> float:
@@ -33,7 +35,7 @@ def _best(fn, repeats: int) -> float:
 
 
 def compare(old: str, new: str, data: str, windows: int, repeats: int, old_refine: int) -> dict:
-    old_cfg = EngineConfig(refine=RefineConfig(steps=old_refine, reference_points=512))
+    old_cfg = EngineConfig(refine=dataclasses.replace(EngineConfig.refine, steps=old_refine))
     engines = {"old": Engine.load(old, old_cfg), "new": Engine.load(new, EngineConfig())}
     seqs = BandDataset(data).split("val")[:windows]
     times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
