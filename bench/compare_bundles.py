@@ -1,4 +1,4 @@
-"""Two bundles side by side in one process: mesh extraction at 128 and end-to-end latency.
+"""Two bundles side by side in one process: mesh extraction at 128 (``--resolution``) and end-to-end latency.
 
     python -m parco.bench.compare_bundles OLD_BUNDLE NEW_BUNDLE --data data/suite_in --repeats 5
 
@@ -17,24 +17,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import time
 
 import numpy as np
 
+from parco.bench.run import best_time
 from parco.model.data.dataset import BandDataset
 from parco.service.engine import Engine, EngineConfig
 
 
-def _best(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-def compare(old: str, new: str, data: str, windows: int, repeats: int, old_refine: int) -> dict:
+def compare(
+    old: str, new: str, data: str, windows: int, repeats: int, old_refine: int, resolution: int = 128
+) -> dict:
+    """Median seconds per bundle of mesh extraction and of end to end at ``resolution``, and new / old."""
     old_cfg = EngineConfig(refine=dataclasses.replace(EngineConfig.refine, steps=old_refine))
     engines = {"old": Engine.load(old, old_cfg), "new": Engine.load(new, EngineConfig())}
     seqs = BandDataset(data).split("val")[:windows]
@@ -43,17 +37,21 @@ def compare(old: str, new: str, data: str, windows: int, repeats: int, old_refin
         clouds = [c for c in (s.camera_points(f) for f in range(4)) if len(c) >= 16]
         for name, e in engines.items():
             field = e.window_field(clouds)
-            times[name]["mesh"].append(_best(lambda e=e, f=field: e.mesh(f, 128), repeats))
-            times[name]["end_to_end"].append(
-                _best(lambda e=e, c=clouds: e.reconstruct(c, resolution=128).to_bytes("glb"), repeats)
+            mesh, _ = best_time(lambda e=e, f=field: e.mesh(f, resolution), repeats, warmup=False)
+            end_to_end, _ = best_time(
+                lambda e=e, c=clouds: e.reconstruct(c, resolution=resolution).to_bytes("glb"),
+                repeats,
+                warmup=False,
             )
+            times[name]["mesh"].append(mesh)
+            times[name]["end_to_end"].append(end_to_end)
     out = {
         name: {k: float(np.median(v)) for k, v in t.items()}
         | {"refine_steps": engines[name].cfg.refine.steps}
         for name, t in times.items()
     }
     out["ratio_new_over_old"] = {k: out["new"][k] / out["old"][k] for k in ("mesh", "end_to_end")}
-    out["windows"], out["repeats"] = len(seqs), repeats
+    out["windows"], out["repeats"], out["resolution"] = len(seqs), repeats, resolution
     for e in engines.values():
         e.close()
     return out
@@ -67,9 +65,10 @@ def main() -> None:
     p.add_argument("--windows", type=int, default=8)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--old-refine-steps", type=int, default=0, help="the old bundle as served before (0)")
+    p.add_argument("--resolution", type=int, default=128, help="mesh resolution of both")
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    r = compare(a.old, a.new, a.data, a.windows, a.repeats, a.old_refine_steps)
+    r = compare(a.old, a.new, a.data, a.windows, a.repeats, a.old_refine_steps, a.resolution)
     print(json.dumps(r, indent=2))
     if a.out:
         with open(a.out, "w") as f:

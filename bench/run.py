@@ -99,7 +99,7 @@ def fallback_bundle(out: Path, steps: int = 300) -> str:
     )
 
 
-def _best(fn: Callable[[], Any], repeats: int, warmup: bool = True) -> tuple[float, Any]:
+def best_time(fn: Callable[[], Any], repeats: int, warmup: bool = True) -> tuple[float, Any]:
     """Minimum wall time of ``repeats`` calls (after one untimed warm-up call) and the last result."""
     out = fn() if warmup else None
     best = float("inf")
@@ -118,8 +118,9 @@ def bench_meshing(engine, field, resolutions: list[int], repeats: int) -> list[d
     rows = []
     for r in resolutions:
         voxel = engine.frame.voxel_size(r)
-        t_sparse, sparse = _best(lambda r=r: engine.mesh(field, r, "sparse"), repeats)
-        t_dense, dense = _best(lambda r=r: engine.mesh(field, r, "dense"), 1, warmup=False)  # seconds long
+        t_sparse, sparse = best_time(lambda r=r: engine.mesh(field, r, "sparse"), repeats)
+        # dense meshing is seconds long: one call, no warm-up
+        t_dense, dense = best_time(lambda r=r: engine.mesh(field, r, "dense"), 1, warmup=False)
         row = {
             "resolution": r,
             "sparse_s": t_sparse,
@@ -302,7 +303,7 @@ def bench_end_to_end(engine, clouds: list[np.ndarray], repeats: int, model_dir: 
             glb = rec.to_bytes("glb")
             return rec, glb, time.perf_counter() - t0
 
-        return _best(run, repeats)
+        return best_time(run, repeats)
 
     def timed_with(**changes: Any) -> float:
         """Best end-to-end seconds of another engine of the same bundle, ``engine.cfg`` with ``changes``."""

@@ -1,4 +1,4 @@
-"""Training-step profile: fp32 against bf16 autocast (this CPU's AMX units), side by side in one run.
+"""Training-step profile: fp32 against bf16 autocast (AMX or AVX512-BF16 units), side by side in one run.
 
     python -m parco.bench.train_step --data data/broad --preset broad --steps 6 --rounds 2
 

@@ -174,3 +174,25 @@ def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path)
     # Unpaired, episode-to-episode spread in CD (8-19 mm) would swamp 1 mm; paired it is exact.
     assert d["cd_mm_mean"]["b_minus_a"] == pytest.approx(-1.0)
     assert d["cd_mm_mean"]["ci95"] == pytest.approx([-1.0, -1.0])
+
+
+def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, suite):
+    from parco.bench.compare_bundles import compare
+    from parco.service.engine import EngineConfig
+
+    r = compare(
+        str(service_bundle),
+        str(service_bundle),
+        str(suite),
+        windows=1,
+        repeats=1,
+        old_refine=0,
+        resolution=24,
+    )
+    assert r["windows"] == 1 and r["repeats"] == 1 and r["resolution"] == 24
+    # The old bundle as it was served (no refinement), the new one as the engine serves it.
+    assert r["old"]["refine_steps"] == 0 and r["new"]["refine_steps"] == EngineConfig.refine.steps > 0
+    for side in ("old", "new"):
+        assert r[side]["mesh"] > 0 and r[side]["end_to_end"] > 0
+    for k in ("mesh", "end_to_end"):
+        assert r["ratio_new_over_old"][k] == r["new"][k] / r["old"][k]
