@@ -11,6 +11,7 @@ the loss after the last step, and writes the same as JSON with ``--out``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 
@@ -21,29 +22,31 @@ from parco.model.config import apply_overrides, get_preset
 from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowDataset
 from parco.model.network import build_model
-from parco.model.train import Batches, compute_losses, window_config
+from parco.model.train import Batches, Objective, window_config
 
 
 def profile(data: str, preset: str, steps: int, rounds: int, threads: int, overrides: list[str]) -> dict:
+    if steps < 2:
+        raise ValueError(f"steps must be at least 2 (the first of a round is warm-up), got {steps}")
     torch.set_num_threads(threads)
     cfg = apply_overrides(get_preset(preset), overrides)
     ds = WindowDataset(BandDataset(data), "train", window_config(cfg, cfg.data.observation, augment=True))
-    maker = Batches.__new__(Batches)  # the training batches, built here without the prefetch thread
-    maker.ds, maker.cfg = ds, cfg
+    maker = Batches(ds, cfg, start=0, steps=0)  # the training batches, built here (no prefetch)
     batches = [maker.make(i) for i in range(steps)]
     out: dict = {"preset": preset, "threads": threads, "steps": steps, "rounds": []}
     for r in range(2 * rounds):
         mode = "fp32" if r % 2 == 0 else "bf16"
+        run_cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, precision=mode))
         torch.manual_seed(0)
-        model = build_model(cfg, fit_init=False)
+        model = build_model(run_cfg, fit_init=False)
+        objective = Objective(model, run_cfg, torch.device("cpu"))  # the training step's forward pass
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.train.lr)
         times = []
         for batch in batches:
             t0 = time.perf_counter()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
-                losses = compute_losses(model, batch, cfg, torch.device("cpu"))
+            losses = objective(batch)
             opt.zero_grad(set_to_none=True)
-            losses["total"].float().backward()
+            losses["total"].backward()
             opt.step()
             times.append(time.perf_counter() - t0)
         row = {

@@ -243,6 +243,10 @@ class TrainConfig:
     """torch device string ("cpu", "cuda", "cuda:0")."""
     num_threads: int = 0
     """torch.set_num_threads on CPU (0 keeps torch's default)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """The training step's forward pass: fp32, or under bf16 autocast (matrix products in bfloat16 on
+    CPUs with bf16 units and on GPUs; weights, optimiser and validation stay fp32, and the exported
+    graphs are fp32 either way). ``python -m parco.bench.train_step`` measures both side by side."""
 
 
 @_STRICT_KEYS

@@ -47,7 +47,7 @@ from parco.model.losses import sample_chords, sample_gap_chords, sample_offsurfa
 from parco.model.network import build_model, count_parameters
 
 # Settings a resumed run may change: how long it runs, how often it reports, where it runs.
-RESUMABLE = ("steps", "val_interval", "ckpt_interval", "log_interval", "device", "num_threads")
+RESUMABLE = ("steps", "val_interval", "ckpt_interval", "log_interval", "device", "num_threads", "precision")
 
 
 def _resume_key(cfg: ParcoConfig) -> dict[str, Any]:
@@ -187,7 +187,10 @@ class Objective(torch.nn.Module):
         self.model, self.cfg, self.device = model, cfg, device
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        return compute_losses(self.model, batch, self.cfg, self.device)
+        bf16 = self.cfg.train.precision == "bf16"
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=bf16):
+            losses = compute_losses(self.model, batch, self.cfg, self.device)
+        return {k: v.float() for k, v in losses.items()} if bf16 else losses
 
 
 class Batches:

@@ -1,5 +1,5 @@
 """Helpers shared by the test suite: the small model config the export, engine, bench and service tests
-build, and a runner for code that must work with torch absent."""
+build, the tiny one the training tests train, and a runner for code that must work with torch absent."""
 
 from __future__ import annotations
 
@@ -18,6 +18,30 @@ SMALL_MODEL = (
     "decoder.mod_hidden=64",
     "aggregator.max_window=4",
     "data.points_per_frame=128",
+)
+
+# A tiny ParCo-SDF and training schedule (T = 3, 64 points): trains a few steps in seconds.
+TINY_TRAIN = (
+    "encoder.edge_widths=16,16",
+    "encoder.emb_dim=32",
+    "encoder.head_hidden=32",
+    "encoder.code_dim=32",
+    "encoder.k=6",
+    "decoder.hidden=32",
+    "decoder.mod_hidden=32",
+    "decoder.init=siren",
+    "data.window=3",
+    "data.min_window=2",
+    "data.points_per_frame=64",
+    "data.surface_points=128",
+    "data.offsurface_points=128",
+    "train.batch=2",
+    "train.warmup_steps=2",
+    "train.val_interval=6",
+    "train.ckpt_interval=3",
+    "train.log_interval=1",
+    "train.device=cpu",
+    "train.lr=3e-4",
 )
 
 BLOCK_TORCH = """

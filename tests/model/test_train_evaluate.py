@@ -11,29 +11,7 @@ from parco.model.config import apply_overrides, get_preset
 from parco.model.data.dataset import GenerateConfig, generate
 from parco.model.evaluate import EvalConfig, evaluate
 from parco.model.train import train
-
-TINY = [
-    "encoder.edge_widths=16,16",
-    "encoder.emb_dim=32",
-    "encoder.head_hidden=32",
-    "encoder.code_dim=32",
-    "encoder.k=6",
-    "decoder.hidden=32",
-    "decoder.mod_hidden=32",
-    "decoder.init=siren",
-    "data.window=3",
-    "data.min_window=2",
-    "data.points_per_frame=64",
-    "data.surface_points=128",
-    "data.offsurface_points=128",
-    "train.batch=2",
-    "train.warmup_steps=2",
-    "train.val_interval=6",
-    "train.ckpt_interval=3",
-    "train.log_interval=1",
-    "train.device=cpu",
-    "train.lr=3e-4",
-]
+from tests.support import TINY_TRAIN as TINY
 
 
 def rows(path):
@@ -59,6 +37,34 @@ def test_training_lowers_the_loss(tiny_data, tmp_path, method):
     blob = read_checkpoint(out / "last.pt")
     assert blob["step"] == 6 and "optimizer" in blob
     assert read_checkpoint(out / "best.pt").get("optimizer") is None  # release checkpoints are stripped
+
+
+def test_bf16_autocast_approximates_the_fp32_step_and_keeps_fp32_weights(tiny_data, tmp_path):
+    from parco.model.data.dataset import BandDataset
+    from parco.model.data.windows import WindowDataset
+    from parco.model.network import build_model
+    from parco.model.train import Batches, Objective, window_config
+
+    cfg = apply_overrides(get_preset("cpu"), [*TINY, "train.steps=6", "train.precision=bf16"])
+    # One batch's loss terms under autocast are the fp32 ones to bfloat16's precision, not others.
+    ds = WindowDataset(BandDataset(tiny_data), "train", window_config(cfg, "masking", augment=True))
+    batch = Batches(ds, cfg, start=0, steps=0).make(0)
+    torch.manual_seed(0)
+    model = build_model(cfg, fit_init=False)
+    fp32 = Objective(model, apply_overrides(cfg, ["train.precision=fp32"]), torch.device("cpu"))(batch)
+    bf16 = Objective(model, cfg, torch.device("cpu"))(batch)
+    assert bf16.keys() == fp32.keys() and all(v.dtype == torch.float32 for v in bf16.values())
+    for k in ("surface", "eikonal", "latent", "total"):
+        assert float(bf16[k].detach()) == pytest.approx(float(fp32[k].detach()), rel=0.05), k
+    assert float(bf16["total"].detach()) != float(fp32["total"].detach())  # autocast took effect
+    # A bf16 run trains (the loss falls) and saves fp32 weights with the precision in its config.
+    metrics = train(cfg, tiny_data, tmp_path / "bf16", progress=False, **FAST_VAL)
+    assert torch.isfinite(torch.tensor(metrics["val_total"]))
+    log = [r for r in rows(tmp_path / "bf16" / "log.jsonl") if r["kind"] == "train"]
+    assert len(log) == 6 and log[-1]["total"] < log[0]["total"]
+    blob = read_checkpoint(tmp_path / "bf16" / "last.pt")
+    assert blob["config"]["train"]["precision"] == "bf16"
+    assert all(v.dtype == torch.float32 for v in blob["model"].values() if v.is_floating_point())
 
 
 def test_resume_is_exact_and_checks_the_config(tiny_data, tmp_path):
