@@ -107,7 +107,8 @@ class Manifest:
     """The checkpoint's evaluation summary (``blob["metrics"]``), as saved by training."""
     checkpoint: dict[str, Any] = field(default_factory=dict)
     """Where the weights came from: file name, sha256, training step, and for a fine-tune ``init``,
-    the checkpoint its run started from (file, sha256, step, and that one's own ``init``)."""
+    the checkpoint its run started from (file, sha256, step, and that one's own ``init``); for an
+    average of checkpoints (``parco average``), ``averaged``: each source's file, sha256, step, init."""
     export_check: dict[str, Any] = field(default_factory=dict)
     """onnxruntime vs torch on a random window at export time (max abs differences)."""
     anchor: str = "fixed"

@@ -351,6 +351,8 @@ def export_checkpoint(
     }
     if blob.get("init") is not None:
         source["init"] = blob["init"]  # a fine-tune: the checkpoint (chain) its run started from
+    if blob.get("averaged"):
+        source["averaged"] = blob["averaged"]  # ``parco average``: the checkpoints whose mean it is
     return export_model(model, cfg, frame, out, metrics=metrics, checkpoint=source, opset=opset, check=check)
 
 

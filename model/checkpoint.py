@@ -3,7 +3,9 @@ the training step and metrics. Export and evaluation rebuild a model from the fi
 
 Two kinds share one format: a *training* checkpoint also holds the optimizer state and RNG states
 (for ``--resume``); a *release* checkpoint (``strip=True``) holds only what inference needs, which is
-what the repository commits as the trained default.
+what the repository commits as the trained default. ``average_checkpoints`` writes a release
+checkpoint whose weights are the mean of several (runs of one network, e.g. two fine-tunes from the
+same start: a "model soup").
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ import torch
 import torch.nn as nn
 
 from parco.core.frames import ModelFrame
-from parco.model.config import ParcoConfig
+from parco.core.manifest import sha256_file
+from parco.model.config import ARCHITECTURE, ParcoConfig
 from parco.model.network import build_model
 
 FORMAT = "parco-checkpoint"
@@ -81,3 +84,68 @@ def load_model(path: str | Path, device: str = "cpu") -> tuple[nn.Module, ParcoC
     model = build_model(cfg, fit_init=False)
     model.load_state_dict(blob["model"])
     return model.to(device).eval(), cfg, blob
+
+
+def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
+    """Write a release checkpoint at ``out`` whose floating-point weights are the element-wise mean
+    of the checkpoints at ``paths`` (at least two; integer buffers must be equal). All must be the
+    same network (the ``ARCHITECTURE`` sections of their configs) in the same model frame. The
+    config, frame and step are the last one's; ``averaged`` records each source (file, sha256, step,
+    saved_at, init) and ``init`` is the last one's lineage, so the export names where the weights
+    came from."""
+    paths = [Path(p) for p in paths]
+    if len(paths) < 2:
+        raise ValueError(f"averaging needs at least two checkpoints, got {len(paths)}")
+    blobs = [read_checkpoint(p) for p in paths]
+    base = blobs[-1]
+    for p, b in zip(paths, blobs, strict=True):
+        theirs, ours = (
+            ParcoConfig.from_dict(b["config"]).to_dict(),
+            ParcoConfig.from_dict(base["config"]).to_dict(),
+        )
+        differ = [k for k in ARCHITECTURE if theirs[k] != ours[k]]
+        if differ:
+            raise ValueError(f"{p} is another network than {paths[-1]} ({', '.join(differ)} differ)")
+        if b["frame"] != base["frame"]:
+            raise ValueError(f"{p} was trained in another model frame than {paths[-1]}")
+        if b["model"].keys() != base["model"].keys():
+            raise ValueError(f"{p} holds other tensors than {paths[-1]}")
+    state: dict[str, torch.Tensor] = {}
+    for k, v in base["model"].items():
+        if v.is_floating_point():
+            state[k] = sum(b["model"][k] for b in blobs) / len(blobs)  # in the weights' own dtype
+        else:
+            if not all(torch.equal(b["model"][k], v) for b in blobs):
+                raise ValueError(
+                    f"integer tensor {k!r} differs between the checkpoints: it cannot be averaged"
+                )
+            state[k] = v
+    sources = [
+        {
+            "file": p.name,
+            "sha256": sha256_file(p),
+            "step": int(b["step"]),
+            "saved_at": b.get("saved_at"),
+            "init": b.get("init"),
+        }
+        for p, b in zip(paths, blobs, strict=True)
+    ]
+    blob: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": base["config"],
+        "frame": base["frame"],
+        "step": int(base["step"]),
+        "metrics": {},
+        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "model": state,
+        "averaged": sources,
+    }
+    if base.get("init") is not None:
+        blob["init"] = base["init"]
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(out)
+    return out

@@ -1,5 +1,5 @@
-"""``parco data`` and ``parco train``: the command line of the data engine and of training. Torch-free
-to import; each command imports what it runs when it runs."""
+"""``parco data``, ``parco train`` and ``parco average``: the command line of the data engine and of
+training. Torch-free to import; each command imports what it runs when it runs."""
 
 from __future__ import annotations
 
@@ -112,6 +112,13 @@ def _train(args: argparse.Namespace) -> None:
         print(json.dumps({"out": out, **metrics}, indent=2))
 
 
+def _average(args: argparse.Namespace) -> None:
+    from parco.model.checkpoint import average_checkpoints
+
+    out = average_checkpoints(args.checkpoints, args.out)
+    print(f"wrote {out}: the mean of {len(args.checkpoints)} checkpoints' weights")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``parco data`` and ``parco train`` on a ``parco`` subparsers object."""
     data = sub.add_parser("data", help="generate, inspect and preview the simulated rubber-band data")
@@ -216,3 +223,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--max-minutes", type=float, default=None, help="stop (validate, checkpoint) after this")
     t.add_argument("--quiet", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
+
+    a = sub.add_parser(
+        "average",
+        help="average the weights of runs of one network (e.g. two fine-tunes from one start)",
+        description="Write a release checkpoint whose weights are the mean of the given checkpoints' "
+        "(the same network in the same model frame; the config and step are the last one's, the sources "
+        "are recorded).",
+    )
+    a.add_argument("checkpoints", nargs="+", metavar="CKPT", help="two or more checkpoints")
+    a.add_argument("--out", required=True, help="the averaged checkpoint to write")
+    a.set_defaults(func=_average)

@@ -385,6 +385,12 @@ def broad() -> ParcoConfig:
     return cfg.validate()
 
 
+ARCHITECTURE = ("method", "encoder", "aggregator", "decoder", "inr_dom")
+"""Config sections that fix the network's shapes: a run started from another checkpoint's weights
+(``--init``), or checkpoints averaged into one, must agree on these; data, loss and optimisation may
+differ."""
+
+
 PRESETS: dict[str, typing.Callable[[], ParcoConfig]] = {"paper": paper, "cpu": cpu, "broad": broad}
 
 

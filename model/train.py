@@ -40,7 +40,7 @@ from parco.core.frames import ModelFrame
 from parco.core.manifest import sha256_file
 from parco.core.tube import Tube
 from parco.model.checkpoint import read_checkpoint, save_checkpoint
-from parco.model.config import ParcoConfig
+from parco.model.config import ARCHITECTURE, ParcoConfig
 from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowConfig, WindowDataset
 from parco.model.losses import sample_chords, sample_gap_chords, sample_offsurface, sdf_losses
@@ -76,11 +76,6 @@ def window_config(
         rotate_any=augment and d.augment_rotate_any,
     )
     return dataclasses.replace(layout, **changes)
-
-
-ARCHITECTURE = ("method", "encoder", "aggregator", "decoder", "inr_dom")
-"""Config sections that fix the network's shapes: a run started from another checkpoint's weights
-(``--init``) must agree with it on these; data, loss and optimisation may differ."""
 
 
 def read_init(path: str | Path, cfg: ParcoConfig, frame: ModelFrame) -> dict[str, Any]:

@@ -14,6 +14,7 @@ from parco import __version__
 COMMANDS: dict[str, str] = {
     "data": "parco.model.cli",
     "train": "parco.model.cli",
+    "average": "parco.model.cli",
     "evaluate": "parco.bench.cli",
     "export": "parco.export.cli",
     "bench": "parco.bench.run",
