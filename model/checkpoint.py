@@ -19,7 +19,7 @@ import torch.nn as nn
 
 from parco.core.frames import ModelFrame
 from parco.core.manifest import sha256_file
-from parco.model.config import ARCHITECTURE, ParcoConfig
+from parco.model.config import ParcoConfig, architecture_differences
 from parco.model.network import build_model
 
 FORMAT = "parco-checkpoint"
@@ -37,12 +37,14 @@ def save_checkpoint(
     extra: dict[str, Any] | None = None,
     strip: bool = False,
     init: dict[str, Any] | None = None,
+    averaged: list[dict[str, Any]] | None = None,
 ) -> Path:
     """Write atomically (temp file + rename), so an interrupted save never leaves a broken file.
 
     ``init``: for a fine-tune, the checkpoint its run started from (``train.read_init``'s facts: file,
     sha256, step, and that one's own ``init``); both kinds keep it, so a release names its lineage and
-    ``step`` stays the fine-tune's own count."""
+    ``step`` stays the fine-tune's own count. ``averaged``: for an average of checkpoints
+    (``average_checkpoints``), each source's ``checkpoint_facts``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     blob: dict[str, Any] = {
@@ -57,6 +59,8 @@ def save_checkpoint(
     }
     if init is not None:
         blob["init"] = init
+    if averaged is not None:
+        blob["averaged"] = averaged
     if not strip:
         if optimizer is not None:
             blob["optimizer"] = optimizer.state_dict()
@@ -86,27 +90,35 @@ def load_model(path: str | Path, device: str = "cpu") -> tuple[nn.Module, ParcoC
     return model.to(device).eval(), cfg, blob
 
 
+def checkpoint_facts(path: str | Path, blob: dict[str, Any]) -> dict[str, Any]:
+    """What a checkpoint made from ``path`` records of it: file name, sha256, step, saved_at and its
+    own ``init`` (the chain, when that run was itself a fine-tune)."""
+    return {
+        "file": Path(path).name,
+        "sha256": sha256_file(path),
+        "step": int(blob["step"]),
+        "saved_at": blob.get("saved_at"),
+        "init": blob.get("init"),
+    }
+
+
 def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
     """Write a release checkpoint at ``out`` whose floating-point weights are the element-wise mean
     of the checkpoints at ``paths`` (at least two; integer buffers must be equal). All must be the
-    same network (the ``ARCHITECTURE`` sections of their configs) in the same model frame. The
-    config, frame and step are the last one's; ``averaged`` records each source (file, sha256, step,
-    saved_at, init) and ``init`` is the last one's lineage, so the export names where the weights
-    came from."""
+    same network (``architecture_differences``) in the same model frame. The config, frame and step
+    are the last one's; ``averaged`` records each source's ``checkpoint_facts`` and ``init`` is the
+    last one's lineage, so the export names where the weights came from."""
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise ValueError(f"averaging needs at least two checkpoints, got {len(paths)}")
     blobs = [read_checkpoint(p) for p in paths]
     base = blobs[-1]
+    cfg, frame = ParcoConfig.from_dict(base["config"]), ModelFrame.from_dict(base["frame"])
     for p, b in zip(paths, blobs, strict=True):
-        theirs, ours = (
-            ParcoConfig.from_dict(b["config"]).to_dict(),
-            ParcoConfig.from_dict(base["config"]).to_dict(),
-        )
-        differ = [k for k in ARCHITECTURE if theirs[k] != ours[k]]
+        differ = architecture_differences(ParcoConfig.from_dict(b["config"]), cfg)
         if differ:
             raise ValueError(f"{p} is another network than {paths[-1]} ({', '.join(differ)} differ)")
-        if b["frame"] != base["frame"]:
+        if ModelFrame.from_dict(b["frame"]) != frame:
             raise ValueError(f"{p} was trained in another model frame than {paths[-1]}")
         if b["model"].keys() != base["model"].keys():
             raise ValueError(f"{p} holds other tensors than {paths[-1]}")
@@ -114,38 +126,19 @@ def average_checkpoints(paths: list[str | Path], out: str | Path) -> Path:
     for k, v in base["model"].items():
         if v.is_floating_point():
             state[k] = sum(b["model"][k] for b in blobs) / len(blobs)  # in the weights' own dtype
-        else:
-            if not all(torch.equal(b["model"][k], v) for b in blobs):
-                raise ValueError(
-                    f"integer tensor {k!r} differs between the checkpoints: it cannot be averaged"
-                )
+        elif all(torch.equal(b["model"][k], v) for b in blobs):
             state[k] = v
-    sources = [
-        {
-            "file": p.name,
-            "sha256": sha256_file(p),
-            "step": int(b["step"]),
-            "saved_at": b.get("saved_at"),
-            "init": b.get("init"),
-        }
-        for p, b in zip(paths, blobs, strict=True)
-    ]
-    blob: dict[str, Any] = {
-        "format": FORMAT,
-        "version": VERSION,
-        "config": base["config"],
-        "frame": base["frame"],
-        "step": int(base["step"]),
-        "metrics": {},
-        "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "model": state,
-        "averaged": sources,
-    }
-    if base.get("init") is not None:
-        blob["init"] = base["init"]
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    torch.save(blob, tmp)
-    tmp.replace(out)
-    return out
+        else:
+            raise ValueError(f"integer tensor {k!r} differs between the checkpoints: it cannot be averaged")
+    model = build_model(cfg, fit_init=False)
+    model.load_state_dict(state)
+    return save_checkpoint(
+        out,
+        model,
+        cfg,
+        frame,
+        step=int(base["step"]),
+        strip=True,
+        init=base.get("init"),
+        averaged=[checkpoint_facts(p, b) for p, b in zip(paths, blobs, strict=True)],
+    )

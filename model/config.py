@@ -391,6 +391,12 @@ ARCHITECTURE = ("method", "encoder", "aggregator", "decoder", "inr_dom")
 differ."""
 
 
+def architecture_differences(a: ParcoConfig, b: ParcoConfig) -> list[str]:
+    """The ``ARCHITECTURE`` sections in which two configs differ (empty: the same network)."""
+    da, db = a.to_dict(), b.to_dict()
+    return [k for k in ARCHITECTURE if da[k] != db[k]]
+
+
 PRESETS: dict[str, typing.Callable[[], ParcoConfig]] = {"paper": paper, "cpu": cpu, "broad": broad}
 
 

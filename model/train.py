@@ -37,10 +37,9 @@ from torch.nn.parallel import DistributedDataParallel as DDP
 from tqdm import tqdm
 
 from parco.core.frames import ModelFrame
-from parco.core.manifest import sha256_file
 from parco.core.tube import Tube
-from parco.model.checkpoint import read_checkpoint, save_checkpoint
-from parco.model.config import ARCHITECTURE, ParcoConfig
+from parco.model.checkpoint import checkpoint_facts, read_checkpoint, save_checkpoint
+from parco.model.config import ParcoConfig, architecture_differences
 from parco.model.data.dataset import BandDataset
 from parco.model.data.windows import WindowConfig, WindowDataset
 from parco.model.losses import sample_chords, sample_gap_chords, sample_offsurface, sdf_losses
@@ -83,21 +82,15 @@ def read_init(path: str | Path, cfg: ParcoConfig, frame: ModelFrame) -> dict[str
     ``ARCHITECTURE`` sections) in the same model frame. Returns ``{"model": state, "init": facts}``,
     the facts (file, sha256, step, saved_at) being what the new run's checkpoints record."""
     blob = read_checkpoint(path)
-    theirs, ours = ParcoConfig.from_dict(blob["config"]).to_dict(), cfg.to_dict()
-    differ = [k for k in ARCHITECTURE if theirs[k] != ours[k]]
+    theirs = ParcoConfig.from_dict(blob["config"])
+    differ = architecture_differences(theirs, cfg)
     if differ:
-        detail = "; ".join(f"{k}: {theirs[k]} (checkpoint) vs {ours[k]} (run)" for k in differ)
+        t, o = theirs.to_dict(), cfg.to_dict()
+        detail = "; ".join(f"{k}: {t[k]} (checkpoint) vs {o[k]} (run)" for k in differ)
         raise ValueError(f"--init {path} is another network ({detail}); fine-tune with the same sizes")
     if ModelFrame.from_dict(blob["frame"]) != frame:
         raise ValueError(f"--init {path} was trained in another model frame than the data's: {blob['frame']}")
-    facts = {
-        "file": Path(path).name,
-        "sha256": sha256_file(path),
-        "step": int(blob["step"]),
-        "saved_at": blob.get("saved_at"),
-        "init": blob.get("init"),  # the chain, when that run was itself a fine-tune
-    }
-    return {"model": blob["model"], "init": facts}
+    return {"model": blob["model"], "init": checkpoint_facts(path, blob)}
 
 
 def lr_at(step: int, cfg: ParcoConfig) -> float:
