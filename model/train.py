@@ -199,6 +199,7 @@ class Batches:
         self.ds, self.cfg = ds, cfg
         self.batch = cfg.train.batch if batch is None else batch
         self.seed = cfg.train.seed if seed is None else seed
+        self.start, self.steps = start, steps
         self.q: queue.Queue = queue.Queue(maxsize=2)
         self.thread = threading.Thread(target=self._work, args=(start, steps), daemon=True)
         self.thread.start()
@@ -218,7 +219,9 @@ class Batches:
             self.q.put((step, self.make(step)))
 
     def __iter__(self):
-        while True:
+        # Exactly the steps the worker makes: none when a resumed run is already at its last step
+        # (an endless get() would wait forever for a batch that never comes).
+        for _ in range(self.start, self.steps):
             yield self.q.get()
 
 
@@ -432,7 +435,8 @@ def train(
     log = log_path.open("a") if ranks.main else None  # rank 0 alone writes the run folder
     if log is not None and start_from is not None:
         log.write(json.dumps({"kind": "init", "step": 0, "from": start_from["init"]}) + "\n")
-    last_val: dict[str, float] = {}
+    # A resumed run that has nothing left to train reports the metrics its checkpoint holds.
+    last_val: dict[str, float] = dict(blob.get("metrics") or {}) if resuming else {}
     bad_steps = 0
 
     def checkpoint(step: int) -> None:

@@ -90,6 +90,17 @@ def test_resume_is_exact_and_checks_the_config(tiny_data, tmp_path):
         torch.testing.assert_close(va, vb, msg=k, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.timeout(240)  # the failure this guards against was a hang, not an error
+def test_resuming_a_finished_run_returns_its_metrics_and_changes_nothing(tiny_data, tmp_path):
+    cfg = apply_overrides(get_preset("cpu"), [*TINY, "train.steps=2", "train.val_interval=100"])
+    out = tmp_path / "done"
+    metrics = train(cfg, tiny_data, out, progress=False, **FAST_VAL)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    again = train(cfg, tiny_data, out, resume=True, progress=False, **FAST_VAL)
+    assert again == metrics and set(again) >= {"val_total", "val_cd_mm"}
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # no step, no log line, no save
+
+
 def test_init_fine_tunes_from_a_checkpoint_and_records_its_lineage(tiny_data, tmp_path):
     base_cfg = apply_overrides(get_preset("cpu"), [*TINY, "train.steps=3", "train.val_interval=100"])
     train(base_cfg, tiny_data, tmp_path / "base", progress=False, **FAST_VAL)
