@@ -32,6 +32,9 @@ from parco.model.data.observe import mask_augment
 from parco.model.scoring import scene_tilt_deg, score_mesh, summarise, world_truth
 
 TILT_BINS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
+# Bins of ``breakdown``: the newest frame's point count and the band's size against the rest size.
+POINT_BINS = (0.0, 100.0, 300.0, 1000.0, 5000.0, float("inf"))
+SCALE_BINS = (0.0, 0.8, 0.9, 1.1, 1.2, float("inf"))
 
 
 @dataclass(frozen=True)
@@ -257,9 +260,15 @@ def window_clouds(
     return world_clouds(data, seq, range(end - window + 1, end + 1), kind, rng)
 
 
+def bin_label(value: float, edges: tuple[float, ...], fmt: str = ".0f") -> str:
+    """``"lo-hi"`` of the half-open bin [lo, hi) of ``edges`` holding ``value`` (values outside the
+    edges go to the first or last bin)."""
+    i = int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
+    return f"{edges[i]:{fmt}}-{edges[i + 1]:{fmt}}"
+
+
 def tilt_bin(tilt: float) -> str:
-    i = int(np.clip(np.searchsorted(TILT_BINS, tilt, side="right") - 1, 0, len(TILT_BINS) - 2))
-    return f"{TILT_BINS[i]:.0f}-{TILT_BINS[i + 1]:.0f}"
+    return bin_label(tilt, TILT_BINS)
 
 
 def evaluate_served(
@@ -551,6 +560,59 @@ def read_rows(path: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
+def breakdown(frames_csv: str | Path, worst: int = 5) -> dict[str, Any]:
+    """Where a run's Chamfer error comes from, per observation kind: the windows binned by the newest
+    frame's point count and by the band's size, each bin's TSR, mean CD and share of the summed CD,
+    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count)."""
+    rows = read_rows(frames_csv)
+    return {
+        kind: _breakdown([r for r in rows if r["observation"] == kind and np.isfinite(r["cd_mm"])], worst)
+        for kind in sorted({r["observation"] for r in rows})
+    }
+
+
+def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
+    from parco.model.scoring import scores
+
+    total = sum(r["cd_mm"] for r in rows)
+
+    def stats(rs: list[dict[str, Any]]) -> dict[str, Any]:
+        s = scores(rs)
+        return {
+            **{k: s[k] for k in ("frames", "tsr", "cd_mm_mean")},
+            "cd_share": sum(r["cd_mm"] for r in rs) / total if total else float("nan"),
+        }
+
+    def binned(field: str, edges: tuple[float, ...], fmt: str) -> dict[str, Any]:
+        by: dict[int, list[dict[str, Any]]] = {}
+        for r in rows:
+            i = int(np.clip(np.searchsorted(edges, float(r[field]), side="right") - 1, 0, len(edges) - 2))
+            by.setdefault(i, []).append(r)
+        return {bin_label(edges[i], edges, fmt): stats(by[i]) for i in sorted(by)}
+
+    episodes: dict[int, list[dict[str, Any]]] = {}
+    for r in rows:
+        episodes.setdefault(r["sequence"], []).append(r)
+    ranked = sorted(episodes.values(), key=lambda rs: -scores(rs)["cd_mm_mean"])
+    return {
+        "windows": len(rows),
+        "cd_mm_mean": scores(rows)["cd_mm_mean"] if rows else float("nan"),
+        "by_points_newest": binned("points_newest", POINT_BINS, ".0f"),
+        "by_band_scale": binned("band_scale", SCALE_BINS, ".1f"),
+        "worst_episodes": [
+            {
+                "sequence": rs[0]["sequence"],
+                **stats(rs),
+                "action": rs[0]["action"],
+                "band_scale": float(rs[0]["band_scale"]),
+                "tilt_deg": float(rs[0]["tilt_deg"]),
+                "points_newest": int(rs[0]["points_newest"]),
+            }
+            for rs in ranked[:worst]
+        ],
+    }
+
+
 def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
     """B minus A on the windows both scored (per observation kind): TSR, mean CD and F-score, each with
     a 95 % interval that resamples whole episodes, the two models' windows kept paired. Where the
@@ -580,6 +642,8 @@ def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
 
 USAGE = """usage: python -m parco.bench.served_eval chart ROOT OUT.png
        python -m parco.bench.served_eval compare A/frames.csv B/frames.csv
+       python -m parco.bench.served_eval breakdown RUN/frames.csv
+           (the CD by newest-frame point count, by band size, and the worst episodes)
        python -m parco.bench.served_eval negatives BUNDLE OUT.json [VIEWS [DRAWS]]
            (what the engine says of clouds that are not bands, over DRAWS seeded draws of them)"""
 
@@ -601,6 +665,8 @@ if __name__ == "__main__":
         }
         Path(sys.argv[3]).write_text(json.dumps(found, indent=2) + "\n")
         print(json.dumps(found["flagged"]))
+    elif len(sys.argv) == 3 and sys.argv[1] == "breakdown":
+        print(json.dumps(breakdown(sys.argv[2]), indent=2))
     elif len(sys.argv) == 4 and sys.argv[1] == "compare":
         print(json.dumps(paired_difference(sys.argv[2], sys.argv[3]), indent=2))
     else:

@@ -176,6 +176,47 @@ def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path)
     assert d["cd_mm_mean"]["ci95"] == pytest.approx([-1.0, -1.0])
 
 
+def test_breakdown_bins_the_error_by_points_and_size_and_ranks_the_episodes(tmp_path):
+    import csv
+
+    from parco.bench.served_eval import breakdown
+
+    fields = ["observation", "sequence", "frame", "genus_match", "cd_mm", "fscore", "action"]
+    fields += ["band_scale", "tilt_deg", "points_newest"]
+    with open(tmp_path / "frames.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        # Episode e: 3 windows, CD 4 + 2e mm; e 0-1 sparse (50 points) and small, 2-3 dense and large.
+        for e in range(4):
+            for t in (3, 7, 11):
+                w.writerow(
+                    dict(
+                        observation="camera",
+                        sequence=e,
+                        frame=t,
+                        genus_match=e != 3,
+                        cd_mm=4.0 + 2 * e,
+                        fscore=0.5,
+                        action="twist",
+                        band_scale=0.75 if e < 2 else 1.25,
+                        tilt_deg=50.0,
+                        points_newest=50 if e < 2 else 2000,
+                    )
+                )
+    d = breakdown(tmp_path / "frames.csv", worst=2)["camera"]
+    assert d["windows"] == 12 and d["cd_mm_mean"] == pytest.approx(7.0)
+    assert list(d["by_points_newest"]) == ["0-100", "1000-5000"]
+    assert list(d["by_band_scale"]) == ["0.0-0.8", "1.2-inf"]
+    sparse, dense = d["by_points_newest"].values()
+    assert sparse["frames"] == dense["frames"] == 6
+    assert sparse["cd_mm_mean"] == pytest.approx(5.0) and dense["cd_mm_mean"] == pytest.approx(9.0)
+    assert sparse["cd_share"] + dense["cd_share"] == pytest.approx(1.0)
+    assert dense["tsr"] == pytest.approx(0.5) and sparse["tsr"] == 1.0
+    assert [e["sequence"] for e in d["worst_episodes"]] == [3, 2]
+    assert d["worst_episodes"][0]["cd_mm_mean"] == pytest.approx(10.0)
+    assert d["worst_episodes"][0]["points_newest"] == 2000
+
+
 def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, suite):
     from parco.bench.compare_bundles import compare
     from parco.service.engine import EngineConfig
