@@ -260,10 +260,15 @@ def window_clouds(
     return world_clouds(data, seq, range(end - window + 1, end + 1), kind, rng)
 
 
+def bin_index(value: float, edges: tuple[float, ...]) -> int:
+    """The half-open bin [edges[i], edges[i + 1]) holding ``value`` (values outside the edges go to
+    the first or last bin)."""
+    return int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
+
+
 def bin_label(value: float, edges: tuple[float, ...], fmt: str = ".0f") -> str:
-    """``"lo-hi"`` of the half-open bin [lo, hi) of ``edges`` holding ``value`` (values outside the
-    edges go to the first or last bin)."""
-    i = int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
+    """``"lo-hi"`` of the bin of ``edges`` holding ``value``."""
+    i = bin_index(value, edges)
     return f"{edges[i]:{fmt}}-{edges[i + 1]:{fmt}}"
 
 
@@ -563,7 +568,8 @@ def read_rows(path: str | Path) -> list[dict[str, Any]]:
 def breakdown(frames_csv: str | Path, worst: int = 5) -> dict[str, Any]:
     """Where a run's Chamfer error comes from, per observation kind: the windows binned by the newest
     frame's point count and by the band's size, each bin's TSR, mean CD and share of the summed CD,
-    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count)."""
+    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count). Over the
+    windows that were meshed (a rejected window has no CD to attribute)."""
     rows = read_rows(frames_csv)
     return {
         kind: _breakdown([r for r in rows if r["observation"] == kind and np.isfinite(r["cd_mm"])], worst)
@@ -586,8 +592,7 @@ def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
     def binned(field: str, edges: tuple[float, ...], fmt: str) -> dict[str, Any]:
         by: dict[int, list[dict[str, Any]]] = {}
         for r in rows:
-            i = int(np.clip(np.searchsorted(edges, float(r[field]), side="right") - 1, 0, len(edges) - 2))
-            by.setdefault(i, []).append(r)
+            by.setdefault(bin_index(float(r[field]), edges), []).append(r)
         return {bin_label(edges[i], edges, fmt): stats(by[i]) for i in sorted(by)}
 
     episodes: dict[int, list[dict[str, Any]]] = {}
