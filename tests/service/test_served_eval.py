@@ -141,27 +141,28 @@ def test_tilt_bins():
     ]
 
 
-def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path):
+def write_frames(path, rows):
+    """A ``frames.csv`` as ``evaluate_served`` writes it, with the columns the rows have."""
     import csv
 
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path):
     from parco.bench.served_eval import paired_difference
 
     def write(path, match, cd):
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, ["observation", "sequence", "frame", "genus_match", "cd_mm", "fscore"])
-            w.writeheader()
-            for e in range(12):
-                for t in (3, 7, 11):
-                    w.writerow(
-                        dict(
-                            observation="camera",
-                            sequence=e,
-                            frame=t,
-                            genus_match=match(e, t),
-                            cd_mm=cd(e, t),
-                            fscore=0.5,
-                        )
-                    )
+        rows = [
+            dict(
+                observation="camera", sequence=e, frame=t, genus_match=match(e, t), cd_mm=cd(e, t), fscore=0.5
+            )
+            for e in range(12)
+            for t in (3, 7, 11)
+        ]
+        write_frames(path, rows)
 
     write(tmp_path / "a.csv", lambda e, t: e % 3 != 0, lambda e, t: 8.0 + e)
     # B fixes one window in every episode A got wrong and is 1 mm better everywhere.
@@ -177,32 +178,26 @@ def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path)
 
 
 def test_breakdown_bins_the_error_by_points_and_size_and_ranks_the_episodes(tmp_path):
-    import csv
-
     from parco.bench.served_eval import breakdown
 
-    fields = ["observation", "sequence", "frame", "genus_match", "cd_mm", "fscore", "action"]
-    fields += ["band_scale", "tilt_deg", "points_newest"]
-    with open(tmp_path / "frames.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        # Episode e: 3 windows, CD 4 + 2e mm; e 0-1 sparse (50 points) and small, 2-3 dense and large.
-        for e in range(4):
-            for t in (3, 7, 11):
-                w.writerow(
-                    dict(
-                        observation="camera",
-                        sequence=e,
-                        frame=t,
-                        genus_match=e != 3,
-                        cd_mm=4.0 + 2 * e,
-                        fscore=0.5,
-                        action="twist",
-                        band_scale=0.75 if e < 2 else 1.25,
-                        tilt_deg=50.0,
-                        points_newest=50 if e < 2 else 2000,
-                    )
-                )
+    # Episode e: 3 windows, CD 4 + 2e mm; e 0-1 sparse (50 points) and small, 2-3 dense and large.
+    rows = [
+        dict(
+            observation="camera",
+            sequence=e,
+            frame=t,
+            genus_match=e != 3,
+            cd_mm=4.0 + 2 * e,
+            fscore=0.5,
+            action="twist",
+            band_scale=0.75 if e < 2 else 1.25,
+            tilt_deg=50.0,
+            points_newest=50 if e < 2 else 2000,
+        )
+        for e in range(4)
+        for t in (3, 7, 11)
+    ]
+    write_frames(tmp_path / "frames.csv", rows)
     d = breakdown(tmp_path / "frames.csv", worst=2)["camera"]
     assert d["windows"] == 12 and d["cd_mm_mean"] == pytest.approx(7.0)
     assert list(d["by_points_newest"]) == ["0-100", "1000-5000"]
