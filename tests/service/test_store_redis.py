@@ -242,12 +242,19 @@ def test_redis_expires_sessions_and_every_replica_answers_410_with_the_reason(
 
 
 def test_the_lifetime_ends_a_busy_session(replicas, band_clouds):
-    with replicas(idle_ttl_s=30, max_lifetime_s=1.0) as (a, b), ParcoClient(a.url) as ca:
+    lifetime = 3.0
+    with replicas(idle_ttl_s=30, max_lifetime_s=lifetime) as (a, b), ParcoClient(a.url) as ca:
+        t0 = time.monotonic()
         s = ca.create_session()
-        for f in range(3):
-            s.push(band_clouds[f])
-            time.sleep(0.2)
-        time.sleep(0.6)
+        # Pushed to for the first half of its lifetime (never idle), paced by the clock rather than
+        # by a count of pushes, which a slow machine can stretch past the lifetime.
+        pushed = 0
+        while time.monotonic() - t0 < lifetime / 2:
+            s.push(band_clouds[pushed % len(band_clouds)])
+            pushed += 1
+            time.sleep(0.1)
+        assert pushed >= 2
+        time.sleep(max(0.0, t0 + lifetime + 0.5 - time.monotonic()))
         with ParcoClient(b.url) as cb, pytest.raises(GoneError) as e:
             cb.session(s.id).mesh("ply", 16)
-        assert e.value.reason == "max_lifetime" and "1 s" in e.value.message
+        assert e.value.reason == "max_lifetime" and "3 s" in e.value.message
