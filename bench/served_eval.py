@@ -266,14 +266,13 @@ def bin_index(value: float, edges: tuple[float, ...]) -> int:
     return int(np.clip(np.searchsorted(edges, value, side="right") - 1, 0, len(edges) - 2))
 
 
-def bin_label(value: float, edges: tuple[float, ...], fmt: str = ".0f") -> str:
-    """``"lo-hi"`` of the bin of ``edges`` holding ``value``."""
-    i = bin_index(value, edges)
+def bin_name(i: int, edges: tuple[float, ...], fmt: str = ".0f") -> str:
+    """``"lo-hi"`` of bin ``i`` of ``edges``."""
     return f"{edges[i]:{fmt}}-{edges[i + 1]:{fmt}}"
 
 
 def tilt_bin(tilt: float) -> str:
-    return bin_label(tilt, TILT_BINS)
+    return bin_name(bin_index(tilt, TILT_BINS), TILT_BINS)
 
 
 def evaluate_served(
@@ -578,7 +577,7 @@ def breakdown(frames_csv: str | Path, worst: int = 5) -> dict[str, Any]:
 
 
 def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
-    from parco.model.scoring import scores
+    from parco.model.scoring import by_episode, scores
 
     total = sum(r["cd_mm"] for r in rows)
 
@@ -593,12 +592,9 @@ def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
         by: dict[int, list[dict[str, Any]]] = {}
         for r in rows:
             by.setdefault(bin_index(float(r[field]), edges), []).append(r)
-        return {bin_label(edges[i], edges, fmt): stats(by[i]) for i in sorted(by)}
+        return {bin_name(i, edges, fmt): stats(by[i]) for i in sorted(by)}
 
-    episodes: dict[int, list[dict[str, Any]]] = {}
-    for r in rows:
-        episodes.setdefault(r["sequence"], []).append(r)
-    ranked = sorted(episodes.values(), key=lambda rs: -scores(rs)["cd_mm_mean"])
+    ranked = sorted(by_episode(rows).values(), key=lambda rs: -scores(rs)["cd_mm_mean"])
     return {
         "windows": len(rows),
         "cd_mm_mean": scores(rows)["cd_mm_mean"] if rows else float("nan"),

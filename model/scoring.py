@@ -129,6 +129,14 @@ def summarise(rows: list[dict[str, Any]], seconds: float) -> dict[str, Any]:
     }
 
 
+def by_episode(rows: list[dict[str, Any]]) -> dict[Any, list[dict[str, Any]]]:
+    """Per-window rows grouped by their episode (``row["sequence"]``), in order of first appearance."""
+    groups: dict[Any, list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(r["sequence"], []).append(r)
+    return groups
+
+
 def episode_interval(
     rows: list[dict[str, Any]],
     stat: Callable[[list[dict[str, Any]]], float],
@@ -140,12 +148,9 @@ def episode_interval(
     episodes (``row["sequence"]``) with replacement: the windows of one episode share its band, pose
     and camera, so treating them as independent would make the interval too narrow. Seeded, so a
     summary is reproducible; ``[nan, nan]`` without rows."""
-    groups: dict[Any, list[dict[str, Any]]] = {}
-    for r in rows:
-        groups.setdefault(r["sequence"], []).append(r)
-    if not groups:
+    episodes = list(by_episode(rows).values())
+    if not episodes:
         return [float("nan"), float("nan")]
-    episodes = list(groups.values())
     rng = np.random.default_rng(seed)
     values = np.array(
         [

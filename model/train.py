@@ -201,7 +201,7 @@ class Batches:
         self.seed = cfg.train.seed if seed is None else seed
         self.start, self.steps = start, steps
         self.q: queue.Queue = queue.Queue(maxsize=2)
-        self.thread = threading.Thread(target=self._work, args=(start, steps), daemon=True)
+        self.thread = threading.Thread(target=self._work, daemon=True)
         self.thread.start()
 
     def make(self, step: int) -> dict[str, torch.Tensor]:
@@ -214,8 +214,8 @@ class Batches:
         batch["observations"] = batch["observations"][:, -t_win:]  # (B, T', N, 3)
         return add_queries(batch, cfg, ds.data.frame, int(rng.integers(2**62)))
 
-    def _work(self, start: int, steps: int) -> None:
-        for step in range(start, steps):
+    def _work(self) -> None:
+        for step in range(self.start, self.steps):
             self.q.put((step, self.make(step)))
 
     def __iter__(self):
