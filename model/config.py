@@ -39,6 +39,9 @@ def _comma_separated(v: Any) -> Any:
 Widths = Annotated[tuple[int, ...], BeforeValidator(_comma_separated)]
 """Layer widths: a tuple of ints, given as a list in a saved config or ``32,32,64`` in an override."""
 
+PointRange = Annotated[tuple[int, int], BeforeValidator(_comma_separated)]
+"""A (low, high) point count, given as a list in a saved config or ``50,400`` in an override."""
+
 _STRICT_KEYS = with_config(ConfigDict(extra="forbid"))
 """Unknown keys in a saved config or an override are errors, at every level."""
 
@@ -208,6 +211,11 @@ class DataConfig:
     """Training only: uniform offset of the canonical centre in a ball of this radius (model units)."""
     augment_rotate_any: bool = False
     """Training only: turn each window by a uniformly random 3D rotation (rotation invariance learned)."""
+    sparse_share: float = 0.0
+    """Training only (ours): share of camera windows thinned to a sparse view, every cloud of the
+    window cut to one point count drawn log-uniformly in ``sparse_points`` (``windows.thin_clouds``)."""
+    sparse_points: PointRange = (50, 400)
+    """Range of that point count (inclusive), e.g. ``50,400`` on the command line."""
 
 
 @_STRICT_KEYS
@@ -295,9 +303,12 @@ class ParcoConfig:
             errors.append(f"data.min_window={d.min_window} must be in [1, data.window={d.window}]")
         if d.window > a.max_window:
             errors.append(f"data.window={d.window} exceeds aggregator.max_window={a.max_window}")
-        for name in ("chord_share", "gap_share", "camera_share"):
+        for name in ("chord_share", "gap_share", "camera_share", "sparse_share"):
             if not 0.0 <= getattr(d, name) <= 1.0:
                 errors.append(f"data.{name}={getattr(d, name)} must be in [0, 1]")
+        lo, hi = d.sparse_points
+        if not 1 <= lo <= hi:
+            errors.append(f"data.sparse_points={d.sparse_points} must be a range 1 <= low <= high")
         if e.k > d.points_per_frame:
             errors.append(f"encoder.k={e.k} exceeds data.points_per_frame={d.points_per_frame}")
         if self.encoder.code_dim % self.aggregator.n_heads:

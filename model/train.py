@@ -73,6 +73,8 @@ def window_config(
         canonical=d.canonical,
         anchor_jitter=d.anchor_jitter if augment else 0.0,
         rotate_any=augment and d.augment_rotate_any,
+        sparse_share=d.sparse_share if augment else 0.0,
+        sparse_points=tuple(d.sparse_points),
     )
     return dataclasses.replace(layout, **changes)
 

@@ -43,6 +43,13 @@ class WindowConfig:
     the network tolerates a streaming session keeping its anchor while the band moves a little."""
     rotate_any: bool = False
     """Turn the whole window by a uniformly random 3D rotation (before anchoring)."""
+    sparse_share: float = 0.0
+    """Training only: share of camera windows thinned to a sparse view, every cloud of the window
+    keeping a uniform subset of one point count drawn log-uniformly in ``sparse_points`` (as a
+    coarser or farther camera's capped cloud; the count is per window, as a camera's cap is per
+    episode). Thinning happens on the raw clouds, before the anchor and the crop, like the cap."""
+    sparse_points: tuple[int, int] = (50, 400)
+    """Range of that point count (inclusive)."""
     stride: int = 1
     """Step between consecutive window ends."""
     min_obs_points: int = 16
@@ -97,7 +104,7 @@ class WindowDataset:
         return mask_augment(pts, nrm, rng, self.cfg.masking).points
 
     def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        if self.cfg.canonical or self.cfg.rotate_any or self.cfg.observation == "mixed":
+        if self.cfg.canonical or self.cfg.rotate_any or self.cfg.sparse_share or self.cfg.observation == "mixed":
             return self._canonical_item(i)
         si, t = (int(v) for v in self.index[i])
         seq = self._by_index[si]
@@ -152,6 +159,10 @@ class WindowDataset:
         while len(raw[-1]) < cfg.min_obs_points and g >= 0:  # the newest frame must anchor the window
             raw[-1] = self.observation(seq, g, rng, kind) @ r.T
             g -= 1
+        if kind == "camera" and cfg.sparse_share > 0:  # its own stream: the rest of the window is unchanged
+            thin = np.random.default_rng([self.seed, self.epoch, i, 1])
+            if thin.random() < cfg.sparse_share:
+                raw = thin_clouds(raw, cfg.sparse_points, thin)
         centre = observation_anchor(raw[-1]) if cfg.canonical and len(raw[-1]) else np.zeros(3)
         if cfg.anchor_jitter > 0:
             v = rng.normal(size=3)
@@ -199,6 +210,14 @@ class WindowDataset:
         if self.cfg.mirror and rng.random() < 0.5:
             m = m @ np.diag([-1.0, 1.0, 1.0])
         return m
+
+
+def thin_clouds(clouds: list[np.ndarray], points: tuple[int, int], rng: np.random.Generator) -> list[np.ndarray]:
+    """Each cloud cut to a uniform subset (in its stored order) of one count drawn log-uniformly in
+    ``points``; clouds already that small stay whole."""
+    lo, hi = points
+    n = int(round(np.exp(rng.uniform(np.log(lo), np.log(hi)))))
+    return [c[np.sort(rng.choice(len(c), size=n, replace=False))] if len(c) > n else c for c in clouds]
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -214,3 +214,47 @@ def test_canonical_windows_are_centred_rotated_and_exact(broad):
                                                   observation="camera"), seed=0)
     item = plain[0]
     assert np.linalg.norm(observation_anchor(item["observations"][-1])) < 0.05
+
+
+def test_sparse_views_thin_camera_windows_only_and_only_when_asked(broad):
+    out, _ = broad
+    ds = BandDataset(out)
+    base = WindowConfig(window=3, points_per_frame=1024, surface_points=256, observation="mixed",
+                        camera_share=0.5, canonical=True)
+    plain = WindowDataset(ds, "train", base, seed=4)
+    off = WindowDataset(ds, "train", dataclasses.replace(base, sparse_share=0.0, sparse_points=(60, 60)), seed=4)
+    thin = WindowDataset(ds, "train", dataclasses.replace(base, sparse_share=1.0, sparse_points=(60, 60)), seed=4)
+    kinds = set()
+    for i in range(len(plain)):
+        a, b, c = plain[i], off[i], thin[i]
+        for key in a:  # a share of 0 draws nothing: the windows are those of a config without it
+            np.testing.assert_array_equal(a[key], b[key])
+        kinds.add(bool(a["camera"]))
+        for key in ("sequence", "frame", "camera"):
+            assert c[key] == a[key]
+        if not a["camera"]:  # masking windows are never thinned
+            np.testing.assert_array_equal(c["observations"], a["observations"])
+            continue
+        seq, t = ds.sequences[int(c["sequence"])], int(c["frame"])
+        for k in range(3):
+            seen = np.unique(c["observations"][k], axis=0)
+            assert len(seen) <= 60 < len(np.unique(a["observations"][k], axis=0))
+            # What is left is the frame's own camera points, in the window's frame.
+            cloud = ds.frame.to_model(seq.camera_points(t - 2 + k))
+            gap = np.linalg.norm((seen + c["centre"])[:, None] - cloud[None], axis=2).min(axis=1)
+            assert gap.max() < 1e-5
+    assert kinds == {True, False}
+
+
+def test_sparse_views_are_a_training_only_setting_with_a_checked_range():
+    from parco.model.config import apply_overrides, get_preset
+    from parco.model.train import window_config
+
+    cfg = apply_overrides(get_preset("broad"), ["data.sparse_share=0.3", "data.sparse_points=40,300"])
+    train = window_config(cfg, observation="mixed", augment=True)
+    assert (train.sparse_share, train.sparse_points) == (0.3, (40, 300))
+    assert window_config(cfg, observation="camera").sparse_share == 0.0
+    with pytest.raises(ValueError, match="sparse_points"):
+        apply_overrides(get_preset("broad"), ["data.sparse_points=300,40"]).validate()
+    with pytest.raises(ValueError, match="sparse_share"):
+        apply_overrides(get_preset("broad"), ["data.sparse_share=1.5"]).validate()
