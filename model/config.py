@@ -254,7 +254,8 @@ class TrainConfig:
     precision: Literal["fp32", "bf16"] = "fp32"
     """The training step's forward pass: fp32, or under bf16 autocast (matrix products in bfloat16 on
     CPUs with bf16 units and on GPUs; weights, optimiser and validation stay fp32, and the exported
-    graphs are fp32 either way). ``python -m parco.bench.train_step`` measures both side by side."""
+    graphs are fp32 either way). ``python -m parco.bench.train_step`` measures both side by side. On a
+    CPU without bf16 units torch emulates it (about 8x slower there); training warns."""
 
 
 @_STRICT_KEYS

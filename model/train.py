@@ -158,6 +158,30 @@ def start_distributed(device: torch.device) -> tuple[Ranks, torch.device]:
     return ranks, device
 
 
+def cpu_has_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
+    """Whether the CPU lists bf16 matrix units (the ``avx512_bf16`` or ``amx_bf16`` flag) in
+    ``/proc/cpuinfo``; None where that file cannot be read (not Linux)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return None
+    flags = {f for line in text.splitlines() if line.startswith("flags") for f in line.split(":", 1)[1].split()}
+    return bool(flags & {"avx512_bf16", "amx_bf16"})
+
+
+def precision_warning(precision: str, device_type: str, cpuinfo: str | Path = "/proc/cpuinfo") -> str | None:
+    """What to tell a user who asks for bf16 autocast on a CPU without bf16 units, where torch
+    emulates it: a step took 12.1 s against 1.46 s in fp32 on such a host (2 cores, one command
+    otherwise the same). None when there is nothing to say."""
+    if precision != "bf16" or device_type != "cpu" or cpu_has_bf16(cpuinfo) is not False:
+        return None
+    return (
+        "warning: train.precision=bf16 on a CPU without bf16 units (no avx512_bf16 or amx_bf16 flag "
+        "in /proc/cpuinfo): autocast is emulated there and was about 8x slower than fp32; "
+        "use train.precision=fp32 on this machine"
+    )
+
+
 def weights_digest(model: torch.nn.Module) -> str:
     """sha256 of a module's state (names and bytes, in order): equal digests, equal weights."""
     h = hashlib.sha256()
@@ -389,6 +413,8 @@ def train(
         )
     if device.type == "cpu" and cfg.train.num_threads:
         torch.set_num_threads(cfg.train.num_threads)
+    if ranks.main and (warning := precision_warning(cfg.train.precision, device.type)):
+        tqdm.write(warning)
     torch.manual_seed(cfg.train.seed)
     # Each rank its own windows and augmentations (rank 0 draws what one process draws).
     seed = cfg.train.seed + ranks.rank

@@ -67,6 +67,23 @@ def test_bf16_autocast_approximates_the_fp32_step_and_keeps_fp32_weights(tiny_da
     assert all(v.dtype == torch.float32 for v in blob["model"].values() if v.is_floating_point())
 
 
+def test_bf16_on_a_cpu_without_bf16_units_is_warned_about(tmp_path):
+    from parco.model.train import cpu_has_bf16, precision_warning
+
+    plain, bf16 = tmp_path / "plain", tmp_path / "bf16"
+    plain.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512_vnni\n\nprocessor\t: 1\nflags\t\t: fpu avx2\n")
+    bf16.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 avx512_vnni\n")
+    assert cpu_has_bf16(plain) is False and cpu_has_bf16(bf16) is True
+    assert cpu_has_bf16(tmp_path / "absent") is None
+    warning = precision_warning("bf16", "cpu", plain)
+    assert warning is not None and "avx512_bf16" in warning and "fp32" in warning
+    # Nothing to say with the units, in fp32, on a GPU, or where the CPU cannot be read.
+    assert precision_warning("bf16", "cpu", bf16) is None
+    assert precision_warning("fp32", "cpu", plain) is None
+    assert precision_warning("bf16", "cuda", plain) is None
+    assert precision_warning("bf16", "cpu", tmp_path / "absent") is None
+
+
 def test_resume_is_exact_and_checks_the_config(tiny_data, tmp_path):
     cfg = apply_overrides(
         get_preset("cpu"), [*TINY, "train.steps=6", "train.ckpt_interval=3", "train.val_interval=100"]
