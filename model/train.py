@@ -165,7 +165,8 @@ def cpu_has_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
         text = Path(cpuinfo).read_text()
     except OSError:
         return None
-    flags = {f for line in text.splitlines() if line.startswith("flags") for f in line.split(":", 1)[1].split()}
+    lines = (line for line in text.splitlines() if line.startswith("flags"))
+    flags = {f for line in lines for f in line.split(":", 1)[1].split()}
     return bool(flags & {"avx512_bf16", "amx_bf16"})
 
 

@@ -71,7 +71,9 @@ def test_bf16_on_a_cpu_without_bf16_units_is_warned_about(tmp_path):
     from parco.model.train import cpu_has_bf16, precision_warning
 
     plain, bf16 = tmp_path / "plain", tmp_path / "bf16"
-    plain.write_text("processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512_vnni\n\nprocessor\t: 1\nflags\t\t: fpu avx2\n")
+    plain.write_text(
+        "processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_vnni\n\nprocessor\t: 1\nflags\t\t: fpu avx2\n"
+    )
     bf16.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 avx512_vnni\n")
     assert cpu_has_bf16(plain) is False and cpu_has_bf16(bf16) is True
     assert cpu_has_bf16(tmp_path / "absent") is None
