@@ -59,6 +59,12 @@ def chromium() -> tuple[object, str]:
     return sync_playwright, exe
 
 
+RECONSTRUCTION_MS = 180_000
+"""How long the page may wait for a reconstruction of the bundled model (five views and a blend, one
+worker): about 5 s on the AVX-512 hosts of earlier sessions, more than 30 s on a 2-core AVX2 host,
+where a 30 s wait timed out before the first mesh came. A wait, not a speed target (bench/ has those)."""
+
+
 @pytest.fixture(scope="module")
 def bundled_server(service_bundle):
     """A live service on the bundled model (a real band, genus 1) with the tests' small limits."""
@@ -112,7 +118,7 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(f"{url}/viewer?session={sid}&resolution=64")
             page.wait_for_function(
-                "window.parcoViewer && window.parcoViewer.state !== 'loading'", timeout=30_000
+                "window.parcoViewer && window.parcoViewer.state !== 'loading'", timeout=RECONSTRUCTION_MS
             )
             viewer = page.evaluate("window.parcoViewer")
             assert viewer["state"] == "ready" and viewer["meshes"] >= 1, (viewer, errors)
@@ -130,7 +136,9 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
 
             # the facts are the mesh's own headers
             mesh = httpx.get(
-                f"{url}/v1/sessions/{sid}/mesh", params={"format": "glb", "resolution": 64}, timeout=60
+                f"{url}/v1/sessions/{sid}/mesh",
+                params={"format": "glb", "resolution": 64},
+                timeout=RECONSTRUCTION_MS / 1000,
             )
             assert page.text_content("#fact-genus") == mesh.headers["parco-genus"]
             assert page.text_content("#fact-components") == mesh.headers["parco-components"]
@@ -148,7 +156,7 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
 
             # a new frame is announced over the event stream, and the page fetches and shows it
             push(url, sid, band_clouds[3], 3)
-            page.wait_for_function("window.parcoViewer.lastFrame === 3", timeout=30_000)
+            page.wait_for_function("window.parcoViewer.lastFrame === 3", timeout=RECONSTRUCTION_MS)
             assert page.text_content("#fact-frame") == "3"
             assert page.evaluate("window.parcoViewer.events") >= 1
 
@@ -163,7 +171,7 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             asked = []
             page.on("request", lambda req: asked.append(req.url) if "/mesh?" in req.url else None)
             page.goto(f"{url}/viewer?session={sid}&resolution=32&views=1&blend=1")
-            page.wait_for_function("window.parcoViewer.state === 'ready'", timeout=30_000)
+            page.wait_for_function("window.parcoViewer.state === 'ready'", timeout=RECONSTRUCTION_MS)
             assert asked and all("views=1" in u and "blend=1" in u for u in asked), asked
             assert page.text_content("#fact-views") == "1 (1)"
 
