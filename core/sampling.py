@@ -25,3 +25,17 @@ def split_count(points: np.ndarray, n: int, rng: np.random.Generator) -> tuple[n
     kept = np.zeros(m, bool)
     kept[idx] = True
     return points[np.sort(idx)], points[~kept]
+
+
+def cap_index(m: int, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of at most ``n`` of ``m`` rows, ascending: a uniform subset where m > n (one draw from
+    ``rng``), else all of them (no draw)."""
+    if m <= n:
+        return np.arange(m)
+    return np.sort(rng.choice(m, size=n, replace=False))
+
+
+def cap(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``n`` rows of ``points``, in their order: a uniform subset (``cap_index``) of a larger
+    cloud, ``points`` itself otherwise. A sensor's point cap, a thinned view."""
+    return points if len(points) <= n else points[cap_index(len(points), n, rng)]

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 
 from parco.model.data.gripper import DEFAULT_GRIPPER, GripperSpec, grippers_sdf
+from parco.core.sampling import cap_index
 from parco.core.tube import Tube
 
 _HIT, _MISS, _UNRESOLVED = 1, 2, 0
@@ -252,7 +253,7 @@ class DepthCamera:
         ok = (depth >= self.min_depth) & (depth <= self.max_depth)
         pixels, depth = pixels[ok], depth[ok]
         if max_points is not None and len(depth) > max_points:
-            keep = np.sort(rng.choice(len(depth), size=max_points, replace=False))
+            keep = cap_index(len(depth), max_points, rng)
             pixels, depth = pixels[keep], depth[keep]
         points = np.asarray(self.eye) + self.pixel_rays(pixels) * depth[:, None]
         return points.astype(np.float32)

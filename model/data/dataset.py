@@ -54,6 +54,7 @@ from parco.model.data.simulator import (
 from parco.core.frames import DEFAULT_FRAME, ModelFrame
 from parco.core.mesh import Mesh
 from parco.core.meshing import mesh_sdf
+from parco.core.sampling import cap
 from parco.core.tube import Tube
 
 FORMAT = "parco-band"
@@ -130,8 +131,8 @@ def _surface_and_camera(job: _Job) -> tuple[int, int, list[np.ndarray] | None]:
             cloud = camera.observe(tube, state["gripper_pos"][f], state["gripper_rot"][f], rng)
             if scene.camera is not None:  # a drawn camera: a real cloud's strays and point cap
                 cloud = add_strays(cloud, scene, camera, state["nodes"][f], state["radii"][f], rng)
-            if job.store_points and len(cloud) > job.store_points:
-                cloud = cloud[np.sort(rng.choice(len(cloud), size=job.store_points, replace=False))]
+            if job.store_points:
+                cloud = cap(cloud, job.store_points, rng)
             clouds.append(np.asarray(cloud, dtype=np.float32))
     surface.flush()
     return job.index, job.start, clouds

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from parco.core.sampling import cap
+
 
 @dataclass(frozen=True)
 class MaskingConfig:
@@ -59,6 +61,5 @@ def mask_augment(
     radii = rng.uniform(cfg.min_radius, cfg.max_radius, size=k)
     d2 = np.sum((visible[:, None, :] - centers[None, :, :]) ** 2, axis=-1)  # (M, K)
     kept = visible[np.all(d2 > radii[None, :] ** 2, axis=1)]
-    if len(kept) > cfg.max_points:
-        kept = kept[np.sort(rng.choice(len(kept), size=cfg.max_points, replace=False))]
+    kept = cap(kept, cfg.max_points, rng)
     return MaskedView(kept.astype(np.float32), v, centers, radii, len(visible))

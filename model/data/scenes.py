@@ -26,6 +26,7 @@ import numpy as np
 
 from parco.model.data.actions import ActionConfig, rotvec_matrix
 from parco.model.data.camera import DepthCamera
+from parco.core.sampling import cap
 
 Range = tuple[float, float] | tuple[tuple[float, float], ...]
 """A uniform range (lo, hi), or a union of such ranges (one is picked at random, by its length)."""
@@ -271,6 +272,6 @@ def add_strays(
         seen = (z > camera.min_depth) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
         seen[: len(cloud)] = True
         pts = pts[seen]
-    if scene.max_points is not None and len(pts) > scene.max_points:
-        pts = pts[np.sort(rng.choice(len(pts), size=scene.max_points, replace=False))]
+    if scene.max_points is not None:
+        pts = cap(pts, scene.max_points, rng)
     return pts.astype(np.float32)

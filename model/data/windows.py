@@ -16,7 +16,7 @@ import numpy as np
 from parco.model.data.dataset import BandDataset, Sequence
 from parco.model.data.observe import MaskingConfig, mask_augment
 from parco.core.frames import observation_anchor
-from parco.core.sampling import fixed_count
+from parco.core.sampling import cap, fixed_count
 
 
 @dataclass(frozen=True)
@@ -217,7 +217,7 @@ def thin_clouds(clouds: list[np.ndarray], points: tuple[int, int], rng: np.rando
     ``points``; clouds already that small stay whole."""
     lo, hi = points
     n = int(round(np.exp(rng.uniform(np.log(lo), np.log(hi)))))
-    return [c[np.sort(rng.choice(len(c), size=n, replace=False))] if len(c) > n else c for c in clouds]
+    return [cap(c, n, rng) for c in clouds]
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from parco.core.frames import DEFAULT_FRAME, ModelFrame
-from parco.core.sampling import fixed_count
+from parco.core.sampling import cap, cap_index, fixed_count
 
 
 def test_model_frame_round_trip_and_domain():
@@ -25,3 +25,23 @@ def test_fixed_count_subsets_and_repeats():
     assert many.shape == (25, 3) and {tuple(r) for r in many} == {tuple(r) for r in pts}
     with pytest.raises(ValueError, match="empty"):
         fixed_count(pts[:0], 4, rng)
+
+
+def test_cap_keeps_a_uniform_ordered_subset_of_a_larger_cloud_and_a_smaller_one_whole():
+    pts = np.arange(30, dtype=np.float32).reshape(10, 3)
+    rng = np.random.default_rng(0)
+    state = rng.bit_generator.state
+    assert cap(pts, 10, rng) is pts and cap(pts, 50, rng) is pts
+    assert rng.bit_generator.state == state  # nothing drawn for a cloud within the cap
+    sub = cap(pts, 4, rng)
+    assert sub.shape == (4, 3)
+    idx = sub[:, 0].astype(int) // 3
+    assert np.all(np.diff(idx) > 0)  # distinct rows, in their stored order
+    # The same draw as the generator's idiom, so capped clouds are reproducible across versions.
+    again = np.random.default_rng(0)
+    np.testing.assert_array_equal(idx, np.sort(again.choice(10, size=4, replace=False)))
+    np.testing.assert_array_equal(cap_index(10, 4, np.random.default_rng(0)), idx)
+    np.testing.assert_array_equal(cap_index(3, 4, rng), [0, 1, 2])
+    # Every row is as likely to be kept.
+    counts = np.bincount(np.concatenate([cap_index(10, 3, rng) for _ in range(3000)]), minlength=10)
+    assert counts.min() > 0.8 * 900 and counts.max() < 1.2 * 900
