@@ -232,3 +232,28 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
         assert r[side]["mesh"] > 0 and r[side]["end_to_end"] > 0
     for k in ("mesh", "end_to_end"):
         assert r["ratio_new_over_old"][k] == r["new"][k] / r["old"][k]
+
+
+def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, tmp_path):
+    from parco.bench.window_points import lag_residuals, main
+    from parco.model.data.dataset import BandDataset
+
+    data = BandDataset(suite)
+    rows = lag_residuals(data, "val", window=4, stride=2)
+    assert [(r["sequence"], r["frame"]) for r in rows] == [
+        (s.index, t) for s in data.split("val") for t in (3, 5)
+    ]
+    for r in rows:
+        s = next(q for q in data.split("val") if q.index == r["sequence"])
+        assert r["points_newest"] == len(s.camera_points(r["frame"]))
+        # The newest frame's points lie on its own tube up to the camera's depth noise (at most 3 mm).
+        newest = np.abs(s.tube(r["frame"], model_units=False).sdf(s.camera_points(r["frame"])))
+        assert r["lags"][0] == pytest.approx(float(np.median(newest)) * 1e3) and r["lags"][0] < 3.0
+        assert len(r["lags"]) == 4 and all(v >= 0 for v in r["lags"])
+    out = tmp_path / "lags.json"
+    main(["--data", str(suite), "--stride", "2", "--sparse", "1000000", "--out", str(out)])
+    written = json.loads(out.read_text())
+    assert written["all"]["windows"] == len(rows) == written["newest_below_1000000"]["windows"]
+    assert written["all"]["lag0_median_mm"] == pytest.approx(
+        np.median([r["lags"][0] for r in rows]), abs=1e-3
+    )
