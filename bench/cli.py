@@ -30,6 +30,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.views,
                 args.blend,
                 args.refine_reference_points,
+                args.refine_window_below,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -131,6 +132,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="--bundle: points over the domain whose feed-forward values each refinement step keeps "
         "(default: the engine's)",
+    )
+    e.add_argument(
+        "--refine-window-below",
+        type=int,
+        default=None,
+        metavar="N",
+        help="--bundle: when the newest frame has fewer than N points in the domain, the refinement also "
+        "fits the window's older frames' points; 0: never (default: the engine's)",
     )
     e.add_argument(
         "--views",

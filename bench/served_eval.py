@@ -115,6 +115,7 @@ class EngineBackend:
         views: int | None = None,
         blend: int | None = None,
         reference_points: int | None = None,
+        window_below: int | None = None,
     ):
         import dataclasses
 
@@ -131,6 +132,8 @@ class EngineBackend:
             refine = dataclasses.replace(refine, open_ratio=open_ratio)
         if reference_points is not None:
             refine = dataclasses.replace(refine, reference_points=reference_points)
+        if window_below is not None:
+            refine = dataclasses.replace(refine, window_below=window_below)
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         if views is not None:
             cfg = dataclasses.replace(cfg, views=views)
@@ -144,6 +147,8 @@ class EngineBackend:
             guard += f", open {refine.open_ratio:g}"
         if refine.steps and refine.reference_points != EngineConfig.refine.reference_points:
             guard += f", reference points {refine.reference_points}"
+        if refine.steps and refine.window_below:
+            guard += f", window points below {refine.window_below}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"

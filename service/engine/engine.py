@@ -366,9 +366,14 @@ class SDFField:
         """(genus, components) of the served parameters' surface at the guard's resolution, as the guard
         measured it; None where no guard ran (no refinement, or ``guard_resolution`` 0)."""
 
-    def refine_to(self, frame: PreparedFrame, timings: Timings | None = None) -> SDFField:
+    def refine_to(
+        self, frame: PreparedFrame, timings: Timings | None = None, fit: np.ndarray | None = None
+    ) -> SDFField:
         """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place,
         unless the topology guard undoes it; stages ``refine`` and ``guard`` go into ``timings``.
+        ``fit``: the points (model units of the window) to fit instead of ``frame.points``
+        (``Engine.fit_points``: a sparse newest frame's with the window's older ones); the residuals
+        the guard weighs stay ``frame``'s.
 
         The guard meshes the feed-forward field and the refined one at ``guard_resolution``; when
         the refined surface does not pass (``_passes_guard``) it tries the shorter stretches of the
@@ -381,7 +386,8 @@ class SDFField:
         at = (*reversed(cfg.shorter_steps), cfg.steps)
         with t.stage("refine"):
             self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
-            path = refine_path(self.params, self.local(frame.points), self.engine.frame.half_extent, cfg, at)
+            target = frame.points if fit is None else fit
+            path = refine_path(self.params, self.local(target), self.engine.frame.half_extent, cfg, at)
         steps, p = at[-1], path[-1]
         if cfg.guard_resolution:
             with t.stage("guard"):
@@ -572,7 +578,9 @@ class BlendedField(SDFField):
         """The blended views, the chosen one first."""
         return tuple(m.view for m in self.members)
 
-    def refine_to(self, frame: PreparedFrame, timings: Timings | None = None) -> SDFField:
+    def refine_to(
+        self, frame: PreparedFrame, timings: Timings | None = None, fit: np.ndarray | None = None
+    ) -> SDFField:
         return self  # its members were refined before they were blended
 
     def sdf_local(self, points: np.ndarray) -> np.ndarray:
@@ -766,6 +774,21 @@ class Engine:
             held_out=np.ascontiguousarray(rest, np.float32) if len(rest) else None,
         )
 
+    def fit_points(self, frames: Sequence[PreparedFrame]) -> np.ndarray | None:
+        """The points a prepared window's refinement fits (model units, ``SDFField.refine_to``'s
+        ``fit``): None (the newest frame's own) unless it holds fewer than ``refine.window_below`` points
+        inside the domain and the window has older frames; then the distinct points of every frame,
+        a seeded subset of them where there are more than the trained count (so the refinement costs no
+        more than for a dense frame)."""
+        below = self.cfg.refine.window_below
+        if not below or len(frames) < 2 or frames[-1].n_inside >= below or self.cfg.refine.steps <= 0:
+            return None
+        # Each frame's prepared points repeat a sparse cloud up to the trained count: one of each.
+        pts = np.concatenate([np.unique(f.kept_points, axis=0) for f in frames])
+        if len(pts) > self.points_per_frame:
+            pts = fixed_count(pts, self.points_per_frame, np.random.default_rng(self.cfg.seed + 2))
+        return np.ascontiguousarray(pts, np.float32)
+
     def residual(
         self,
         sdf_field: SDFField,
@@ -929,6 +952,7 @@ class Engine:
         q = self.default_quality if quality is None else self.quality(quality.views, quality.blend)
         done: dict[int, tuple[SDFField, Residual | None]] = {} if refined is None else refined
         newest = frames[-1]
+        fit = self.fit_points(frames)
         stop = cancel.token()  # checked between the views' stages (``cancel.py``)
         fresh = []
         for v in range(q.views):
@@ -947,7 +971,7 @@ class Engine:
         if q.views == 1:
             if fresh:
                 cancel.check(stop)
-                done[0] = (fresh[0].refine_to(newest, t), None)
+                done[0] = (fresh[0].refine_to(newest, t, fit), None)
             return done[0][0]
         _ = newest.surface_variation  # computed once here, not by each view's residual at once
 
@@ -956,7 +980,7 @@ class Engine:
             the views it finished)."""
             cancel.check(stop)
             own = Timings()
-            f.refine_to(newest, own)  # nothing to do for a view refined before
+            f.refine_to(newest, own, fit)  # nothing to do for a view refined before
             with own.stage("views"):
                 done[f.view] = (f, self.residual(f, newest))
             return own

@@ -7,11 +7,12 @@ steps on
 
     L(b) = mean_i huber_delta(f(x_i; b))  +  lambda * mean_j (f(y_j; b) - f(y_j; b_0))^2
 
-over the newest frame's points x_i (those the feed-forward field already puts within ``trim`` of its
-surface: strays and outliers do not pull) and reference points y_j spread over the domain, whose
-feed-forward values it must keep (so the field away from the observations, and the parts of the band
-nobody saw, stay the network's prediction). The gradient is the closed-form reverse pass of the
-sine MLP with respect to its biases, in numpy. Everything is deterministic given the window.
+over the newest frame's points x_i (a sparse frame's with the window's: ``window_below``; those the
+feed-forward field already puts within ``trim`` of its surface: strays and outliers do not pull) and
+reference points y_j spread over the domain, whose feed-forward values it must keep (so the field
+away from the observations, and the parts of the band nobody saw, stay the network's prediction).
+The gradient is the closed-form reverse pass of the sine MLP with respect to its biases, in numpy.
+Everything is deterministic given the window.
 """
 
 from __future__ import annotations
@@ -54,6 +55,12 @@ class RefineConfig:
     which no band has) the ring's one hole (genus 1, one connected surface), when the refined field
     fits the newest frame within the engine's residual alarms and its median residual is at most this
     share of the feed-forward one: the points ask for the hole. 0: any change of topology is undone."""
+
+    window_below: int = 0
+    """When the newest frame holds fewer than this many points inside the domain (a far or grazing
+    camera), the refinement fits the window's older frames' points too (``Engine.fit_points``): the
+    band moved since they were taken, but by less than the Huber threshold in a window, while a few
+    dozen points leave most of the surface free. 0: the newest frame's points alone."""
 
     @property
     def shorter_steps(self) -> tuple[int, ...]:

@@ -229,3 +229,67 @@ def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle
         assert not passes((0, 1), ff_residual_mm=3 * ff_mm)
     finally:
         e.close()
+
+
+def test_a_sparse_newest_frame_is_refined_with_the_window_s_points(service_bundle, band_clouds, monkeypatch):
+    """Below ``window_below`` points in the newest frame, the refinement fits the distinct points of
+    the whole window (at most the trained count of them); above it, or at 0, or for a one-frame window,
+    the newest frame's alone. The residual it reports stays the newest frame's."""
+    import parco.service.engine.engine as engine_module
+
+    rng = np.random.default_rng(3)
+    sparse = [c[rng.choice(len(c), 40, replace=False)] for c in band_clouds[:3]]
+    cfg = EngineConfig(
+        workers=1, encoder_threads=1, refine=RefineConfig(steps=15, reference_points=128), views=1
+    )
+    window_cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, window_below=100))
+    newest_only, windowed = Engine.load(service_bundle, cfg), Engine.load(service_bundle, window_cfg)
+    try:
+        frames = windowed.prepare_window(sparse)
+        fit = windowed.fit_points(frames)
+        distinct = [np.unique(f.points, axis=0) for f in frames]
+        assert fit is not None and fit.shape == (sum(map(len, distinct)), 3)  # 3 x 40 < N: all of them
+        np.testing.assert_array_equal(np.unique(fit, axis=0), np.unique(np.concatenate(distinct), axis=0))
+        assert newest_only.fit_points(frames) is None  # window_below 0: off
+        assert windowed.fit_points(frames[-1:]) is None  # nothing older to add
+        dense = windowed.prepare_window(band_clouds[:3])
+        assert dense[-1].n_inside >= 100 and windowed.fit_points(dense) is None
+        # More distinct points than the trained count: a seeded subset of them, the same each time.
+        many = dataclasses.replace(
+            window_cfg, refine=dataclasses.replace(window_cfg.refine, window_below=10**6)
+        )
+        big = Engine.load(service_bundle, many)
+        try:
+            sub = big.fit_points(dense)
+            assert sub is not None and sub.shape == (big.points_per_frame, 3)
+            np.testing.assert_array_equal(sub, big.fit_points(dense))
+            every = {tuple(r) for f in dense for r in f.kept_points}
+            assert all(tuple(r) in every for r in sub)
+        finally:
+            big.close()
+
+        # The served refinement is handed those points, and reports the newest frame's residual.
+        seen: list[int] = []
+        real = engine_module.refine_path
+
+        def recording(p, observed, half_extent, rcfg, at):
+            seen.append(len(observed))
+            return real(p, observed, half_extent, rcfg, at)
+
+        monkeypatch.setattr(engine_module, "refine_path", recording)
+        a = newest_only.reconstruct(sparse, resolution=24)
+        b = windowed.reconstruct(sparse, resolution=24)
+        assert seen == [newest_only.points_per_frame, len(fit)]
+        assert not np.array_equal(a.mesh.vertices, b.mesh.vertices)
+        field_b = windowed.served_field(frames)
+        older = np.concatenate([f.points for f in frames[:-1]])
+        field_a = newest_only.served_field(newest_only.prepare_window(sparse))
+        assert field_a.refined and field_b.refined  # no guard here: both refinements are served
+        # Fitted to the older frames' points too, the surface is closer to them.
+        assert np.median(np.abs(field_b.sdf(older))) < np.median(np.abs(field_a.sdf(older)))
+        assert b.residual.median_mm == pytest.approx(
+            windowed.residual(field_b, frames[-1]).median_mm, rel=1e-5
+        )
+    finally:
+        newest_only.close()
+        windowed.close()
