@@ -160,6 +160,10 @@ class MeshInfo:
     surface_variation: float | None = None
     """Median surface variation of the newest cloud: near 0 when its points sample a surface, about 0.2
     and more when they fill a volume (then ``fits`` is False); None from a server that does not say."""
+    refine_frames: int | None = None
+    """How many frames' points the refinement fitted: 1 (the newest frame), more when the newest was
+    sparse and the window's older frames lent theirs, 0 when nothing was refined; None from a server
+    that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -194,6 +198,7 @@ class MeshInfo:
             blend=None if h.get("parco-blend") is None else int(h["parco-blend"]),
             views=None if h.get("parco-views") is None else int(h["parco-views"]),
             surface_variation=None if sv is None else float(sv),
+            refine_frames=None if h.get("parco-refine-frames") is None else int(h["parco-refine-frames"]),
         )
 
 

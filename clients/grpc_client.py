@@ -124,6 +124,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
         surface_variation=(
             r.surface_variation if r is not None and r.HasField("surface_variation") else None
         ),
+        refine_frames=int(r.refine_frames) if r is not None and r.HasField("refine_frames") else None,
     )
 
 

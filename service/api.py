@@ -169,6 +169,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         refine_guard_resolution=engine.cfg.refine.guard_resolution,
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,
+        refine_window_below=engine.cfg.refine.window_below,
         views=engine.default_quality.views,
         blend=engine.default_quality.blend,
         reanchor_m=engine.cfg.reanchor_m,

@@ -90,6 +90,7 @@ def engine_config(settings: Settings) -> EngineConfig:
             guard_resolution=settings.refine_guard_resolution,
             fallback_steps=tuple(settings.refine_fallback_steps),
             open_ratio=settings.refine_open_ratio,
+            window_below=settings.refine_window_below,
         ),
     )
 

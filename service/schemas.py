@@ -156,6 +156,12 @@ class ObservationResidual(BaseModel):
         description="How many test-time views were refined to choose from (the request's views, or the "
         "model's).",
     )
+    refine_frames: int = Field(
+        0,
+        description="How many frames' points the refinement fitted: 1 (the newest frame), more when the "
+        "newest had fewer than the model's refine_window_below points and the window's older frames lent "
+        "theirs; 0 when nothing was refined (no refinement, or one that was reverted).",
+    )
 
 
 class SdfQuery(BaseModel):
@@ -236,6 +242,10 @@ class ModelInfo(BaseModel):
         description="The guard keeps a refinement that gives a genus-0 feed-forward surface the ring's hole "
         "(genus 1) when its median residual is at most this share of the feed-forward one (and within the "
         "alarms); 0: never."
+    )
+    refine_window_below: int = Field(
+        description="When the newest frame has fewer than this many points in the domain, the refinement "
+        "fits the window's older frames' points too (residual.refine_frames); 0: the newest frame's alone."
     )
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "

@@ -24,6 +24,7 @@ from parco.service.engine.engine import (
     Residual,
     SDFField,
     SdfValues,
+    WindowFit,
 )
 from parco.service.engine.errors import (
     BundleError,
@@ -81,6 +82,7 @@ __all__ = [
     "Timings",
     "TooFewPointsError",
     "TooManyPointsError",
+    "WindowFit",
     "WorkCancelledError",
     "load_bundle",
 ]

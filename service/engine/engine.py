@@ -128,11 +128,19 @@ class EngineConfig:
     the training data, ``data/select`` and both suites, at least 0.189 on 40 blobs and boxes
     (``python -m parco.bench.layer``, ``results/v2/layer.json``)."""
     refine: RefineConfig = RefineConfig(
-        steps=40, reference_points=512, guard_resolution=48, fallback_steps=(20, 10), open_ratio=0.5
+        steps=40,
+        reference_points=512,
+        guard_resolution=48,
+        fallback_steps=(20, 10),
+        open_ratio=0.5,
+        window_below=512,
     )
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
     shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
-    a hole the points ask for); ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
+    a hole the points ask for). A newest frame with fewer than 512 points (the bundled model's trained
+    count, below which its prepared points repeat) is fitted with the window's older frames' points
+    too (``window_below``: on ``data/select`` CD 6.16 -> 6.05 mm with TSR and F up, against never;
+    always was worse). ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
     blend: int = 3
     """Test-time views averaged into the served field (``BlendedField``): the chosen view and up to
     ``blend`` - 1 more whose guarded surface has its topology, closest to the newest frame first, served
@@ -182,6 +190,18 @@ class PreparedFrame:
 
 
 @dataclass(frozen=True)
+class WindowFit:
+    """What the refinement of a window with a sparse newest frame fits instead of that frame's own
+    points (``Engine.fit_points``, ``RefineConfig.window_below``)."""
+
+    points: np.ndarray
+    """(M, 3) float32 model units of the window, M at most the trained count: distinct points of its
+    frames."""
+    frames: int
+    """How many frames they come from (the window's)."""
+
+
+@dataclass(frozen=True)
 class Quality:
     """How much test-time work one reconstruction gets: the first ``views`` of the engine's test-time
     views are refined and guarded, and the served surface averages up to ``blend`` of them
@@ -219,6 +239,10 @@ class Residual:
     """How many views the served surface averages (``EngineConfig.blend``; 1: the view alone)."""
     views: int = 1
     """How many test-time views were refined to choose from (``Quality.views``)."""
+    refine_frames: int = 0
+    """How many frames' points the refinement fitted: 1 (the newest frame), the window's when the
+    newest had fewer than ``RefineConfig.window_below`` points (``WindowFit``); 0 when nothing was
+    refined (no refinement, or one the guard reverted)."""
     held_out_median_mm: float | None = None
     """Median |SDF| at the newest frame's held-out points (``PreparedFrame.held_out``), which the
     refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
@@ -242,6 +266,7 @@ class Residual:
         d["view"] = self.view
         d["blend"] = self.blend
         d["views"] = self.views
+        d["refine_frames"] = self.refine_frames
         return d
 
 
@@ -362,18 +387,19 @@ class SDFField:
         (every stretch did, so the feed-forward field stays)."""
         self.refine_steps = 0
         """Refinement steps the served biases took (0: feed-forward)."""
+        self.refine_frames = 0
+        """How many frames' points the served biases were refined to (``Residual.refine_frames``)."""
         self.guard_topology: tuple[int, int] | None = None
         """(genus, components) of the served parameters' surface at the guard's resolution, as the guard
         measured it; None where no guard ran (no refinement, or ``guard_resolution`` 0)."""
 
     def refine_to(
-        self, frame: PreparedFrame, timings: Timings | None = None, fit: np.ndarray | None = None
+        self, frame: PreparedFrame, timings: Timings | None = None, fit: WindowFit | None = None
     ) -> SDFField:
         """Refine this field's biases towards a frame's points (``EngineConfig.refine``), in place,
         unless the topology guard undoes it; stages ``refine`` and ``guard`` go into ``timings``.
-        ``fit``: the points (model units of the window) to fit instead of ``frame.points``
-        (``Engine.fit_points``: a sparse newest frame's with the window's older ones); the residuals
-        the guard weighs stay ``frame``'s.
+        ``fit``: the points to fit instead of ``frame.points`` (``Engine.fit_points``: a sparse newest
+        frame's with the window's older ones); the residuals the guard weighs stay ``frame``'s.
 
         The guard meshes the feed-forward field and the refined one at ``guard_resolution``; when
         the refined surface does not pass (``_passes_guard``) it tries the shorter stretches of the
@@ -386,7 +412,7 @@ class SDFField:
         at = (*reversed(cfg.shorter_steps), cfg.steps)
         with t.stage("refine"):
             self.feedforward_residual_mm = self.engine.residual(self, frame).median_mm
-            target = frame.points if fit is None else fit
+            target = frame.points if fit is None else fit.points
             path = refine_path(self.params, self.local(target), self.engine.frame.half_extent, cfg, at)
         steps, p = at[-1], path[-1]
         if cfg.guard_resolution:
@@ -409,6 +435,7 @@ class SDFField:
             self.onnx_params[f"b{i}"] = b.reshape(self.onnx_params[f"b{i}"].shape)
         self.onnx_params["b_out"] = np.asarray(p.b_out, np.float32).reshape(self.onnx_params["b_out"].shape)
         self.refine_steps = steps
+        self.refine_frames = 1 if fit is None else fit.frames
         self.refinement = "applied" if steps == cfg.steps else "shortened"
         return self
 
@@ -571,6 +598,7 @@ class BlendedField(SDFField):
         self.engine, self.center, self.rotation, self.view = first.engine, first.center, None, first.view
         self.feedforward_residual_mm = first.feedforward_residual_mm
         self.refinement, self.refine_steps = first.refinement, first.refine_steps
+        self.refine_frames = first.refine_frames
         self.guard_topology = first.guard_topology
 
     @property
@@ -579,7 +607,7 @@ class BlendedField(SDFField):
         return tuple(m.view for m in self.members)
 
     def refine_to(
-        self, frame: PreparedFrame, timings: Timings | None = None, fit: np.ndarray | None = None
+        self, frame: PreparedFrame, timings: Timings | None = None, fit: WindowFit | None = None
     ) -> SDFField:
         return self  # its members were refined before they were blended
 
@@ -774,12 +802,12 @@ class Engine:
             held_out=np.ascontiguousarray(rest, np.float32) if len(rest) else None,
         )
 
-    def fit_points(self, frames: Sequence[PreparedFrame]) -> np.ndarray | None:
-        """The points a prepared window's refinement fits (model units, ``SDFField.refine_to``'s
-        ``fit``): None (the newest frame's own) unless it holds fewer than ``refine.window_below`` points
-        inside the domain and the window has older frames; then the distinct points of every frame,
-        a seeded subset of them where there are more than the trained count (so the refinement costs no
-        more than for a dense frame)."""
+    def fit_points(self, frames: Sequence[PreparedFrame]) -> WindowFit | None:
+        """What a prepared window's refinement fits (``SDFField.refine_to``'s ``fit``): None (the newest
+        frame's own points) unless it holds fewer than ``refine.window_below`` points inside the domain
+        and the window has older frames; then the distinct points of every frame, a seeded subset of them
+        where there are more than the trained count (so the refinement costs no more than for a dense
+        frame)."""
         below = self.cfg.refine.window_below
         if not below or len(frames) < 2 or frames[-1].n_inside >= below or self.cfg.refine.steps <= 0:
             return None
@@ -787,7 +815,7 @@ class Engine:
         pts = np.concatenate([np.unique(f.kept_points, axis=0) for f in frames])
         if len(pts) > self.points_per_frame:
             pts = fixed_count(pts, self.points_per_frame, np.random.default_rng(self.cfg.seed + 2))
-        return np.ascontiguousarray(pts, np.float32)
+        return WindowFit(np.ascontiguousarray(pts, np.float32), len(frames))
 
     def residual(
         self,
@@ -834,6 +862,7 @@ class Engine:
             view=sdf_field.view,
             blend=len(sdf_field.members) if isinstance(sdf_field, BlendedField) else 1,
             views=int(views),
+            refine_frames=sdf_field.refine_frames,
         )
 
     # ---- codes -------------------------------------------------------------------------------------

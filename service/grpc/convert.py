@@ -159,6 +159,7 @@ def residual(r: Residual | None) -> pb.ObservationResidual | None:
         view=int(r.view),
         blend=int(r.blend),
         views=int(r.views),
+        refine_frames=int(r.refine_frames),
     )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm

@@ -49,6 +49,9 @@ OBSERVATION_HEADERS = {
     "blend setting or the request's blend, where the views agree on the topology).",
     "Parco-Views": "How many test-time views were refined to choose from (the server's views setting or "
     "the request's views).",
+    "Parco-Refine-Frames": "How many frames' points the refinement fitted: 1 (the newest frame), more when "
+    "the newest had fewer than the server's refine_window_below points and the window's older frames lent "
+    "theirs; 0 when nothing was refined.",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "
@@ -74,6 +77,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         headers["Parco-View"] = str(int(residual.view))
         headers["Parco-Blend"] = str(int(residual.blend))
         headers["Parco-Views"] = str(int(residual.views))
+        headers["Parco-Refine-Frames"] = str(int(residual.refine_frames))
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers

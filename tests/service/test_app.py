@@ -135,11 +135,15 @@ def test_serve_flags_cover_every_setting_and_beat_the_environment(monkeypatch, c
         Settings(refine_open_ratio=1.5)
     with pytest.raises(ValidationError, match="refine_reference_points"):
         Settings(refine_reference_points=8)
+    with pytest.raises(ValidationError, match="refine_window_below"):
+        Settings(refine_window_below=-1)
     from parco.service.app import engine_config
     from parco.service.engine import EngineConfig
 
     s = settings_from_args(p.parse_args(["serve", "--refine-reference-points", "256"]))
     assert engine_config(s).refine.reference_points == 256
+    s = settings_from_args(p.parse_args(["serve", "--refine-window-below", "200"]))
+    assert engine_config(s).refine.window_below == 200
     assert engine_config(Settings()).refine == EngineConfig.refine  # the defaults are the engine's
     s = settings_from_args(
         p.parse_args(["serve", "--refine-fallback-steps", "[30, 5]", "--refine-open-ratio", "0"])

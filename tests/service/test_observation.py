@@ -223,6 +223,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
             assert r.headers["parco-refinement"] == info.refinement
             assert r.headers["parco-view"] == "0" and info.view == 0  # one view: the window as sent
             assert float(r.headers["parco-observation-surface-variation"]) == info.surface_variation
+            assert int(r.headers["parco-refine-frames"]) == info.refine_frames == expected.refine_frames
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
@@ -239,6 +240,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "view": 0,
                 "blend": 1,
                 "views": 1,
+                "refine_frames": expected.refine_frames,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)
@@ -272,11 +274,12 @@ def test_the_residual_is_computed_once_per_window(server, service_engine, band_c
         assert len(calls) == 2 * per_window
 
 
-def test_model_info_and_session_info_report_the_frame(server, band_clouds):
+def test_model_info_and_session_info_report_the_frame(server, service_engine, band_clouds):
     with ParcoClient(server.url) as c:
         m = c.model()
         assert m["anchor"] == "fixed" and m["residual_alarm_mm"] == 5.0 and m["reanchor_m"] == 0.01
         assert (m["refine_fallback_steps"], m["refine_open_ratio"]) == ([], 0.5)  # the fixture's engine
+        assert m["refine_window_below"] == service_engine.cfg.refine.window_below
         assert m["refine_reference_points"] > 0
         assert (EngineConfig.refine.fallback_steps, Settings().refine_fallback_steps) == ((20, 10), [20, 10])
         assert (m["views"], EngineConfig.views, Settings().views) == (1, 5, 5)  # the fixture's, the default
@@ -301,17 +304,19 @@ def test_settings_set_the_alarm_and_the_reanchor_distance(
     monkeypatch.setenv("PARCO_REFINE_STEPS", "7")
     monkeypatch.setenv("PARCO_REFINE_FALLBACK_STEPS", "[3]")
     monkeypatch.setenv("PARCO_REFINE_OPEN_RATIO", "0.25")
+    monkeypatch.setenv("PARCO_REFINE_WINDOW_BELOW", "300")
     monkeypatch.setenv("PARCO_VOLUME_ALARM", "0.2")
     cfg = engine_config(Settings())
     assert cfg.volume_alarm == 0.2
     assert (cfg.residual_alarm_mm, cfg.reanchor_m) == (2.5, 0.03)
     assert (cfg.residual_p90_alarm_mm, cfg.refine.steps) == (6.0, 7)
-    assert (cfg.refine.fallback_steps, cfg.refine.open_ratio) == ((3,), 0.25)
+    assert (cfg.refine.fallback_steps, cfg.refine.open_ratio, cfg.refine.window_below) == ((3,), 0.25, 300)
     for name in (
         "RESIDUAL_P90_ALARM_MM",
         "REFINE_STEPS",
         "REFINE_FALLBACK_STEPS",
         "REFINE_OPEN_RATIO",
+        "REFINE_WINDOW_BELOW",
         "VOLUME_ALARM",
     ):
         monkeypatch.delenv("PARCO_" + name)

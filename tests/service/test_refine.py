@@ -90,6 +90,7 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
     try:
         ff = engines["plain"].reconstruct(clouds, resolution=24)
         assert ff.residual.refinement == "off" and ff.mesh.topology.components >= 1
+        assert ff.residual.refine_frames == 0  # nothing refined
         shift = {"by": 1e-4}  # model units added to the field by the patched refinement below
         tried: list[tuple[int, ...]] = []
 
@@ -101,13 +102,13 @@ def test_the_topology_guard_undoes_a_refinement_that_changes_the_surface(
         monkeypatch.setattr(engine_module, "refine_path", shifted_path)
         # A refinement that moves the surface without changing its topology is kept.
         kept = engines["guarded"].reconstruct(clouds, resolution=24)
-        assert kept.residual.refinement == "applied"
+        assert kept.residual.refinement == "applied" and kept.residual.refine_frames == 1  # the newest
         assert kept.mesh.topology.genus == ff.mesh.topology.genus
         assert not np.array_equal(kept.mesh.vertices, ff.mesh.vertices)
         # One that lifts the whole field above zero leaves no surface: the guard undoes it.
         shift["by"] = 10.0
         undone = engines["guarded"].reconstruct(clouds, resolution=24)
-        assert undone.residual.refinement == "reverted"
+        assert undone.residual.refinement == "reverted" and undone.residual.refine_frames == 0
         np.testing.assert_array_equal(undone.mesh.vertices, ff.mesh.vertices)  # the feed-forward surface
         assert undone.residual.median_mm == pytest.approx(ff.residual.median_mm, rel=1e-6)
         assert undone.residual.feedforward_median_mm == pytest.approx(ff.residual.median_mm, rel=1e-6)
@@ -246,9 +247,11 @@ def test_a_sparse_newest_frame_is_refined_with_the_window_s_points(service_bundl
     newest_only, windowed = Engine.load(service_bundle, cfg), Engine.load(service_bundle, window_cfg)
     try:
         frames = windowed.prepare_window(sparse)
-        fit = windowed.fit_points(frames)
+        window_fit = windowed.fit_points(frames)
+        assert window_fit is not None and window_fit.frames == 3
+        fit = window_fit.points
         distinct = [np.unique(f.points, axis=0) for f in frames]
-        assert fit is not None and fit.shape == (sum(map(len, distinct)), 3)  # 3 x 40 < N: all of them
+        assert fit.shape == (sum(map(len, distinct)), 3)  # 3 x 40 < N: all of them
         np.testing.assert_array_equal(np.unique(fit, axis=0), np.unique(np.concatenate(distinct), axis=0))
         assert newest_only.fit_points(frames) is None  # window_below 0: off
         assert windowed.fit_points(frames[-1:]) is None  # nothing older to add
@@ -260,9 +263,11 @@ def test_a_sparse_newest_frame_is_refined_with_the_window_s_points(service_bundl
         )
         big = Engine.load(service_bundle, many)
         try:
-            sub = big.fit_points(dense)
-            assert sub is not None and sub.shape == (big.points_per_frame, 3)
-            np.testing.assert_array_equal(sub, big.fit_points(dense))
+            sub_fit = big.fit_points(dense)
+            assert sub_fit is not None and sub_fit.frames == 3
+            sub = sub_fit.points
+            assert sub.shape == (big.points_per_frame, 3)
+            np.testing.assert_array_equal(sub, big.fit_points(dense).points)
             every = {tuple(r) for f in dense for r in f.kept_points}
             assert all(tuple(r) in every for r in sub)
         finally:
@@ -285,6 +290,8 @@ def test_a_sparse_newest_frame_is_refined_with_the_window_s_points(service_bundl
         older = np.concatenate([f.points for f in frames[:-1]])
         field_a = newest_only.served_field(newest_only.prepare_window(sparse))
         assert field_a.refined and field_b.refined  # no guard here: both refinements are served
+        assert (a.residual.refine_frames, b.residual.refine_frames) == (1, 3)
+        assert b.residual.to_dict()["refine_frames"] == 3
         # Fitted to the older frames' points too, the surface is closer to them.
         assert np.median(np.abs(field_b.sdf(older))) < np.median(np.abs(field_a.sdf(older)))
         assert b.residual.median_mm == pytest.approx(
