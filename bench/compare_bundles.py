@@ -4,7 +4,9 @@
 
 The old bundle runs without refinement by default (as it was served), the new one with the
 engine's default refinement; ``--old-refine-steps N`` gives the old one the engine's refinement (its
-guard and fallbacks too) with N steps, so ``--old-refine-steps 40`` serves both as the engine does.
+guard and fallbacks too) with N steps, so ``--old-refine-steps 40`` serves both as the engine does;
+``--old-window-below N`` gives the old one that ``RefineConfig.window_below`` (0: a sparse newest frame
+refined on its own points, as before; default the engine's), so one bundle against itself times that.
 Both engines get the same windows (the suite's depth-camera clouds), timed in alternation so that
 the machine's load hits both alike; the best of ``--repeats`` is kept per window. Reported per
 bundle: the median over windows of mesh extraction at 128 on its field (the same work whatever the
@@ -26,10 +28,20 @@ from parco.service.engine import Engine, EngineConfig
 
 
 def compare(
-    old: str, new: str, data: str, windows: int, repeats: int, old_refine: int, resolution: int = 128
+    old: str,
+    new: str,
+    data: str,
+    windows: int,
+    repeats: int,
+    old_refine: int,
+    resolution: int = 128,
+    old_window_below: int | None = None,
 ) -> dict:
     """Median seconds per bundle of mesh extraction and of end to end at ``resolution``, and new / old."""
-    old_cfg = EngineConfig(refine=dataclasses.replace(EngineConfig.refine, steps=old_refine))
+    refine = dataclasses.replace(EngineConfig.refine, steps=old_refine)
+    if old_window_below is not None:
+        refine = dataclasses.replace(refine, window_below=old_window_below)
+    old_cfg = EngineConfig(refine=refine)
     engines = {"old": Engine.load(old, old_cfg), "new": Engine.load(new, EngineConfig())}
     seqs = BandDataset(data).split("val")[:windows]
     times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
@@ -47,7 +59,10 @@ def compare(
             times[name]["end_to_end"].append(end_to_end)
     out = {
         name: {k: float(np.median(v)) for k, v in t.items()}
-        | {"refine_steps": engines[name].cfg.refine.steps}
+        | {
+            "refine_steps": engines[name].cfg.refine.steps,
+            "window_below": engines[name].cfg.refine.window_below,
+        }
         for name, t in times.items()
     }
     out["ratio_new_over_old"] = {k: out["new"][k] / out["old"][k] for k in ("mesh", "end_to_end")}
@@ -66,9 +81,15 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--old-refine-steps", type=int, default=0, help="the old bundle as served before (0)")
     p.add_argument("--resolution", type=int, default=128, help="mesh resolution of both")
+    p.add_argument(
+        "--old-window-below", type=int, default=None, help="the old one's refine window_below (the engine's)"
+    )
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    r = compare(a.old, a.new, a.data, a.windows, a.repeats, a.old_refine_steps, a.resolution)
+    r = compare(
+        a.old, a.new, a.data, a.windows, a.repeats, a.old_refine_steps, a.resolution, a.old_window_below
+    )
+    r["data"] = a.data
     print(json.dumps(r, indent=2))
     if a.out:
         with open(a.out, "w") as f:
