@@ -31,6 +31,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.blend,
                 args.refine_reference_points,
                 args.refine_window_below,
+                args.choose_on_fit,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -140,6 +141,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="--bundle: when the newest frame has fewer than N points in the domain, the refinement also "
         "fits the window's older frames' points; 0: never (default: the engine's)",
+    )
+    e.add_argument(
+        "--choose-on-fit",
+        action="store_true",
+        help="--bundle: where a sparse newest frame's refinement fitted the window's points, rank the "
+        "views by their residual at those points (default: at the newest frame's)",
     )
     e.add_argument(
         "--views",

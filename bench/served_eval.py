@@ -116,6 +116,7 @@ class EngineBackend:
         blend: int | None = None,
         reference_points: int | None = None,
         window_below: int | None = None,
+        choose_on_fit: bool = False,
     ):
         import dataclasses
 
@@ -139,6 +140,8 @@ class EngineBackend:
             cfg = dataclasses.replace(cfg, views=views)
         if blend is not None:
             cfg = dataclasses.replace(cfg, blend=blend)
+        if choose_on_fit:
+            cfg = dataclasses.replace(cfg, choose_on_fit=True)
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
         if guard and refine.shorter_steps:
@@ -151,6 +154,7 @@ class EngineBackend:
             guard += f", window points below {refine.window_below}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
+        shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame

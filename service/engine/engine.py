@@ -154,6 +154,12 @@ class EngineConfig:
     with the lowest median residual at the newest frame is served (``served_field``); 1: the window as
     sent, alone. Each view costs one encoding of the window and one refinement (and its guard); 5 was
     chosen over 3 on ``data/select`` (CD 6.97 -> 6.70 mm) for about 1.3-1.5x the end-to-end time."""
+    choose_on_fit: bool = False
+    """Where the refinement fitted the window's points (a sparse newest frame: ``WindowFit``), rank the
+    views by their median |SDF| at those points instead of at the newest frame's (a few dozen points
+    tell the guesses of the unseen side apart less well). The residual reported stays the newest
+    frame's. Off: on the 69 windows of ``data/select`` below 600 points it lost one window's genus, CD
+    +0.03 mm, F -0.001 (``parco evaluate --choose-on-fit``; README "A sparse newest frame")."""
 
 
 @dataclass(frozen=True)
@@ -1024,7 +1030,7 @@ class Engine:
             f, r = done[v]
             assert r is not None  # every view was scored above
             scored.append((f, r))
-        keys = [(f.holeless, r.median_mm) for f, r in scored]
+        keys = [(f.holeless, self._choice_mm(f, r, fit)) for f, r in scored]
         order = sorted(range(q.views), key=keys.__getitem__)  # stable: the first on a tie
         chosen, fit = scored[order[0]]
         if q.blend < 2:
@@ -1032,6 +1038,13 @@ class Engine:
         cancel.check(stop)
         with t.stage("blend"):
             return self._blend(chosen, fit, [scored[i][0] for i in order[1:]], newest, q.blend)
+
+    def _choice_mm(self, f: SDFField, r: Residual, fit: WindowFit | None) -> float:
+        """What ranks a refined view (``served_field``): its median residual at the newest frame, or with
+        ``choose_on_fit`` and a window fit, its median |SDF| (mm) at the fitted points."""
+        if not (self.cfg.choose_on_fit and fit is not None):
+            return r.median_mm
+        return float(np.median(np.abs(f.sdf(fit.points)))) * self.frame.scale * 1000.0
 
     def _blend(
         self, chosen: SDFField, fit: Residual, others: Sequence[SDFField], newest: PreparedFrame, blend: int

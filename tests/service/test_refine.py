@@ -300,3 +300,38 @@ def test_a_sparse_newest_frame_is_refined_with_the_window_s_points(service_bundl
     finally:
         newest_only.close()
         windowed.close()
+
+
+def test_choose_on_fit_ranks_the_views_by_the_window_s_points(service_bundle, band_clouds):
+    """With ``choose_on_fit``, a window whose refinement fitted the window's points serves the view
+    (among those with a hole, as always) whose surface is closest to those points; without a window
+    fit, or without the setting, the newest frame's residual ranks them."""
+    rng = np.random.default_rng(4)
+    sparse = [c[rng.choice(len(c), 40, replace=False)] for c in band_clouds[:3]]
+    refine_cfg = RefineConfig(steps=5, reference_points=64, guard_resolution=16, window_below=100)
+    cfg = EngineConfig(workers=1, encoder_threads=1, refine=refine_cfg, views=3, blend=1)
+    plain, on_fit = (
+        Engine.load(service_bundle, cfg),
+        Engine.load(service_bundle, dataclasses.replace(cfg, choose_on_fit=True)),
+    )
+    try:
+        frames = on_fit.prepare_window(sparse)
+        fit = on_fit.fit_points(frames)
+        assert fit is not None
+        served = on_fit.served_field(frames)
+        views = {}
+        on_fit.served_field(frames, refined=views)
+        mm = {
+            v: float(np.median(np.abs(f.sdf(fit.points)))) * on_fit.frame.scale * 1e3
+            for v, (f, _) in views.items()
+        }
+        best = min(views, key=lambda v: (views[v][0].holeless, mm[v]))
+        assert served.view == best
+        for v, (f, r) in views.items():
+            assert on_fit._choice_mm(f, r, fit) == pytest.approx(mm[v])
+            assert on_fit._choice_mm(f, r, None) == r.median_mm == plain._choice_mm(f, r, fit)
+        newest_best = min(views, key=lambda v: (views[v][0].holeless, views[v][1].median_mm))
+        assert plain.served_field(plain.prepare_window(sparse)).view == newest_best
+    finally:
+        plain.close()
+        on_fit.close()
