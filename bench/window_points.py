@@ -29,13 +29,9 @@ def lag_residuals(data: BandDataset, split: str, window: int, stride: int) -> li
     for s in data.split(split):
         for t in range(window - 1, len(s), stride):
             tube = s.tube(t, model_units=False)
-            lags = []
-            for k in range(window):
-                pts = s.camera_points(t - k)
-                lags.append(float(np.median(np.abs(tube.sdf(pts)))) * 1e3 if len(pts) else None)
-            rows.append(
-                {"sequence": s.index, "frame": t, "points_newest": len(s.camera_points(t)), "lags": lags}
-            )
+            clouds = [s.camera_points(t - k) for k in range(window)]  # newest first
+            lags = [float(np.median(np.abs(tube.sdf(c)))) * 1e3 if len(c) else None for c in clouds]
+            rows.append({"sequence": s.index, "frame": t, "points_newest": len(clouds[0]), "lags": lags})
     return rows
 
 

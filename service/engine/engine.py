@@ -35,7 +35,7 @@ from parco.core.layer import surface_variation
 from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
 from parco.core.mesh import FORMATS, Mesh
 from parco.core.meshing import MeshingStats, dense_grid, mesh_sdf
-from parco.core.sampling import fixed_count, split_count
+from parco.core.sampling import cap, fixed_count, split_count
 from parco.core.topology import TopologyFacts
 from parco.service.engine import cancel, siren
 from parco.service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
@@ -819,8 +819,7 @@ class Engine:
             return None
         # Each frame's prepared points repeat a sparse cloud up to the trained count: one of each.
         pts = np.concatenate([np.unique(f.kept_points, axis=0) for f in frames])
-        if len(pts) > self.points_per_frame:
-            pts = fixed_count(pts, self.points_per_frame, np.random.default_rng(self.cfg.seed + 2))
+        pts = cap(pts, self.points_per_frame, np.random.default_rng(self.cfg.seed + 2))
         return WindowFit(np.ascontiguousarray(pts, np.float32), len(frames))
 
     def residual(
