@@ -215,6 +215,14 @@ function serverTiming(header, name) {
   return null;
 }
 
+// What test-time refinement did and on how many frames' points: "applied (1 frame)", "applied (3
+// frames)" when a sparse newest frame borrowed the window's points, "off" or "reverted" alone.
+function refinementFact(refinement, frames) {
+  if (refinement === null) return '–';
+  const n = Number(frames);
+  return n > 0 ? `${refinement} (${n} frame${n === 1 ? '' : 's'})` : refinement;
+}
+
 function showFacts(h) {
   const mm = (v) => (v === null ? '–' : `${Number(v).toFixed(2)} mm`);
   const meshMs = serverTiming(h.get('Server-Timing'), 'mesh');
@@ -230,6 +238,8 @@ function showFacts(h) {
     vertices: h.get('Parco-Vertices'),
     views: h.get('Parco-Views'),
     blend: h.get('Parco-Blend'),
+    refinement: h.get('Parco-Refinement'),
+    refine_frames: h.get('Parco-Refine-Frames'),
     empty: h.get('Parco-Empty') === 'true',
     mesh_ms: meshMs,
   };
@@ -243,6 +253,7 @@ function showFacts(h) {
   $('fact-variation').textContent = facts.surface_variation ?? '–';
   $('fact-fit').textContent = facts.fits === null ? '–' : (facts.fits === 'true' ? 'yes' : 'no');
   $('fact-views').textContent = facts.views === null ? '–' : `${facts.views} (${facts.blend ?? 1})`;
+  $('fact-refinement').textContent = refinementFact(facts.refinement, facts.refine_frames);
   $('fact-vertices').textContent = facts.vertices ?? '–';
   $('fact-mesh-ms').textContent = meshMs === null ? '–' : `${meshMs.toFixed(0)} ms`;
 }
