@@ -32,6 +32,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.refine_reference_points,
                 args.refine_window_below,
                 args.choose_on_fit,
+                args.rescale_outside,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -141,6 +142,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="--bundle: when the newest frame has fewer than N points in the domain, the refinement also "
         "fits the window's older frames' points; 0: never (default: the engine's)",
+    )
+    e.add_argument(
+        "--rescale-outside",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="--bundle: serve a window again scaled into the trained bands' sizes when its surface's size "
+        "over the bundle's band_size_m is below LOW or above HIGH; 0 0: never (default: the engine's)",
     )
     e.add_argument(
         "--choose-on-fit",

@@ -86,6 +86,8 @@ class Served:
     """The newest cloud's surface variation (``parco.core.layer``): ~0 for a surface, ~0.2 for a volume."""
     blend: int | None = None
     """How many test-time views the served surface averages (1: the served view alone)."""
+    scale: float | None = None
+    """The scale the window was served at (``EngineConfig.rescale``; 1: as sent; None: not reported)."""
 
 
 class Refused(Exception):
@@ -117,6 +119,7 @@ class EngineBackend:
         reference_points: int | None = None,
         window_below: int | None = None,
         choose_on_fit: bool = False,
+        rescale_outside: tuple[float, float] | None = None,
     ):
         import dataclasses
 
@@ -142,6 +145,11 @@ class EngineBackend:
             cfg = dataclasses.replace(cfg, blend=blend)
         if choose_on_fit:
             cfg = dataclasses.replace(cfg, choose_on_fit=True)
+        if rescale_outside is not None:
+            cfg = dataclasses.replace(
+                cfg,
+                rescale=dataclasses.replace(cfg.rescale, outside=tuple(float(v) for v in rescale_outside)),
+            )
         self.engine = Engine.load(bundle_dir, cfg)
         guard = f", guard {refine.guard_resolution}" if refine.steps and refine.guard_resolution else ""
         if guard and refine.shorter_steps:
@@ -155,6 +163,9 @@ class EngineBackend:
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""
+        if cfg.rescale.enabled and self.engine.band_size_m > 0:
+            lo, hi = cfg.rescale.outside
+            shown += f", rescaled outside {lo:g}-{hi:g} of the trained size"
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"
         self.checkpoint = dict(self.engine.manifest.checkpoint)
         self.frame = self.engine.frame
@@ -189,6 +200,7 @@ class EngineBackend:
             r.held_out_p90_mm,
             r.surface_variation,
             r.blend,
+            r.scale,
         )
 
 
@@ -243,6 +255,7 @@ class HttpBackend:
             info.view,
             surface_variation=info.surface_variation,
             blend=info.blend,
+            scale=info.scale,
         )
 
 
@@ -345,7 +358,7 @@ def evaluate_served(
                 row.update(score_mesh(Mesh.empty(), gt, backend.frame, cfg.resolution))
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
-                row.update(refinement=None, view=None, surface_variation=None, blend=None)
+                row.update(refinement=None, view=None, surface_variation=None, blend=None, scale=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -363,6 +376,7 @@ def evaluate_served(
                     view=served.view,
                     surface_variation=served.surface_variation,
                     blend=served.blend,
+                    scale=served.scale,
                 )
             per.append(row)
             if w in to_plot:

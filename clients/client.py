@@ -164,6 +164,10 @@ class MeshInfo:
     """How many frames' points the refinement fitted: 1 (the newest frame), more when the newest was
     sparse and the window's older frames lent theirs, 0 when nothing was refined; None from a server
     that does not say."""
+    scale: float | None = None
+    """The scale the window was served at: 1 as sent; above 1 the band looked far larger than the model's
+    trained ones and was shown to the network that many times smaller, below 1 larger; None from a
+    server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -199,6 +203,7 @@ class MeshInfo:
             views=None if h.get("parco-views") is None else int(h["parco-views"]),
             surface_variation=None if sv is None else float(sv),
             refine_frames=None if h.get("parco-refine-frames") is None else int(h["parco-refine-frames"]),
+            scale=None if h.get("parco-scale") is None else float(h["parco-scale"]),
         )
 
 

@@ -125,6 +125,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
             r.surface_variation if r is not None and r.HasField("surface_variation") else None
         ),
         refine_frames=int(r.refine_frames) if r is not None and r.HasField("refine_frames") else None,
+        scale=float(r.scale) if r is not None and r.HasField("scale") else None,
     )
 
 

@@ -115,6 +115,10 @@ class Manifest:
     """Where a window's model frame sits (``parco.core.frames.ANCHORS``): "fixed" at
     ``frame.center`` (format v1 models) or "observed_median", the canonical frame centred on the
     coordinate-wise median of the window's newest cloud, as the model was trained."""
+    band_size_m: float = 0.0
+    """The mean size (m) of the training distribution's bands (``core.metrics.principal_size`` of each
+    true surface), which test-time rescaling measures served surfaces against
+    (``service/engine/rescale.py``); 0: not known, so no window is rescaled."""
     created_at: str = ""
     """UTC time of the export."""
     format: str = FORMAT

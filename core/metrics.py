@@ -76,3 +76,13 @@ def fscore(a: np.ndarray, b: np.ndarray, threshold: float, return_parts: bool = 
     denom = precision + recall
     f = 2.0 * precision * recall / denom if denom > 0 else 0.0
     return FScore(precision=precision, recall=recall, f=f) if return_parts else f
+
+
+def principal_size(points: np.ndarray) -> float:
+    """A point set's size: the standard deviation of its points along their principal axis (units of
+    the input; NaN below 4 points). For a band's surface it grows with the band's size and with how far
+    it is stretched, whatever its pose."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) < 4:
+        return float("nan")
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(p.T))[-1], 0.0)))

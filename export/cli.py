@@ -36,6 +36,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         metavar="SUMMARY",
         help="`parco evaluate --bundle/--url` summaries of a bundle of this checkpoint; recorded too",
     )
+    p.add_argument(
+        "--band-size-from",
+        metavar="DATA",
+        help="a dataset of the training distribution: its bands' mean size is recorded as band_size_m, "
+        "what the service's test-time rescaling compares served surfaces with (default: not recorded)",
+    )
     p.set_defaults(func=main)
     return p
 
@@ -52,6 +58,7 @@ def main(args: argparse.Namespace) -> None:
             check=not args.no_check,
             evaluation=args.evaluation,
             served=args.served_evaluation,
+            band_size_from=args.band_size_from,
         )
     except ExportError as e:
         raise SystemExit(f"parco export: error: {e}") from e

@@ -222,9 +222,11 @@ def export_model(
     checkpoint: dict[str, Any] | None = None,
     opset: int = DEFAULT_OPSET,
     check: bool = True,
+    band_size_m: float = 0.0,
 ) -> Manifest:
     """Write the five graphs and ``manifest.json`` for ``model`` into ``out``; returns the manifest.
-    The manifest's domain is ``frame``'s (the one the model was trained in)."""
+    The manifest's domain is ``frame``'s (the one the model was trained in); ``band_size_m``: the mean
+    size of its training distribution's bands (``Manifest.band_size_m``; 0: not known)."""
     import onnx
 
     if opset < 17:
@@ -305,6 +307,7 @@ def export_model(
         metrics=_jsonable(metrics or {}),
         checkpoint=_jsonable(checkpoint or {}),
         anchor="observed_median" if cfg.data.canonical else "fixed",
+        band_size_m=float(band_size_m),
         created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
     if check:
@@ -322,13 +325,17 @@ def export_checkpoint(
     check: bool = True,
     evaluation: str | Path | None = None,
     served: list[str | Path] | tuple[str | Path, ...] = (),
+    band_size_from: str | Path | None = None,
 ) -> Manifest:
     """``parco export``: rebuild the model from a self-describing checkpoint and export it.
 
     ``evaluation``: a ``parco evaluate`` summary.json that scored this very checkpoint; its entry
     for the method is recorded in the manifest's metrics under ``"evaluation"``. ``served``:
     summaries of ``parco evaluate --bundle/--url`` runs on a bundle of this very checkpoint, recorded
-    under ``"served_evaluation"`` by dataset (the figures users get, shown by ``GET /v1/model``)."""
+    under ``"served_evaluation"`` by dataset (the figures users get, shown by ``GET /v1/model``).
+    ``band_size_from``: a dataset of the training distribution whose mean band size
+    (``mean_band_size``) the manifest records as ``band_size_m`` (what test-time rescaling compares
+    served surfaces with)."""
     from parco.model.checkpoint import load_model
 
     checkpoint = Path(checkpoint)
@@ -353,7 +360,22 @@ def export_checkpoint(
         source["init"] = blob["init"]  # a fine-tune: the checkpoint (chain) its run started from
     if blob.get("averaged"):
         source["averaged"] = blob["averaged"]  # ``parco average``: the checkpoints whose mean it is
-    return export_model(model, cfg, frame, out, metrics=metrics, checkpoint=source, opset=opset, check=check)
+    band_size_m = 0.0
+    if band_size_from is not None:
+        from parco.model.data.stats import mean_band_size
+
+        band_size_m = round(mean_band_size(band_size_from), 5)
+    return export_model(
+        model,
+        cfg,
+        frame,
+        out,
+        metrics=metrics,
+        checkpoint=source,
+        opset=opset,
+        check=check,
+        band_size_m=band_size_m,
+    )
 
 
 def evaluation_entry(summary_path: str | Path, method: str, step: int) -> dict[str, Any]:

@@ -85,6 +85,21 @@ def _data_stats(args: argparse.Namespace) -> None:
     print(text)
 
 
+def _data_band_size(args: argparse.Namespace) -> None:
+    from parco.model.data.stats import mean_band_size
+
+    split = None if args.split == "all" else args.split
+    print(
+        json.dumps(
+            {
+                "data": args.data,
+                "split": args.split,
+                "band_size_m": round(mean_band_size(args.data, split), 5),
+            }
+        )
+    )
+
+
 def _train(args: argparse.Namespace) -> None:
     from parco.model.config import apply_overrides, get_preset
     from parco.model.train import train
@@ -189,6 +204,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--workers", type=int, default=2, help="worker processes")
     s.add_argument("--out", default=None, help="also write the JSON here")
     s.set_defaults(func=_data_stats)
+    b = dsub.add_parser(
+        "band-size",
+        help="the mean size (m) of a dataset's bands: a bundle's band_size_m (parco export --band-size-from)",
+    )
+    b.add_argument("--data", required=True, help="dataset folder")
+    b.add_argument("--split", default="val", help="train, val or all (default: val)")
+    b.set_defaults(func=_data_band_size)
 
     t = sub.add_parser(
         "train",

@@ -170,6 +170,8 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,
         refine_window_below=engine.cfg.refine.window_below,
+        rescale_outside=[float(v) for v in engine.cfg.rescale.outside],
+        band_size_m=engine.band_size_m,
         views=engine.default_quality.views,
         blend=engine.default_quality.blend,
         reanchor_m=engine.cfg.reanchor_m,

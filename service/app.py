@@ -83,6 +83,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         reanchor_m=settings.reanchor_m,
         views=settings.views,
         blend=settings.blend,
+        rescale=dataclasses.replace(EngineConfig.rescale, outside=tuple(settings.rescale_outside)),
         refine=dataclasses.replace(
             EngineConfig.refine,
             steps=settings.refine_steps,

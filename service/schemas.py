@@ -162,6 +162,12 @@ class ObservationResidual(BaseModel):
         "newest had fewer than the model's refine_window_below points and the window's older frames lent "
         "theirs; 0 when nothing was refined (no refinement, or one that was reverted).",
     )
+    scale: float = Field(
+        1.0,
+        description="The scale s the window was served at: 1 as sent; above 1 its first surface was far "
+        "larger than the model's trained bands (rescale_outside) and the network saw the window s times "
+        "smaller, below 1 larger (the surface and the residuals are in the window's own metres).",
+    )
 
 
 class SdfQuery(BaseModel):
@@ -246,6 +252,15 @@ class ModelInfo(BaseModel):
     refine_window_below: int = Field(
         description="When the newest frame has fewer than this many points in the domain, the refinement "
         "fits the window's older frames' points too (residual.refine_frames); 0: the newest frame's alone."
+    )
+    rescale_outside: list[float] = Field(
+        description="[low, high]: a window whose served surface's size over the model's band_size_m is "
+        "below low or above high is served again scaled into the trained sizes (residual.scale); [0, 0]: "
+        "never (also when band_size_m is 0)."
+    )
+    band_size_m: float = Field(
+        description="Mean size (m) of the model's trained bands (standard deviation of a true surface along "
+        "its principal axis); 0: not known."
     )
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "

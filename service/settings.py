@@ -255,6 +255,15 @@ class Settings(BaseSettings):
         "model's point count of them) instead of the newest frame's alone (Parco-Refine-Frames); 0: never.",
     )
 
+    rescale_outside: list[float] = Field(
+        [0.0, 0.0],
+        min_length=2,
+        max_length=2,
+        description="Test-time rescaling: a window whose served surface's size over the model's band_size_m "
+        "is below the first or above the second is served again scaled into the trained bands' sizes "
+        "(Parco-Scale); 0,0: never.",
+    )
+
     views: int = Field(
         5,
         ge=1,
@@ -313,6 +322,9 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"refine_fallback_steps={self.refine_fallback_steps} must be positive step counts"
             )
+        lo, hi = self.rescale_outside
+        if not (lo == hi == 0 or 0 <= lo < 1 < hi):
+            raise ValueError(f"rescale_outside={self.rescale_outside} must be [0, 0] or 0 <= low < 1 < high")
         if self.idle_ttl_s > self.max_idle_ttl_s:
             raise ValueError(f"idle_ttl_s={self.idle_ttl_s} exceeds max_idle_ttl_s={self.max_idle_ttl_s}")
         return self

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from parco.core.metrics import principal_size
 from parco.model.data.actions import ActionKind
 from parco.model.data.dataset import BandDataset
 from parco.model.data.observe import MaskingConfig, mask_augment
@@ -90,6 +91,20 @@ def camera_visible_share(
     idx = vi[inside] * cam.width + ui[inside]
     seen[inside] = np.abs(zbuf[idx] - z[inside]) < tol
     return float(seen.mean())
+
+
+def mean_band_size(root: str | Path, split: str | None = "val", every: int = 4) -> float:
+    """The mean size (m) of a dataset's bands: ``principal_size`` of each true surface (world metres) of
+    every ``every``-th frame (frames every-1, 2 every-1, ...: the ends of the served evaluation's
+    windows), over the ``split``'s sequences (None: all). What a bundle records as ``band_size_m``."""
+    data = BandDataset(root)
+    seqs = data.sequences if split is None else data.split(split)
+    sizes = [
+        principal_size(data.frame.to_world(s.surface(t)[0])) for s in seqs for t in range(every - 1, len(s), every)
+    ]
+    if not sizes:
+        raise ValueError(f"{root}: no frames to measure in split {split!r}")
+    return float(np.mean(sizes))
 
 
 def dataset_stats(root: str | Path, resolution: int = 128, every: int = 20, workers: int = 2) -> dict:

@@ -35,6 +35,7 @@ from parco.core.layer import surface_variation
 from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
 from parco.core.mesh import FORMATS, Mesh
 from parco.core.meshing import MeshingStats, dense_grid, mesh_sdf
+from parco.core.metrics import principal_size
 from parco.core.sampling import cap, fixed_count, split_count
 from parco.core.topology import TopologyFacts
 from parco.service.engine import cancel, siren
@@ -53,6 +54,7 @@ from parco.service.engine.errors import (
     TooManyPointsError,
 )
 from parco.service.engine.refine import RefineConfig, refine_path
+from parco.service.engine.rescale import RescaleConfig, scaled_points
 from parco.service.engine.timing import Timings
 from parco.service.engine.views import beyond_cube, view_rotations
 
@@ -154,6 +156,9 @@ class EngineConfig:
     with the lowest median residual at the newest frame is served (``served_field``); 1: the window as
     sent, alone. Each view costs one encoding of the window and one refinement (and its guard); 5 was
     chosen over 3 on ``data/select`` (CD 6.97 -> 6.70 mm) for about 1.3-1.5x the end-to-end time."""
+    rescale: RescaleConfig = RescaleConfig()
+    """Test-time rescaling (``rescale.py``): a window whose served surface is far larger or smaller than
+    the bundle's trained bands (``Manifest.band_size_m``) is served again scaled into their sizes."""
     choose_on_fit: bool = False
     """Where the refinement fitted the window's points (a sparse newest frame: ``WindowFit``), rank the
     views by their median |SDF| at those points instead of at the newest frame's (a few dozen points
@@ -249,6 +254,9 @@ class Residual:
     """How many frames' points the refinement fitted: 1 (the newest frame), the window's when the
     newest had fewer than ``RefineConfig.window_below`` points (``WindowFit``); 0 when nothing was
     refined (no refinement, or one the guard reverted)."""
+    scale: float = 1.0
+    """The scale s the window was served at (``EngineConfig.rescale``): 1 as sent; above 1 the network saw
+    it s times smaller (a band larger than the trained ones), below 1 larger."""
     held_out_median_mm: float | None = None
     """Median |SDF| at the newest frame's held-out points (``PreparedFrame.held_out``), which the
     refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
@@ -273,6 +281,7 @@ class Residual:
         d["blend"] = self.blend
         d["views"] = self.views
         d["refine_frames"] = self.refine_frames
+        d["scale"] = round(self.scale, 4)
         return d
 
 
@@ -398,6 +407,13 @@ class SDFField:
         self.guard_topology: tuple[int, int] | None = None
         """(genus, components) of the served parameters' surface at the guard's resolution, as the guard
         measured it; None where no guard ran (no refinement, or ``guard_resolution`` 0)."""
+        self.scale = 1.0
+        """The scale the window was served at (``ScaledField``; 1: as sent)."""
+
+    @property
+    def blended(self) -> int:
+        """How many views the field averages (``BlendedField``; 1: one view)."""
+        return 1
 
     def refine_to(
         self, frame: PreparedFrame, timings: Timings | None = None, fit: WindowFit | None = None
@@ -606,6 +622,11 @@ class BlendedField(SDFField):
         self.refinement, self.refine_steps = first.refinement, first.refine_steps
         self.refine_frames = first.refine_frames
         self.guard_topology = first.guard_topology
+        self.scale = 1.0
+
+    @property
+    def blended(self) -> int:
+        return len(self.members)
 
     @property
     def views(self) -> tuple[int, ...]:
@@ -639,6 +660,62 @@ class BlendedField(SDFField):
         return _level_set_topology(self.sdf_local, self.engine, resolution)
 
 
+class ScaledField(SDFField):
+    """A field served for the window scaled by 1/s (``rescale.py``), answering in the window's own
+    frame: f(x) = s g(x / s), exact for a signed distance. Where x / s leaves the domain the network
+    was trained on (s < 1), the value is at least s times the distance to that domain, g taken at its
+    nearest point (as a turned view's: no surface is invented there). The facts (view, blend,
+    refinement, guard topology) are the inner field's; the feed-forward residual is in the window's mm.
+    Evaluation only: its inner field was refined before."""
+
+    def __init__(self, inner: SDFField, scale: float):
+        if not scale > 0:
+            raise ValueError(f"scale must be > 0, got {scale}")
+        self.inner, self.scale = inner, float(scale)
+        self.engine, self.center, self.rotation, self.view = inner.engine, inner.center, None, inner.view
+        ff = inner.feedforward_residual_mm
+        self.feedforward_residual_mm = None if ff is None else ff * self.scale
+        self.refinement, self.refine_steps = inner.refinement, inner.refine_steps
+        self.refine_frames = inner.refine_frames
+        self.guard_topology = inner.guard_topology
+
+    @property
+    def blended(self) -> int:
+        return self.inner.blended
+
+    def refine_to(
+        self, frame: PreparedFrame, timings: Timings | None = None, fit: WindowFit | None = None
+    ) -> SDFField:
+        return self  # its inner field was refined, at its own scale
+
+    def sdf_local(self, points: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        s, h = np.float32(self.scale), self.engine.frame.half_extent
+        y = x / s
+        d = beyond_cube(y, h)[1]
+        out = d > 0
+        f = self.inner.sdf(np.clip(y, -h, h) if out.any() else y) * s
+        if out.any():
+            f[out] = np.maximum(f[out], d[out] * s)
+        return f
+
+    def sdf_and_grad_local(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """f (Q,) and its gradient (Q, 3): d/dx [s g(x / s)] = g'(x / s), beyond the domain the
+        distance's."""
+        x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        s, h = np.float32(self.scale), self.engine.frame.half_extent
+        y = x / s
+        excess, d = beyond_cube(y, h)
+        f, g = self.inner.sdf_and_grad(np.clip(y, -h, h))
+        f = f * s
+        g[excess > 0] = 0.0  # the clamped coordinates do not move g
+        box = (d > 0) & (d * s > f)
+        if box.any():
+            f[box] = d[box] * s
+            g[box] = (np.sign(y[box]) * excess[box] / d[box, None]).astype(np.float32)
+        return f, np.ascontiguousarray(g, np.float32)
+
+
 class Engine:
     """Loads a bundle once; then encodes frames, aggregates windows and meshes their surfaces.
 
@@ -658,6 +735,8 @@ class Engine:
         self.anchor_mode = str(getattr(self.manifest, "anchor", "fixed"))
         """"observed_median": windows are centred on their newest cloud (``observation_anchor``)."""
         self.min_points = max(int(cfg.min_points), int(self.manifest.neighbours))
+        self.band_size_m = float(getattr(self.manifest, "band_size_m", 0.0) or 0.0)
+        """The mean size of the bundle's trained bands (``Manifest.band_size_m``; 0: not known)."""
         self.max_points = int(cfg.max_points)
         self.pool = siren.BlockPool(cfg.workers or None)
         self.sessions = {
@@ -865,9 +944,10 @@ class Engine:
             feedforward_median_mm=sdf_field.feedforward_residual_mm,
             refinement=sdf_field.refinement,
             view=sdf_field.view,
-            blend=len(sdf_field.members) if isinstance(sdf_field, BlendedField) else 1,
+            blend=sdf_field.blended,
             views=int(views),
             refine_frames=sdf_field.refine_frames,
+            scale=sdf_field.scale,
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -960,6 +1040,64 @@ class Engine:
         return Quality(v, min(d.blend if b is None else b, v))
 
     def served_field(
+        self,
+        frames: Sequence[PreparedFrame],
+        codes: Sequence[np.ndarray | None] | None = None,
+        timings: Timings | None = None,
+        quality: Quality | None = None,
+        refined: dict[int, tuple[SDFField, Residual | None]] | None = None,
+    ) -> SDFField:
+        """The field the engine serves for a prepared window (``_served_views``), and with rescaling
+        (``EngineConfig.rescale``) the same window served again scaled by 1/s when the first surface's
+        size leaves the gate (a ``ScaledField``; stage ``rescale`` measures the size). ``codes`` and
+        ``refined`` cache the window as sent; a rescaled window is encoded afresh."""
+        t = Timings() if timings is None else timings
+        served = self._served_views(frames, codes, t, quality, refined)
+        if not self.rescales:
+            return served
+        with t.stage("rescale"):
+            s = self.rescale_scale(served)
+            scaled = self.rescaled_window(frames, s) if s != 1.0 else None
+        if scaled is None:
+            return served
+        return ScaledField(self._served_views(scaled, None, t, quality, None), s)
+
+    @property
+    def rescales(self) -> bool:
+        """Whether windows may be rescaled: the gate is set and the bundle knows its bands' size."""
+        return self.cfg.rescale.enabled and self.band_size_m > 0
+
+    def rescale_scale(self, served: SDFField) -> float:
+        """The scale a window whose field is ``served`` is served at (``RescaleConfig.scale_for``): its
+        surface's size at the gate's resolution over the bundle's ``band_size_m``; 1 when rescaling is
+        off or the bundle does not know its bands' size."""
+        cfg = self.cfg.rescale
+        if not self.rescales:
+            return 1.0
+        mesh, _ = mesh_sdf(served.sdf, self.frame, cfg.resolution, chunk=self.cfg.chunk)
+        size = principal_size(mesh.vertices) * self.frame.scale if not mesh.is_empty else float("nan")
+        return cfg.scale_for(size / self.band_size_m)
+
+    def rescaled_window(self, frames: Sequence[PreparedFrame], scale: float) -> list[PreparedFrame] | None:
+        """A prepared window as the window scaled by 1/``scale`` about its anchor shows it: each frame's
+        distinct kept points divided by ``scale``, those that leave the domain dropped, then brought to the
+        trained count as ``prepare`` does (its held-out points too). Frames left with too few points
+        leave the window (the oldest first: a window keeps its newest frames); None when the newest does."""
+        h = self.frame.half_extent
+        out: list[PreparedFrame] = []
+        for f in frames:
+            y = scaled_points(np.unique(f.kept_points, axis=0), scale, h)
+            if len(y) < self.min_points:
+                out = []  # a gap: only the frames after it stay, as a stream keeps its newest
+                continue
+            x, rest = split_count(y, self.points_per_frame, np.random.default_rng(self.cfg.seed))
+            if len(rest) > self.points_per_frame:
+                rest = fixed_count(rest, self.points_per_frame, np.random.default_rng(self.cfg.seed + 1))
+            held = np.ascontiguousarray(rest, np.float32) if len(rest) else None
+            out.append(replace(f, points=np.ascontiguousarray(x, np.float32), n_inside=len(y), held_out=held))
+        return out or None
+
+    def _served_views(
         self,
         frames: Sequence[PreparedFrame],
         codes: Sequence[np.ndarray | None] | None = None,

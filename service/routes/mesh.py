@@ -52,6 +52,9 @@ OBSERVATION_HEADERS = {
     "Parco-Refine-Frames": "How many frames' points the refinement fitted: 1 (the newest frame), more when "
     "the newest had fewer than the server's refine_window_below points and the window's older frames lent "
     "theirs; 0 when nothing was refined.",
+    "Parco-Scale": "The scale s the window was served at: 1 as sent; above 1 the band's first surface was "
+    "far larger than the model's trained bands (the server's rescale_outside) and the network saw the "
+    "window s times smaller, below 1 larger; the surface is in the window's own metres either way.",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "
@@ -78,6 +81,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         headers["Parco-Blend"] = str(int(residual.blend))
         headers["Parco-Views"] = str(int(residual.views))
         headers["Parco-Refine-Frames"] = str(int(residual.refine_frames))
+        headers["Parco-Scale"] = f"{residual.scale:g}"
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers

@@ -148,7 +148,9 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
             assert page.text_content("#fact-mesh-ms").endswith(" ms")
             frames = int(mesh.headers["parco-refine-frames"])
             refinement = mesh.headers["parco-refinement"]
-            shown = refinement if frames == 0 else f"{refinement} ({frames} frame{'' if frames == 1 else 's'})"
+            shown = (
+                refinement if frames == 0 else f"{refinement} ({frames} frame{'' if frames == 1 else 's'})"
+            )
             assert page.text_content("#fact-refinement") == shown
             assert page.text_content("#fact-residual").endswith(" mm")
             variation = mesh.headers["parco-observation-surface-variation"]

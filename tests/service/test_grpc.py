@@ -163,13 +163,15 @@ def test_unary_calls_answer_as_http_does_on_the_same_session(grpc_client, http_c
     assert all(getattr(facts, k) == getattr(http_facts, k) for k in same)
     assert facts.frame_idx == 14 and facts.center == pytest.approx(http_facts.center)
     assert facts.residual_median_mm == pytest.approx(http_facts.residual_median_mm, abs=1e-3)
-    assert (facts.fits, facts.view, facts.blend, facts.refinement, facts.refine_frames) == (
+    assert (facts.fits, facts.view, facts.blend, facts.refinement, facts.refine_frames, facts.scale) == (
         http_facts.fits,
         http_facts.view,
         http_facts.blend,
         http_facts.refinement,
         http_facts.refine_frames,
+        http_facts.scale,
     )
+    assert http_facts.scale == 1.0
     assert http_facts.refine_frames == (0 if http_facts.refinement in ("off", "reverted") else 1)
     assert http_facts.blend == 1  # the test server's setting: the served view alone
     assert http_facts.surface_variation is not None  # the newest cloud's: a band's surface

@@ -224,6 +224,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
             assert r.headers["parco-view"] == "0" and info.view == 0  # one view: the window as sent
             assert float(r.headers["parco-observation-surface-variation"]) == info.surface_variation
             assert int(r.headers["parco-refine-frames"]) == info.refine_frames == expected.refine_frames
+            assert r.headers["parco-scale"] == "1" and info.scale == 1.0  # no rescaling by default
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
@@ -241,6 +242,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "blend": 1,
                 "views": 1,
                 "refine_frames": expected.refine_frames,
+                "scale": 1.0,
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)

@@ -91,7 +91,17 @@ def test_the_viewer_page_loads_only_vendored_modules_from_this_server(server):
 
 def test_the_viewer_page_has_the_facts_panel(server):
     page = httpx.get(f"{server.url}/viewer", params={"session": "x"}).text
-    for fact in ("frame", "genus", "components", "watertight", "residual", "variation", "fit", "refinement", "mesh-ms"):
+    for fact in (
+        "frame",
+        "genus",
+        "components",
+        "watertight",
+        "residual",
+        "variation",
+        "fit",
+        "refinement",
+        "mesh-ms",
+    ):
         assert f'id="fact-{fact}"' in page
     assert 'id="status"' in page and 'id="canvas"' in page
 
