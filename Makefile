@@ -43,7 +43,8 @@ data: $(VENV)/.serve-stamp
 
 # Format v2: the broad training set (320 + 8 held-out episodes x 32 frames; the step-12,500 model trained
 # on episodes 0-151 of a 160-episode run of the same seeds, its fine-tune on all 320) and the two test
-# suites, from seeds the training set never uses. Each is resumable: run it again after an interruption.
+# suites, and the two selection sets (in-distribution and shifted), from seeds the training set never uses.
+# Each is resumable: run it again after an interruption.
 data-broad: $(VENV)/.serve-stamp
 	$(BIN)/parco data generate --scene broad --sequences 328 --val-sequences 8 --frames 32 --seed 100 \
 		--surface-points 2048 --camera all --store-points 2048 --chunk 32 --out data/broad
@@ -53,6 +54,8 @@ data-broad: $(VENV)/.serve-stamp
 		--surface-points 8192 --camera all --chunk 12 --out data/suite_shifted
 	$(BIN)/parco data generate --scene broad --sequences 49 --val-sequences 48 --frames 12 --seed 400 \
 		--surface-points 8192 --camera all --chunk 12 --out data/select
+	$(BIN)/parco data generate --scene shifted --sequences 49 --val-sequences 48 --frames 12 --seed 500 \
+		--surface-points 8192 --camera all --chunk 12 --out data/select_shifted
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png

@@ -186,7 +186,8 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     scales = [float(v) for v in a.scales.split(",")]
     out = Path(a.out)
-    inner = EngineBackend(a.bundle)
+    # the network as sent at each scale: the report weighs the scales itself
+    inner = EngineBackend(a.bundle, rescale_outside=(0.0, 0.0))
     cfg = ServedEvalConfig(observations=("camera",), negatives=False, max_windows=a.windows, stride=a.stride)
     for s in scales:
         t0 = time.perf_counter()

@@ -6,7 +6,8 @@ The old bundle runs without refinement by default (as it was served), the new on
 engine's default refinement; ``--old-refine-steps N`` gives the old one the engine's refinement (its
 guard and fallbacks too) with N steps, so ``--old-refine-steps 40`` serves both as the engine does;
 ``--old-window-below N`` gives the old one that ``RefineConfig.window_below`` (0: a sparse newest frame
-refined on its own points, as before; default the engine's), so one bundle against itself times that.
+refined on its own points, as before; default the engine's), so one bundle against itself times that;
+``--old-rescale-outside LOW HIGH`` likewise its ``RescaleConfig.outside`` (``0 0``: never rescaled).
 Both engines get the same windows (the suite's depth-camera clouds), timed in alternation so that
 the machine's load hits both alike; the best of ``--repeats`` is kept per window. Reported per
 bundle: the median over windows of mesh extraction at 128 on its field (the same work whatever the
@@ -36,12 +37,16 @@ def compare(
     old_refine: int,
     resolution: int = 128,
     old_window_below: int | None = None,
+    old_rescale_outside: tuple[float, float] | None = None,
 ) -> dict:
     """Median seconds per bundle of mesh extraction and of end to end at ``resolution``, and new / old."""
     refine = dataclasses.replace(EngineConfig.refine, steps=old_refine)
     if old_window_below is not None:
         refine = dataclasses.replace(refine, window_below=old_window_below)
-    old_cfg = EngineConfig(refine=refine)
+    rescale = EngineConfig.rescale
+    if old_rescale_outside is not None:
+        rescale = dataclasses.replace(rescale, outside=tuple(float(v) for v in old_rescale_outside))
+    old_cfg = EngineConfig(refine=refine, rescale=rescale)
     engines = {"old": Engine.load(old, old_cfg), "new": Engine.load(new, EngineConfig())}
     seqs = BandDataset(data).split("val")[:windows]
     times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
@@ -62,6 +67,7 @@ def compare(
         | {
             "refine_steps": engines[name].cfg.refine.steps,
             "window_below": engines[name].cfg.refine.window_below,
+            "rescale_outside": list(engines[name].cfg.rescale.outside),
         }
         for name, t in times.items()
     }
@@ -84,10 +90,26 @@ def main() -> None:
     p.add_argument(
         "--old-window-below", type=int, default=None, help="the old one's refine window_below (the engine's)"
     )
+    p.add_argument(
+        "--old-rescale-outside",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="the old one's rescaling gate (0 0: never; default the engine's)",
+    )
     p.add_argument("--out", default=None)
     a = p.parse_args()
     r = compare(
-        a.old, a.new, a.data, a.windows, a.repeats, a.old_refine_steps, a.resolution, a.old_window_below
+        a.old,
+        a.new,
+        a.data,
+        a.windows,
+        a.repeats,
+        a.old_refine_steps,
+        a.resolution,
+        a.old_window_below,
+        a.old_rescale_outside,
     )
     r["data"] = a.data
     print(json.dumps(r, indent=2))

@@ -88,6 +88,8 @@ class Served:
     """How many test-time views the served surface averages (1: the served view alone)."""
     scale: float | None = None
     """The scale the window was served at (``EngineConfig.rescale``; 1: as sent; None: not reported)."""
+    size_ratio: float | None = None
+    """The gate's measured size over the trained one (in-process with rescaling on; else None)."""
 
 
 class Refused(Exception):
@@ -201,6 +203,7 @@ class EngineBackend:
             r.surface_variation,
             r.blend,
             r.scale,
+            r.size_ratio,
         )
 
 
@@ -359,6 +362,7 @@ def evaluate_served(
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
                 row.update(refinement=None, view=None, surface_variation=None, blend=None, scale=None)
+                row.update(size_ratio=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -377,6 +381,7 @@ def evaluate_served(
                     surface_variation=served.surface_variation,
                     blend=served.blend,
                     scale=served.scale,
+                    size_ratio=None if served.size_ratio is None else round(served.size_ratio, 4),
                 )
             per.append(row)
             if w in to_plot:

@@ -79,10 +79,14 @@ def fscore(a: np.ndarray, b: np.ndarray, threshold: float, return_parts: bool = 
 
 
 def principal_size(points: np.ndarray) -> float:
-    """A point set's size: the standard deviation of its points along their principal axis (units of
-    the input; NaN below 4 points). For a band's surface it grows with the band's size and with how far
-    it is stretched, whatever its pose."""
+    """A point set's in-plane size: the geometric mean of the standard deviations of its points along
+    their two principal axes (units of the input; NaN below 4 points), whatever its pose. For a band's
+    surface it grows with the band's size and hardly with stretching, which lengthens one axis and
+    shortens the other: on the true surfaces of ``data/select``, per unit of band scale, 0.055 for the
+    elongated bands against 0.056-0.057 for bent and settled ones (the principal axis alone: 0.070
+    against 0.058); a twist folds the band and lowers it (0.050)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) < 4:
         return float("nan")
-    return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(p.T))[-1], 0.0)))
+    ev = np.maximum(np.linalg.eigvalsh(np.cov(p.T)), 0.0)  # ascending
+    return float(np.sqrt(np.sqrt(ev[-1] * ev[-2])))

@@ -257,6 +257,9 @@ class Residual:
     scale: float = 1.0
     """The scale s the window was served at (``EngineConfig.rescale``): 1 as sent; above 1 the network saw
     it s times smaller (a band larger than the trained ones), below 1 larger."""
+    size_ratio: float | None = None
+    """The served surface's size over the bundle's trained one that the gate measured (``Engine.size_ratio``;
+    None with rescaling off). Evaluation reads it; responses carry ``scale``."""
     held_out_median_mm: float | None = None
     """Median |SDF| at the newest frame's held-out points (``PreparedFrame.held_out``), which the
     refinement did not fit to; ``fits`` needs these within the alarms too. None without such points."""
@@ -370,6 +373,10 @@ def _level_set_topology(sdf_fn: Any, engine: Engine, resolution: int) -> tuple[i
 
 class SDFField:
     """One window's signed distance function; model units in, model units out."""
+
+    size_ratio: float | None = None
+    """Its surface's size over the bundle's trained one, as the rescaling gate measured it
+    (``Engine.served_field``); None where no gate ran."""
 
     def __init__(
         self,
@@ -948,6 +955,7 @@ class Engine:
             views=int(views),
             refine_frames=sdf_field.refine_frames,
             scale=sdf_field.scale,
+            size_ratio=sdf_field.size_ratio,
         )
 
     # ---- codes -------------------------------------------------------------------------------------
@@ -1056,27 +1064,36 @@ class Engine:
         if not self.rescales:
             return served
         with t.stage("rescale"):
-            s = self.rescale_scale(served)
+            ratio = self.size_ratio(served)
+            s = self.cfg.rescale.scale_for(ratio)
             scaled = self.rescaled_window(frames, s) if s != 1.0 else None
+        served.size_ratio = ratio
         if scaled is None:
             return served
-        return ScaledField(self._served_views(scaled, None, t, quality, None), s)
+        field = ScaledField(self._served_views(scaled, None, t, quality, None), s)
+        field.size_ratio = ratio
+        return field
 
     @property
     def rescales(self) -> bool:
         """Whether windows may be rescaled: the gate is set and the bundle knows its bands' size."""
         return self.cfg.rescale.enabled and self.band_size_m > 0
 
+    def size_ratio(self, served: SDFField) -> float:
+        """The size of ``served``'s surface at the gate's resolution (``core.metrics.principal_size``)
+        over the bundle's ``band_size_m``: what ``RescaleConfig.scale_for`` gates on (NaN for an empty
+        surface, or a bundle that does not know its bands' size)."""
+        if self.band_size_m <= 0:
+            return float("nan")
+        mesh, _ = mesh_sdf(served.sdf, self.frame, self.cfg.rescale.resolution, chunk=self.cfg.chunk)
+        if mesh.is_empty:
+            return float("nan")
+        return principal_size(mesh.vertices) * self.frame.scale / self.band_size_m
+
     def rescale_scale(self, served: SDFField) -> float:
-        """The scale a window whose field is ``served`` is served at (``RescaleConfig.scale_for``): its
-        surface's size at the gate's resolution over the bundle's ``band_size_m``; 1 when rescaling is
-        off or the bundle does not know its bands' size."""
-        cfg = self.cfg.rescale
-        if not self.rescales:
-            return 1.0
-        mesh, _ = mesh_sdf(served.sdf, self.frame, cfg.resolution, chunk=self.cfg.chunk)
-        size = principal_size(mesh.vertices) * self.frame.scale if not mesh.is_empty else float("nan")
-        return cfg.scale_for(size / self.band_size_m)
+        """The scale a window whose field is ``served`` is served at (``RescaleConfig.scale_for`` of its
+        ``size_ratio``); 1 when rescaling is off or the bundle does not know its bands' size."""
+        return self.cfg.rescale.scale_for(self.size_ratio(served)) if self.rescales else 1.0
 
     def rescaled_window(self, frames: Sequence[PreparedFrame], scale: float) -> list[PreparedFrame] | None:
         """A prepared window as the window scaled by 1/``scale`` about its anchor shows it: each frame's

@@ -1,18 +1,23 @@
-"""Test-time rescaling: a band far larger or smaller than the trained ones, seen at the trained size.
+"""Test-time rescaling: a band larger than the trained ones, shown to the network at a trained size.
 
-The served network reconstructs a band outside the sizes it was trained on as one nearer their size:
-on the camera views of a shifted validation set (``data/select_shifted``, bands 0.7-0.8x and 1.2-1.3x
-the rest size) its surfaces of the large bands were 5 % too small and of the small ones 5 % too large
-(``python -m parco.bench.band_size``). Serving the window scaled by 1/s, a band s times smaller, and
-the surface scaled back by s is exact for a signed distance (``ScaledField``: f(x) = s g(x / s)), so a
-large band can be shown to the network at the size it knows.
+The served network reconstructs a band outside the sizes it was trained on (band scale 0.8-1.2) as one
+nearer their size. Serving the window scaled by 1/s (a band s times smaller) and the surface scaled
+back by s is exact for a signed distance (``ScaledField``: f(x) = s g(x / s)), so a large band can be
+shown to the network at a size it knows.
 
-The engine serves every window as sent first, then measures the served surface's size: the standard
-deviation of its vertices along their principal axis at ``resolution`` (``core.metrics.principal_size``),
-against the bundle's ``band_size_m`` (the mean of that size over its training distribution's true
-surfaces). When the ratio leaves ``outside``, the window is served again at the matching scale of ``by``
-and that field is served instead (``Engine.served_field``). The ratio also grows with stretching, so the
-gate is wide: within it the network's own size is kept.
+The engine serves every window as sent first, then measures the served surface's size at
+``resolution``: its in-plane size (``core.metrics.principal_size``, the geometric mean of the
+standard deviations along its two principal axes, which stretching hardly moves) over the bundle's
+``band_size_m`` (the mean of that size over its training distribution's true surfaces). When the
+ratio leaves ``outside``, the window is served again at the matching scale of ``by`` and that field is
+served instead (``Engine.served_field``; ``Residual.scale``, ``Residual.size_ratio``).
+
+The default, larger bands only above 1.125, was chosen on the camera windows of ``data/select`` (the
+training distribution) and ``data/select_shifted`` (bands 0.7-0.8x and 1.2-1.3x, tilts 45-75
+degrees), 144 each, before either test suite was scored with it: the lowest threshold of 1.1-1.3
+at which neither set lost TSR or CD (``python -m parco.bench.rescale_gate``; README). An earlier gate
+on the principal axis alone rescaled stretched bands of the trained sizes too and cost
+``data/select`` TSR 0.826 -> 0.785; showing small bands larger (s = 0.8) did not help them.
 """
 
 from __future__ import annotations
@@ -26,9 +31,10 @@ import numpy as np
 class RescaleConfig:
     """When a window is served rescaled, and by how much."""
 
-    outside: tuple[float, float] = (0.0, 0.0)
+    outside: tuple[float, float] = (0.0, 1.125)
     """(low, high): a served surface whose size over the bundle's ``band_size_m`` is below low or above
-    high is served again rescaled; (0, 0): never."""
+    high is served again rescaled; (0, 0): never. The default rescales larger bands only (chosen on
+    ``data/select`` and ``data/select_shifted``; the module's docstring)."""
     by: tuple[float, float] = (0.8, 1.25)
     """The scale s for a surface below ``outside``'s low (s < 1: the band shown larger) and above its
     high (s > 1: shown smaller)."""

@@ -152,6 +152,10 @@ def test_the_viewer_shows_the_band_and_follows_the_session(bundled_server, band_
                 refinement if frames == 0 else f"{refinement} ({frames} frame{'' if frames == 1 else 's'})"
             )
             assert page.text_content("#fact-refinement") == shown
+            scale = mesh.headers["parco-scale"]
+            s = float(scale)
+            side = "as sent" if s == 1 else ("shown smaller" if s > 1 else "shown larger")
+            assert page.text_content("#fact-scale") == f"{scale} ({side})"
             assert page.text_content("#fact-residual").endswith(" mm")
             variation = mesh.headers["parco-observation-surface-variation"]
             assert page.text_content("#fact-variation") == variation

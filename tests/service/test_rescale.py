@@ -32,7 +32,12 @@ def engines(service_bundle):
 
 def test_the_gate_keeps_the_trained_sizes_and_rescales_beyond_them():
     assert [ON.scale_for(r) for r in (1.0, 0.71, 1.29, 1.31, 0.69, float("nan"))] == [1, 1, 1, 1.25, 0.8, 1]
-    assert not RescaleConfig().enabled and RescaleConfig().scale_for(5.0) == 1.0  # off by default
+    above = RescaleConfig(outside=(0.0, 1.2))  # larger bands only
+    assert [above.scale_for(r) for r in (0.01, 1.0, 1.19, 1.21)] == [1, 1, 1, 1.25]
+    default = RescaleConfig()  # larger bands only
+    assert default.enabled and [default.scale_for(r) for r in (0.01, 1.12, 1.13)] == [1, 1, 1.25]
+    off = RescaleConfig(outside=(0.0, 0.0))
+    assert not off.enabled and off.scale_for(5.0) == 1.0
     for bad in ({"outside": (1.1, 1.3)}, {"outside": (0.7, 0.9)}, {"by": (1.1, 1.25)}, {"by": (0.8, 0.9)}):
         with pytest.raises(ValueError):
             RescaleConfig(**{"outside": (0.7, 1.3), **bad})
@@ -40,9 +45,10 @@ def test_the_gate_keeps_the_trained_sizes_and_rescales_beyond_them():
     np.testing.assert_allclose(scaled_points(pts, 2.0, 1.6), pts / 2)
     np.testing.assert_allclose(scaled_points(pts, 0.8, 1.6), pts[:1] / 0.8)  # 1.875 leaves the cube
     assert scaled_points(None, 2.0, 1.6) is None
-    assert principal_size(np.array([[-1.0, 0, 0], [1, 0, 0], [-1, 0, 0], [1, 0, 0]])) == pytest.approx(
-        np.sqrt(4 / 3)
-    )
+    square = np.array([[-1.0, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0]])  # sd sqrt(2/3) along x and y
+    assert principal_size(square) == pytest.approx(np.sqrt(2 / 3))
+    assert principal_size(square * [2.0, 0.5, 1.0]) == pytest.approx(np.sqrt(2 / 3))  # stretched: the same
+    assert principal_size(square * 1.25) == pytest.approx(1.25 * np.sqrt(2 / 3))
     assert np.isnan(principal_size(np.zeros((3, 3))))
 
 
@@ -80,7 +86,8 @@ def test_a_band_far_from_the_trained_sizes_is_served_rescaled(engines, band_clou
     frames = off.prepare_window(clouds)
     h = on.frame.half_extent
     assert on.band_size_m == off.band_size_m == 0.0  # the test bundle does not know its bands' size
-    assert on.reconstruct(clouds, resolution=24).residual.scale == 1.0  # so nothing is rescaled
+    first = on.reconstruct(clouds, resolution=24).residual
+    assert first.scale == 1.0 and first.size_ratio is None  # so nothing is measured or rescaled
     surface = off.mesh(off.served_field(frames), resolution=ON.resolution)
     size = principal_size(surface.mesh.vertices)
     assert size > 0
@@ -92,6 +99,7 @@ def test_a_band_far_from_the_trained_sizes_is_served_rescaled(engines, band_clou
             on.band_size_m = band_size
             rec = on.reconstruct(clouds, resolution=24)
             assert rec.residual.scale == s and rec.residual.to_dict()["scale"] == s
+            assert rec.residual.size_ratio == pytest.approx(size / band_size, rel=0.02)  # what it gated on
             assert "rescale" in rec.timings
             # What was served: the window scaled by 1/s about its anchor, served, and answered back in
             # the window's own frame.

@@ -100,6 +100,7 @@ def test_the_viewer_page_has_the_facts_panel(server):
         "variation",
         "fit",
         "refinement",
+        "scale",
         "mesh-ms",
     ):
         assert f'id="fact-{fact}"' in page

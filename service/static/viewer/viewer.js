@@ -223,6 +223,14 @@ function refinementFact(refinement, frames) {
   return n > 0 ? `${refinement} (${n} frame${n === 1 ? '' : 's'})` : refinement;
 }
 
+// The scale the window was served at (Parco-Scale): "1 (as sent)"; above 1 the network saw the band
+// that many times smaller (larger than the trained bands), below 1 larger.
+function scaleFact(scale) {
+  if (scale === null) return '–';
+  const s = Number(scale);
+  return s === 1 ? '1 (as sent)' : `${scale} (${s > 1 ? 'shown smaller' : 'shown larger'})`;
+}
+
 function showFacts(h) {
   const mm = (v) => (v === null ? '–' : `${Number(v).toFixed(2)} mm`);
   const meshMs = serverTiming(h.get('Server-Timing'), 'mesh');
@@ -240,6 +248,7 @@ function showFacts(h) {
     blend: h.get('Parco-Blend'),
     refinement: h.get('Parco-Refinement'),
     refine_frames: h.get('Parco-Refine-Frames'),
+    scale: h.get('Parco-Scale'),
     empty: h.get('Parco-Empty') === 'true',
     mesh_ms: meshMs,
   };
@@ -254,6 +263,7 @@ function showFacts(h) {
   $('fact-fit').textContent = facts.fits === null ? '–' : (facts.fits === 'true' ? 'yes' : 'no');
   $('fact-views').textContent = facts.views === null ? '–' : `${facts.views} (${facts.blend ?? 1})`;
   $('fact-refinement').textContent = refinementFact(facts.refinement, facts.refine_frames);
+  $('fact-scale').textContent = scaleFact(facts.scale);
   $('fact-vertices').textContent = facts.vertices ?? '–';
   $('fact-mesh-ms').textContent = meshMs === null ? '–' : `${meshMs.toFixed(0)} ms`;
 }
