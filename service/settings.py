@@ -256,12 +256,12 @@ class Settings(BaseSettings):
     )
 
     rescale_outside: list[float] = Field(
-        [0.0, 1.125],
+        [0.0, 0.0],
         min_length=2,
         max_length=2,
         description="Test-time rescaling: a window whose served surface's size over the model's band_size_m "
         "is below the first or above the second is served again scaled into the trained bands' sizes "
-        "(Parco-Scale); 0,0: never. The default rescales larger bands only.",
+        "(Parco-Scale); 0,0: never (the default); 0,1.125: larger bands only.",
     )
 
     views: int = Field(

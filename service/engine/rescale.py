@@ -12,12 +12,17 @@ standard deviations along its two principal axes, which stretching hardly moves)
 ratio leaves ``outside``, the window is served again at the matching scale of ``by`` and that field is
 served instead (``Engine.served_field``; ``Residual.scale``, ``Residual.size_ratio``).
 
-The default, larger bands only above 1.125, was chosen on the camera windows of ``data/select`` (the
-training distribution) and ``data/select_shifted`` (bands 0.7-0.8x and 1.2-1.3x, tilts 45-75
-degrees), 144 each, before either test suite was scored with it: the lowest threshold of 1.1-1.3
-at which neither set lost TSR or CD (``python -m parco.bench.rescale_gate``; README). An earlier gate
-on the principal axis alone rescaled stretched bands of the trained sizes too and cost
-``data/select`` TSR 0.826 -> 0.785; showing small bands larger (s = 0.8) did not help them.
+It is off by default. The gate ``outside=(0, 1.125)`` (larger bands only) was chosen on the camera
+windows of ``data/select`` (the training distribution) and ``data/select_shifted`` (bands 0.7-0.8x and
+1.2-1.3x, tilts 45-75 degrees), 144 each: the lowest threshold of 1.1-1.3 at which neither set lost TSR
+or CD (``python -m parco.bench.rescale_gate``). Scored on the test suites afterwards, it took the
+shifted suite's camera views from TSR 0.841 to 0.855 and CD 9.64 to 8.15 mm (beyond the episodes'
+luck), but cost the in-distribution suite's CD 4.92 -> 5.55 mm (beyond it too): 0.58 mm of the 0.64
+is three episodes of bands 1.12-1.17x with thin tubes (tube scale 0.81-0.84), whose surfaces were
+1-8 mm worse shown 1.25 times smaller. So it is a setting for cells that see bands larger than the
+trained ones (``PARCO_RESCALE_OUTSIDE='[0, 1.125]'``), not the default. An earlier gate on the principal axis
+alone rescaled stretched bands of the trained sizes too and cost ``data/select`` TSR 0.826 -> 0.785;
+showing small bands larger (s = 0.8) did not help them.
 """
 
 from __future__ import annotations
@@ -31,10 +36,11 @@ import numpy as np
 class RescaleConfig:
     """When a window is served rescaled, and by how much."""
 
-    outside: tuple[float, float] = (0.0, 1.125)
+    outside: tuple[float, float] = (0.0, 0.0)
     """(low, high): a served surface whose size over the bundle's ``band_size_m`` is below low or above
-    high is served again rescaled; (0, 0): never. The default rescales larger bands only (chosen on
-    ``data/select`` and ``data/select_shifted``; the module's docstring)."""
+    high is served again rescaled; (0, 0): never, the default. ``(0, 1.125)`` rescales larger bands only:
+    chosen on ``data/select`` and ``data/select_shifted``, it cost the in-distribution suite CD (the
+    module's docstring)."""
     by: tuple[float, float] = (0.8, 1.25)
     """The scale s for a surface below ``outside``'s low (s < 1: the band shown larger) and above its
     high (s > 1: shown smaller)."""

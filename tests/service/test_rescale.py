@@ -34,10 +34,9 @@ def test_the_gate_keeps_the_trained_sizes_and_rescales_beyond_them():
     assert [ON.scale_for(r) for r in (1.0, 0.71, 1.29, 1.31, 0.69, float("nan"))] == [1, 1, 1, 1.25, 0.8, 1]
     above = RescaleConfig(outside=(0.0, 1.2))  # larger bands only
     assert [above.scale_for(r) for r in (0.01, 1.0, 1.19, 1.21)] == [1, 1, 1, 1.25]
-    default = RescaleConfig()  # larger bands only
-    assert default.enabled and [default.scale_for(r) for r in (0.01, 1.12, 1.13)] == [1, 1, 1.25]
-    off = RescaleConfig(outside=(0.0, 0.0))
-    assert not off.enabled and off.scale_for(5.0) == 1.0
+    assert not RescaleConfig().enabled and RescaleConfig().scale_for(5.0) == 1.0  # off by default
+    larger = RescaleConfig(outside=(0.0, 1.125))  # larger bands only
+    assert larger.enabled and [larger.scale_for(r) for r in (0.01, 1.12, 1.13)] == [1, 1, 1.25]
     for bad in ({"outside": (1.1, 1.3)}, {"outside": (0.7, 0.9)}, {"by": (1.1, 1.25)}, {"by": (0.8, 0.9)}):
         with pytest.raises(ValueError):
             RescaleConfig(**{"outside": (0.7, 1.3), **bad})
