@@ -8,7 +8,7 @@ mesh is scaled back by s and scored against the truth as usual (``served_eval``)
 rest size served at s = 1.25 is seen by the network as a rest-size band.
 
 Per scale it writes the served evaluation (``s<scale>/frames.csv``, ``summary.json``) and per window
-the served surface's size (the standard deviation of its vertices along their principal axis, m) and
+the served surface's size (``core.metrics.principal_size`` of its vertices, m) and
 residuals (``s<scale>/sizes.json``); ``report.json`` holds, per scale and per band-size bin, the CD,
 TSR, F-score and the served size against the truth's, and what three ways of picking the scale per
 window from the observations alone would give (the lowest median residual at the newest frame, the
@@ -89,7 +89,7 @@ class ScaledBackend:
 
 
 def truth_size(data: BandDataset, sequence: int, frame: int) -> float:
-    """The principal size (m) of a frame's complete true cloud."""
+    """The size (m, ``principal_size``) of a frame's complete true cloud."""
     seq = next(s for s in data.sequences if s.index == sequence)
     return principal_size(data.frame.to_world(seq.surface(frame)[0]))
 

@@ -7,7 +7,7 @@ a run gated at a low threshold t0 (``parco evaluate --rescale-outside 0 t0``) an
 run's row where the ratio exceeds T, the ungated one's elsewhere. This checks that premise (the rows
 served at scale 1 match the ungated run's to the last digit, else it refuses) and reports, per T, how
 many windows were rescaled, TSR, CD and F-score, and the paired difference against the ungated run
-with a 95 % interval over episodes (``served_eval.paired_difference``'s resampling).
+with a 95 % interval over episodes (``served_eval.paired_scores``).
 
     python -m parco.bench.rescale_gate results/v2/select/stage7_window512/frames.csv \
         results/v2/select/gate110/frames.csv --thresholds 1.1,1.125,1.15,1.2,1.25,1.3 \
@@ -24,7 +24,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from parco.bench.served_eval import read_rows
+from parco.bench.served_eval import paired_scores, read_rows
 
 
 def _num(row: dict[str, Any], field: str) -> float:
@@ -40,8 +40,6 @@ def _camera(path: str | Path) -> dict[tuple[int, int], dict[str, Any]]:
 
 def thresholds(base_csv: str | Path, gated_csv: str | Path, values: list[float]) -> dict[str, Any]:
     """Per threshold: the windows rescaled and the scores of the gate at it (see the module)."""
-    from parco.model.scoring import episode_interval, scores
-
     base, gated = _camera(base_csv), _camera(gated_csv)
     if base.keys() != gated.keys():
         raise ValueError("the two runs scored different windows")
@@ -56,18 +54,9 @@ def thresholds(base_csv: str | Path, gated_csv: str | Path, values: list[float])
         if above & as_sent:
             raise ValueError(f"threshold {t:g} is below the gated run's own: it served such windows as sent")
         pairs = [{"sequence": k[0], "a": base[k], "b": gated[k] if k in above else base[k]} for k in keys]
-
-        def diff(rows: list[dict[str, Any]], key: str) -> float:
-            return scores([r["b"] for r in rows])[key] - scores([r["a"] for r in rows])[key]
-
         entry: dict[str, Any] = {"rescaled": len(above)}
-        for key in ("tsr", "cd_mm_mean", "fscore_5mm"):
-            entry[key] = {
-                "ungated": scores([p["a"] for p in pairs])[key],
-                "gated": scores([p["b"] for p in pairs])[key],
-                "difference": diff(pairs, key),
-                "ci95": episode_interval(pairs, lambda rs, k=key: diff(rs, k)),
-            }
+        for key, v in paired_scores(pairs).items():
+            entry[key] = {"ungated": v["a"], "gated": v["b"], "difference": v["b_minus_a"], "ci95": v["ci95"]}
         out["thresholds"][f"{t:g}"] = entry
     return out
 

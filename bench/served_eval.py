@@ -165,7 +165,7 @@ class EngineBackend:
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""
-        if cfg.rescale.enabled and self.engine.band_size_m > 0:
+        if self.engine.rescales:
             lo, hi = cfg.rescale.outside
             shown += f", rescaled outside {lo:g}-{hi:g} of the trained size"
         self.label = f"engine:{bundle_dir} (refine steps {refine.steps}{guard}{shown})"
@@ -646,27 +646,34 @@ def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:
     """B minus A on the windows both scored (per observation kind): TSR, mean CD and F-score, each with
     a 95 % interval that resamples whole episodes, the two models' windows kept paired. Where the
     interval excludes 0 the difference is more than the episodes' luck."""
-    from parco.model.scoring import episode_interval, scores
-
     a = {(r["observation"], r["sequence"], r["frame"]): r for r in read_rows(a_csv)}
     b = {(r["observation"], r["sequence"], r["frame"]): r for r in read_rows(b_csv)}
     out: dict[str, Any] = {}
     for kind in sorted({k[0] for k in a} & {k[0] for k in b}):
         keys = sorted(k for k in a.keys() & b.keys() if k[0] == kind)
         pairs = [{"sequence": k[1], "a": a[k], "b": b[k]} for k in keys]
-
-        def diff(rows: list[dict[str, Any]], key: str) -> float:
-            return scores([r["b"] for r in rows])[key] - scores([r["a"] for r in rows])[key]
-
         out[kind] = {"windows": len(pairs), "episodes": len({p["sequence"] for p in pairs})}
-        for key in ("tsr", "cd_mm_mean", "fscore_5mm"):
-            out[kind][key] = {
-                "a": scores([p["a"] for p in pairs])[key],
-                "b": scores([p["b"] for p in pairs])[key],
-                "b_minus_a": diff(pairs, key),
-                "ci95": episode_interval(pairs, lambda rs, k=key: diff(rs, k)),
-            }
+        out[kind].update(paired_scores(pairs))
     return out
+
+
+def paired_scores(pairs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Paired windows ({"sequence", "a": row, "b": row}) -> per score (TSR, mean CD, F-score) A's, B's,
+    B minus A and its 95 % interval resampling whole episodes."""
+    from parco.model.scoring import episode_interval, scores
+
+    def diff(rows: list[dict[str, Any]], key: str) -> float:
+        return scores([r["b"] for r in rows])[key] - scores([r["a"] for r in rows])[key]
+
+    return {
+        key: {
+            "a": scores([p["a"] for p in pairs])[key],
+            "b": scores([p["b"] for p in pairs])[key],
+            "b_minus_a": diff(pairs, key),
+            "ci95": episode_interval(pairs, lambda rs, k=key: diff(rs, k)),
+        }
+        for key in ("tsr", "cd_mm_mean", "fscore_5mm")
+    }
 
 
 USAGE = """usage: python -m parco.bench.served_eval chart ROOT OUT.png

@@ -14,6 +14,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from parco.service.engine import BACKENDS, MAX_POINTS, MAX_RESOLUTION, MIN_POINTS, MIN_RESOLUTION
 from parco.service.engine.bundle import DEFAULT_MODEL_DIR
+from parco.service.engine.rescale import RescaleConfig
 
 MIN_IDLE_TTL_S = 1.0
 """The shortest idle time-to-live of a session (a shorter one would end before its first frame)."""
@@ -322,9 +323,10 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"refine_fallback_steps={self.refine_fallback_steps} must be positive step counts"
             )
-        lo, hi = self.rescale_outside
-        if not (lo == hi == 0 or 0 <= lo < 1 < hi):
-            raise ValueError(f"rescale_outside={self.rescale_outside} must be [0, 0] or 0 <= low < 1 < high")
+        try:
+            RescaleConfig(outside=tuple(self.rescale_outside))
+        except ValueError as e:
+            raise ValueError(f"rescale_outside={self.rescale_outside}: {e}") from e
         if self.idle_ttl_s > self.max_idle_ttl_s:
             raise ValueError(f"idle_ttl_s={self.idle_ttl_s} exceeds max_idle_ttl_s={self.max_idle_ttl_s}")
         return self

@@ -882,17 +882,20 @@ class Engine:
                 f"{h:.3f} m around {np.round(c, 4).tolist()} m); at least {self.min_points} are needed. "
                 "Are the coordinates meters in the table frame, and is the centre right?"
             )
+        x, held = self._model_input(x[inside] if n_inside < len(x) else x)
+        return PreparedFrame(
+            points=x, n_input=len(p), n_inside=n_inside, center=tuple(float(v) for v in c), held_out=held
+        )
+
+    def _model_input(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Model-unit points inside the domain -> the trained count of them (a seeded subset, or the
+        cloud repeated) and the rest held out (at most as many again; None when none are left)."""
         rng = np.random.default_rng(self.cfg.seed)  # fresh per frame: the same cloud gives the same subset
-        x, rest = split_count(x[inside] if n_inside < len(x) else x, self.points_per_frame, rng)
+        x, rest = split_count(x, self.points_per_frame, rng)
         if len(rest) > self.points_per_frame:  # held out: at most N more, their own seeded subset
             rest = fixed_count(rest, self.points_per_frame, np.random.default_rng(self.cfg.seed + 1))
-        return PreparedFrame(
-            points=np.ascontiguousarray(x, np.float32),
-            n_input=len(p),
-            n_inside=n_inside,
-            center=tuple(float(v) for v in c),
-            held_out=np.ascontiguousarray(rest, np.float32) if len(rest) else None,
-        )
+        held = np.ascontiguousarray(rest, np.float32) if len(rest) else None
+        return np.ascontiguousarray(x, np.float32), held
 
     def fit_points(self, frames: Sequence[PreparedFrame]) -> WindowFit | None:
         """What a prepared window's refinement fits (``SDFField.refine_to``'s ``fit``): None (the newest
@@ -1090,11 +1093,6 @@ class Engine:
             return float("nan")
         return principal_size(mesh.vertices) * self.frame.scale / self.band_size_m
 
-    def rescale_scale(self, served: SDFField) -> float:
-        """The scale a window whose field is ``served`` is served at (``RescaleConfig.scale_for`` of its
-        ``size_ratio``); 1 when rescaling is off or the bundle does not know its bands' size."""
-        return self.cfg.rescale.scale_for(self.size_ratio(served)) if self.rescales else 1.0
-
     def rescaled_window(self, frames: Sequence[PreparedFrame], scale: float) -> list[PreparedFrame] | None:
         """A prepared window as the window scaled by 1/``scale`` about its anchor shows it: each frame's
         distinct kept points divided by ``scale``, those that leave the domain dropped, then brought to the
@@ -1107,11 +1105,8 @@ class Engine:
             if len(y) < self.min_points:
                 out = []  # a gap: only the frames after it stay, as a stream keeps its newest
                 continue
-            x, rest = split_count(y, self.points_per_frame, np.random.default_rng(self.cfg.seed))
-            if len(rest) > self.points_per_frame:
-                rest = fixed_count(rest, self.points_per_frame, np.random.default_rng(self.cfg.seed + 1))
-            held = np.ascontiguousarray(rest, np.float32) if len(rest) else None
-            out.append(replace(f, points=np.ascontiguousarray(x, np.float32), n_inside=len(y), held_out=held))
+            x, held = self._model_input(y)
+            out.append(replace(f, points=x, n_inside=len(y), held_out=held))
         return out or None
 
     def _served_views(
