@@ -66,7 +66,7 @@ def compare(
         name: {k: float(np.median(v)) for k, v in t.items()}
         | {
             "refine_steps": engines[name].cfg.refine.steps,
-            "window_below": engines[name].cfg.refine.window_below,
+            "window_below": engines[name].window_below,
             "rescale_outside": list(engines[name].cfg.rescale.outside),
         }
         for name, t in times.items()

@@ -160,8 +160,8 @@ class EngineBackend:
             guard += f", open {refine.open_ratio:g}"
         if refine.steps and refine.reference_points != EngineConfig.refine.reference_points:
             guard += f", reference points {refine.reference_points}"
-        if refine.steps and refine.window_below:
-            guard += f", window points below {refine.window_below}"
+        if refine.steps and self.engine.window_below:
+            guard += f", window points below {self.engine.window_below}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""

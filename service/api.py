@@ -169,7 +169,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         refine_guard_resolution=engine.cfg.refine.guard_resolution,
         refine_fallback_steps=list(engine.cfg.refine.shorter_steps),
         refine_open_ratio=engine.cfg.refine.open_ratio,
-        refine_window_below=engine.cfg.refine.window_below,
+        refine_window_below=engine.window_below,
         rescale_outside=[float(v) for v in engine.cfg.rescale.outside],
         band_size_m=engine.band_size_m,
         views=engine.default_quality.views,

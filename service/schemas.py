@@ -251,7 +251,8 @@ class ModelInfo(BaseModel):
     )
     refine_window_below: int = Field(
         description="When the newest frame has fewer than this many points in the domain, the refinement "
-        "fits the window's older frames' points too (residual.refine_frames); 0: the newest frame's alone."
+        "fits the window's older frames' points too (residual.refine_frames); 0: the newest frame's alone. "
+        "By default the model's points per frame."
     )
     rescale_outside: list[float] = Field(
         description="[low, high]: a window whose served surface's size over the model's band_size_m is "

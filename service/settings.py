@@ -247,13 +247,14 @@ class Settings(BaseSettings):
         "within the alarms with at most this share of the feed-forward median residual (0: any change "
         "of topology is undone).",
     )
-    refine_window_below: int = Field(
-        512,
+    refine_window_below: int | None = Field(
+        None,
         ge=0,
         le=MAX_POINTS,
         description="Test-time refinement of a sparse frame: when the newest frame has fewer than this many "
         "points in the domain, the refinement fits the distinct points of the window's frames (at most the "
-        "model's point count of them) instead of the newest frame's alone (Parco-Refine-Frames); 0: never.",
+        "model's point count of them) instead of the newest frame's alone (Parco-Refine-Frames); 0: never; "
+        "unset: the model's points per frame (GET /v1/model reports the number in use).",
     )
 
     rescale_outside: list[float] = Field(

@@ -135,13 +135,14 @@ class EngineConfig:
         guard_resolution=48,
         fallback_steps=(20, 10),
         open_ratio=0.5,
-        window_below=512,
+        window_below=None,
     )
     """Test-time refinement of each window's FiLM shifts towards its newest frame (``refine.py``),
     shortened or undone when it changes the surface's topology at 48^3 (the guard, which lets it open
-    a hole the points ask for). A newest frame with fewer than 512 points (the bundled model's trained
-    count, below which its prepared points repeat) is fitted with the window's older frames' points
-    too (``window_below``: on ``data/select`` CD 6.16 -> 6.05 mm with TSR and F up, against never;
+    a hole the points ask for). A newest frame with fewer points than the bundle's trained count (512
+    for the bundled model; below it the prepared points repeat) is fitted with the window's older
+    frames' points too (``window_below`` None, ``Engine.window_below``: on ``data/select`` at 512, CD
+    6.16 -> 6.05 mm with TSR and F up, against never;
     always was worse). ``RefineConfig(steps=0)`` serves the feed-forward field alone."""
     blend: int = 3
     """Test-time views averaged into the served field (``BlendedField``): the chosen view and up to
@@ -252,7 +253,7 @@ class Residual:
     """How many test-time views were refined to choose from (``Quality.views``)."""
     refine_frames: int = 0
     """How many frames' points the refinement fitted: 1 (the newest frame), the window's when the
-    newest had fewer than ``RefineConfig.window_below`` points (``WindowFit``); 0 when nothing was
+    newest had fewer than ``Engine.window_below`` points (``WindowFit``); 0 when nothing was
     refined (no refinement, or one the guard reverted)."""
     scale: float = 1.0
     """The scale s the window was served at (``EngineConfig.rescale``): 1 as sent; above 1 the network saw
@@ -738,6 +739,10 @@ class Engine:
         self.frame: ModelFrame = bundle.frame
         self.window = int(self.manifest.window)
         self.points_per_frame = int(self.manifest.points_per_frame)
+        below = self.cfg.refine.window_below
+        self.window_below = self.points_per_frame if below is None else int(below)
+        """The newest frame's point count below which the refinement fits the window's points
+        (``RefineConfig.window_below``; None there: the bundle's points per frame); 0: never."""
         self.code_dim = int(self.manifest.code_dim)
         self.anchor_mode = str(getattr(self.manifest, "anchor", "fixed"))
         """"observed_median": windows are centred on their newest cloud (``observation_anchor``)."""
@@ -899,11 +904,11 @@ class Engine:
 
     def fit_points(self, frames: Sequence[PreparedFrame]) -> WindowFit | None:
         """What a prepared window's refinement fits (``SDFField.refine_to``'s ``fit``): None (the newest
-        frame's own points) unless it holds fewer than ``refine.window_below`` points inside the domain
+        frame's own points) unless it holds fewer than ``window_below`` points inside the domain
         and the window has older frames; then the distinct points of every frame, a seeded subset of them
         where there are more than the trained count (so the refinement costs no more than for a dense
         frame)."""
-        below = self.cfg.refine.window_below
+        below = self.window_below
         if not below or len(frames) < 2 or frames[-1].n_inside >= below or self.cfg.refine.steps <= 0:
             return None
         # Each frame's prepared points repeat a sparse cloud up to the trained count: one of each.

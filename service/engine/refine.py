@@ -56,11 +56,12 @@ class RefineConfig:
     fits the newest frame within the engine's residual alarms and its median residual is at most this
     share of the feed-forward one: the points ask for the hole. 0: any change of topology is undone."""
 
-    window_below: int = 0
+    window_below: int | None = 0
     """When the newest frame holds fewer than this many points inside the domain (a far or grazing
     camera), the refinement fits the window's older frames' points too (``Engine.fit_points``): the
     band moved since they were taken, but by less than the Huber threshold in a window, while a few
-    dozen points leave most of the surface free. 0: the newest frame's points alone."""
+    dozen points leave most of the surface free. 0: the newest frame's points alone; None: the
+    bundle's points per frame, below which its prepared points repeat (``Engine.window_below``)."""
 
     @property
     def shorter_steps(self) -> tuple[int, ...]:

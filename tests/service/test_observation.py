@@ -281,7 +281,7 @@ def test_model_info_and_session_info_report_the_frame(server, service_engine, ba
         m = c.model()
         assert m["anchor"] == "fixed" and m["residual_alarm_mm"] == 5.0 and m["reanchor_m"] == 0.01
         assert (m["refine_fallback_steps"], m["refine_open_ratio"]) == ([], 0.5)  # the fixture's engine
-        assert m["refine_window_below"] == service_engine.cfg.refine.window_below
+        assert m["refine_window_below"] == service_engine.window_below == service_engine.points_per_frame
         assert m["refine_reference_points"] > 0
         assert (EngineConfig.refine.fallback_steps, Settings().refine_fallback_steps) == ((20, 10), [20, 10])
         assert (m["views"], EngineConfig.views, Settings().views) == (1, 5, 5)  # the fixture's, the default

@@ -232,6 +232,31 @@ def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle
         e.close()
 
 
+def test_window_below_defaults_to_the_bundle_s_points_per_frame(service_bundle, band_clouds):
+    """Unset (None), the sparse-frame threshold is the bundle's own trained count, whatever it is: a
+    frame below it has repeated points. A number, 0 included, is taken as given."""
+    assert EngineConfig.refine.window_below is None
+    cfg = EngineConfig(
+        workers=1, encoder_threads=1, refine=RefineConfig(steps=5, reference_points=64), views=1
+    )
+    for below, want in ((None, "n"), (0, 0), (100, 100)):
+        e = Engine.load(
+            service_bundle,
+            dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, window_below=below)),
+        )
+        try:
+            n = e.points_per_frame
+            assert e.window_below == (n if want == "n" else want)
+            frames = e.prepare_window(band_clouds[:3])
+            fewer = [c[:: max(1, len(c) // max(1, n - 1))][: n - 1] for c in band_clouds[:3]]
+            sparse = e.prepare_window(fewer)
+            assert sparse[-1].n_inside < n <= frames[-1].n_inside
+            assert (e.fit_points(sparse) is not None) == (want == "n" or sparse[-1].n_inside < want)
+            assert e.fit_points(frames) is None or frames[-1].n_inside < e.window_below
+        finally:
+            e.close()
+
+
 def test_a_sparse_newest_frame_is_refined_with_the_window_s_points(service_bundle, band_clouds, monkeypatch):
     """Below ``window_below`` points in the newest frame, the refinement fits the distinct points of
     the whole window (at most the trained count of them); above it, or at 0, or for a one-frame window,

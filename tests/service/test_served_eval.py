@@ -232,7 +232,11 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
         assert r[side]["mesh"] > 0 and r[side]["end_to_end"] > 0
     for k in ("mesh", "end_to_end"):
         assert r["ratio_new_over_old"][k] == r["new"][k] / r["old"][k]
-    assert r["old"]["window_below"] == r["new"]["window_below"] == EngineConfig.refine.window_below
+    assert (
+        r["old"]["window_below"]
+        == r["new"]["window_below"]
+        == json.loads((service_bundle / "manifest.json").read_text())["points_per_frame"]
+    )  # unset: the bundle's own count
     r = compare(str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, old_window_below=0)
     assert (r["old"]["window_below"], r["old"]["refine_steps"]) == (0, EngineConfig.refine.steps)
 
