@@ -71,6 +71,12 @@ class EncoderConfig:
     """Per-point LayerNorm after each EdgeConv and the pointwise MLP (batch-independent, unlike BN)."""
     code_dim: int = 256
     """Latent dimensionality d of a frame code and of z^t (the paper does not give d)."""
+    distinct: bool = False
+    """Repeated points count once (``encoder.repeats``): the k-NN graphs rank a point's repeats after
+    every distinct point and the mean pooling weighs each distinct point once, so a sparse cloud brought
+    up to the trained count by repetition is encoded as its own points (without it, a point's
+    neighbours in a 32-point cloud repeated to 512 are mostly its own copies). A cloud without repeats
+    gets the same code as without it."""
 
 
 @_STRICT_KEYS
@@ -403,9 +409,20 @@ ARCHITECTURE = ("method", "encoder", "aggregator", "decoder", "inr_dom")
 differ."""
 
 
-def architecture_differences(a: ParcoConfig, b: ParcoConfig) -> list[str]:
-    """The ``ARCHITECTURE`` sections in which two configs differ (empty: the same network)."""
+SHAPE_FREE = (("encoder", "distinct"),)
+"""(section, field) pairs of ``ARCHITECTURE`` that change what the network computes but none of its
+weights' shapes: a fine-tune (``--init``) may change them, to teach the same weights the new
+computation. Checkpoints averaged into one must still agree on them."""
+
+
+def architecture_differences(a: ParcoConfig, b: ParcoConfig, fine_tune: bool = False) -> list[str]:
+    """The ``ARCHITECTURE`` sections in which two configs differ (empty: the same network); with
+    ``fine_tune``, leaving out the ``SHAPE_FREE`` fields."""
     da, db = a.to_dict(), b.to_dict()
+    if fine_tune:
+        for section, name in SHAPE_FREE:
+            da[section].pop(name, None)
+            db[section].pop(name, None)
     return [k for k in ARCHITECTURE if da[k] != db[k]]
 
 

@@ -34,11 +34,28 @@ class FourierFeatures(nn.Module):
 
 
 @torch.no_grad()
-def knn(x: torch.Tensor, k: int) -> torch.Tensor:
+def repeats(points: torch.Tensor) -> torch.Tensor:
+    """(F, N) float, 1 where a point repeats an earlier point of its frame exactly (points (F, N, 3)):
+    a cloud of M < N points brought up to N (``core.sampling.fixed_count``) has N - M of them."""
+    p = points
+    same = (p[..., :, None, 0] == p[..., None, :, 0]) & (p[..., :, None, 1] == p[..., None, :, 1])
+    same = same & (p[..., :, None, 2] == p[..., None, :, 2])  # (F, N, N): [i, j]
+    n = torch.arange(p.shape[-2], device=p.device)
+    earlier = (n[:, None] < n[None, :]).to(p.dtype)  # i < j
+    return (same.to(p.dtype) * earlier).amax(dim=-2)
+
+
+@torch.no_grad()
+def knn(x: torch.Tensor, k: int, repeated: torch.Tensor | None = None) -> torch.Tensor:
     """Indices (F, N, k) of each point's k nearest neighbours (itself included) under the Euclidean
-    distance of the features x (F, N, C). The graph carries no gradient, as in DGCNN."""
+    distance of the features x (F, N, C). The graph carries no gradient, as in DGCNN. ``repeated``
+    (F, N; ``repeats``): those points rank after every other, nearest first (a repeat has its
+    original's features, so it stands in for it only where the frame has fewer than k distinct points)."""
     sq = (x * x).sum(-1)  # (F, N)
     d2 = sq.unsqueeze(-1) + sq.unsqueeze(-2) - 2.0 * (x @ x.transpose(-1, -2))  # (F, N, N)
+    if repeated is not None:
+        beyond = d2.amax(dim=-1, keepdim=True).clamp_min(0.0) + 1.0  # past every distance in the row
+        d2 = d2 + repeated.to(d2.dtype).unsqueeze(-2) * beyond
     return d2.topk(k, dim=-1, largest=False, sorted=False).indices
 
 
@@ -97,17 +114,23 @@ class FrameEncoder(nn.Module):
         )
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
+        rep = repeats(points) if self.cfg.distinct else None  # (F, N)
         h = self.fourier(points)  # (F, N, 2m)
         graph_on = points if self.cfg.first_graph == "xyz" else h
         outs = []
         for conv in self.convs:
-            h = conv(h, knn(graph_on, self.cfg.k))  # (F, N, C_l)
+            h = conv(h, knn(graph_on, self.cfg.k, rep))  # (F, N, C_l)
             outs.append(h)
             graph_on = h  # dynamic graph: the next layer's neighbours come from these features
         h = self.point_norm(F.leaky_relu(self.point_mlp(torch.cat(outs, dim=-1)), 0.2))  # (F, N, E)
-        pooled = h.amax(dim=1)
+        pooled = h.amax(dim=1)  # a repeat has its original's features: the max is the distinct points'
         if self.cfg.pooling == "max_mean":
-            pooled = torch.cat([pooled, h.mean(dim=1)], dim=-1)  # (F, 2E)
+            if rep is None:
+                mean = h.mean(dim=1)
+            else:  # each distinct point once
+                w = (1.0 - rep).to(h.dtype).unsqueeze(-1)  # (F, N, 1)
+                mean = (h * w).sum(dim=1) / w.sum(dim=1)
+            pooled = torch.cat([pooled, mean], dim=-1)  # (F, 2E)
         return self.head(pooled)  # (F, d)
 
 

@@ -85,7 +85,7 @@ def read_init(path: str | Path, cfg: ParcoConfig, frame: ModelFrame) -> dict[str
     the facts (file, sha256, step, saved_at) being what the new run's checkpoints record."""
     blob = read_checkpoint(path)
     theirs = ParcoConfig.from_dict(blob["config"])
-    differ = architecture_differences(theirs, cfg)
+    differ = architecture_differences(theirs, cfg, fine_tune=True)
     if differ:
         t, o = theirs.to_dict(), cfg.to_dict()
         detail = "; ".join(f"{k}: {t[k]} (checkpoint) vs {o[k]} (run)" for k in differ)

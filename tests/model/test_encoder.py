@@ -10,7 +10,7 @@ import torch
 from parco.core.frames import ModelFrame
 from parco.model.config import AggregatorConfig, EncoderConfig, ParcoConfig, apply_overrides, get_preset
 from parco.model.decoder import siren_sdf, siren_sdf_and_grad
-from parco.model.encoder import FourierFeatures, FrameEncoder, TemporalAggregator, gather_max, knn
+from parco.model.encoder import FourierFeatures, FrameEncoder, TemporalAggregator, gather_max, knn, repeats
 from parco.model.network import Exportable, ParcoSDF, build_model, count_parameters
 
 SMALL_ENC = EncoderConfig(k=8, edge_widths=(16, 16, 32), emb_dim=64, head_hidden=64, code_dim=32)
@@ -83,21 +83,63 @@ def test_frame_encoder_shape_and_permutation_invariance(first_graph):
     assert (enc(pts * 0.5) - code).abs().max() > 1e-3
 
 
+def test_repeats_marks_every_copy_but_the_first():
+    p = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 0, 1e-7], [1, 0, 0], [0, 0, 0]]])
+    assert repeats(p).tolist() == [[0, 0, 1, 0, 1, 1]]  # exact copies only: 1e-7 apart is distinct
+
+
+@pytest.mark.parametrize("first_graph", ["xyz", "features"])
+def test_a_distinct_encoder_encodes_a_repeated_cloud_as_its_own_points(first_graph):
+    """``EncoderConfig.distinct``: M points repeated up to N (any pattern of repeats) get the code of
+    the M points alone; a cloud without repeats gets the plain encoder's code, with the same weights.
+    The plain encoder's code depends on how the cloud was repeated."""
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(SMALL_ENC, first_graph=first_graph)
+    plain = FrameEncoder(cfg).eval()
+    distinct = FrameEncoder(dataclasses.replace(cfg, distinct=True)).eval()
+    distinct.load_state_dict(plain.state_dict())
+    own = torch.rand(1, 30, 3) * 2 - 1
+    rng = np.random.default_rng(0)
+    filled = [torch.cat([own, own[:, rng.choice(30, 70)]], dim=1) for _ in range(2)]
+    with torch.no_grad():
+        want = distinct(own)
+        for x in filled:
+            torch.testing.assert_close(distinct(x), want, atol=1e-5, rtol=0)
+        torch.testing.assert_close(distinct(own), plain(own), atol=1e-6, rtol=0)
+        dense = torch.rand(2, 100, 3) * 2 - 1
+        torch.testing.assert_close(distinct(dense), plain(dense), atol=1e-6, rtol=0)
+        assert (plain(filled[0]) - plain(filled[1])).abs().max() > 1e-4
+    # Fewer distinct points than k: the repeats fill the neighbourhoods, and the code is still the
+    # points' own.
+    few = own[:, :5]
+    with torch.no_grad():
+        torch.testing.assert_close(
+            distinct(torch.cat([few, few[:, rng.choice(5, 20)]], dim=1)),
+            distinct(torch.cat([few, few[:, rng.choice(5, 30)]], dim=1)),
+            atol=1e-5,
+            rtol=0,
+        )
+
+
 def test_frame_encoder_exports_to_onnx_with_dynamic_point_count(tmp_path):
     """The encoder graph the bundle ships (``parco.export``'s own export path), run on other point
     counts than it was traced with."""
     ort = pytest.importorskip("onnxruntime")
     from parco.export.onnx_export import export_model
 
-    model = build_model(tiny_cfg(), fit_init=False).eval()
-    manifest = export_model(model, model.cfg, ModelFrame(), tmp_path, check=False)
-    sess = ort.InferenceSession(str(tmp_path / manifest.files["encoder"].path))
-    for count in (37, 211):
-        p = torch.rand(count, 3) * 3 - 1.5
-        out = sess.run(None, {sess.get_inputs()[0].name: p.numpy()})[0]
-        with torch.no_grad():
-            expected = model.frame_encoder(p[None])[0]
-        np.testing.assert_allclose(out, expected.numpy(), atol=1e-4)
+    for distinct in (False, True):
+        cfg = apply_overrides(tiny_cfg(), [f"encoder.distinct={str(distinct).lower()}"])
+        model = build_model(cfg, fit_init=False).eval()
+        out_dir = tmp_path / str(distinct)
+        manifest = export_model(model, model.cfg, ModelFrame(), out_dir, check=False)
+        sess = ort.InferenceSession(str(out_dir / manifest.files["encoder"].path))
+        for count in (37, 211):
+            p = torch.rand(count, 3) * 3 - 1.5
+            p[count // 2 :] = p[torch.randint(0, count // 2, (count - count // 2,))]  # half repeats
+            out = sess.run(None, {sess.get_inputs()[0].name: p.numpy()})[0]
+            with torch.no_grad():
+                expected = model.frame_encoder(p[None])[0]
+            np.testing.assert_allclose(out, expected.numpy(), atol=1e-4)
 
 
 def test_aggregator_windows_of_every_length_and_end_indexed_positions():

@@ -143,6 +143,18 @@ def test_init_fine_tunes_from_a_checkpoint_and_records_its_lineage(tiny_data, tm
     with pytest.raises(ValueError, match=r"another network.*decoder"):
         train(other, tiny_data, tmp_path / "bad", init=tmp_path / "base" / "last.pt", progress=False)
     assert not (tmp_path / "bad" / "last.pt").exists()
+    # A change that moves no weight's shape (config.SHAPE_FREE) is a fine-tune: the same weights
+    # taught to encode repeated points once.
+    distinct = apply_overrides(base_cfg, ["encoder.distinct=true", "train.steps=1"])
+    train(
+        distinct,
+        tiny_data,
+        tmp_path / "distinct",
+        init=tmp_path / "base" / "last.pt",
+        progress=False,
+        **FAST_VAL,
+    )
+    assert read_checkpoint(tmp_path / "distinct" / "last.pt")["config"]["encoder"]["distinct"] is True
 
 
 def test_evaluate_writes_per_frame_rows_and_summary(tiny_data, tmp_path):
