@@ -9,8 +9,11 @@ rest size served at s = 1.25 is seen by the network as a rest-size band.
 
 Per scale it writes the served evaluation (``s<scale>/frames.csv``, ``summary.json``) and per window
 the served surface's size (``core.metrics.principal_size`` of its vertices, m) and
-residuals (``s<scale>/sizes.json``); ``report.json`` holds, per scale and per band-size bin, the CD,
-TSR, F-score and the served size against the truth's, and what three ways of picking the scale per
+residuals, and its tube radius (``tube_radius``: 2 V / A of the closed mesh, m) (``s<scale>/sizes.json``);
+``report.json`` holds, per scale and per band-size bin, the CD, TSR, F-score and the served size against
+the truth's; per bin of the true tube radius, the same scores and the served radius against the true one
+(with its range at the first scale: whether the observations tell a thick tube from a thin one); and
+what three ways of picking the scale per
 window from the observations alone would give (the lowest median residual at the newest frame, the
 lowest feed-forward residual, and the scale at which the network's own surface has the size closest to
 the reference dataset's mean true size), next to the best scale per window (which needs the truth).
@@ -34,12 +37,24 @@ from typing import Any
 import numpy as np
 
 from parco.bench.served_eval import Backend, EngineBackend, Served, ServedEvalConfig, evaluate_served
+from parco.core.mesh import Mesh
 from parco.core.metrics import principal_size
 from parco.model.data.dataset import BandDataset
 from parco.model.data.stats import mean_band_size
 
 SIZE_BINS = ((0.0, 0.8), (0.8, 0.9), (0.9, 1.1), (1.1, 1.2), (1.2, float("inf")))
 """Band-size bins (band_scale: the band against the rest size) of the report."""
+TUBE_BINS_MM = ((0.0, 20.0), (20.0, 25.0), (25.0, 30.0), (30.0, 35.0), (35.0, float("inf")))
+"""Bins of the true tube radius (mm; the rest band's is 25) of the report."""
+
+
+def tube_radius(mesh: Mesh) -> float:
+    """The mean radius of a closed tube-shaped surface, 2 V / A (units of the mesh): exact for a torus
+    and for any tube of constant radius; NaN for an empty mesh."""
+    if mesh.is_empty:
+        return float("nan")
+    tm = mesh.to_trimesh()
+    return float(2.0 * abs(tm.volume) / tm.area) if tm.area > 0 else float("nan")
 
 
 @dataclass
@@ -47,6 +62,7 @@ class Sized:
     """What ``ScaledBackend`` records of one served window."""
 
     size_m: float
+    tube_radius_m: float
     residual_median_mm: float
     feedforward_median_mm: float | None
     points_newest: int
@@ -80,6 +96,7 @@ class ScaledBackend:
         self.sized.append(
             Sized(
                 principal_size(r.mesh.vertices),
+                tube_radius(r.mesh),
                 r.residual_median_mm,
                 r.feedforward_median_mm,
                 len(clouds[-1]),
@@ -92,6 +109,12 @@ def truth_size(data: BandDataset, sequence: int, frame: int) -> float:
     """The size (m, ``principal_size``) of a frame's complete true cloud."""
     seq = next(s for s in data.sequences if s.index == sequence)
     return principal_size(data.frame.to_world(seq.surface(frame)[0]))
+
+
+def truth_tube_radius(data: BandDataset, sequence: int, frame: int) -> float:
+    """The mean radius (m) of a frame's true tube (its nodes' radii: the band's, thinned where stretched)."""
+    seq = next(s for s in data.sequences if s.index == sequence)
+    return float(np.mean(seq.state.radii[frame]))
 
 
 def _num(v: Any) -> float:
@@ -161,6 +184,27 @@ def report(out: Path, scales: list[float], data: BandDataset, reference_m: float
                 "served_over_true_size": round(float(np.nanmean(ratio)), 4),
             }
         result["by_band_size"][f"{lo:g}-{hi:g}"] = entry
+    tube = {k: truth_tube_radius(data, *k) for k in keys}
+    result["by_tube_radius_mm"] = {}
+    for lo, hi in TUBE_BINS_MM:
+        ks = [k for k in keys if lo <= 1000.0 * tube[k] < hi]
+        if not ks:
+            continue
+        served = np.array([_num(by[scales[0]][k].get("tube_radius_m")) for k in ks]) * 1000.0
+        entry = {
+            "windows": len(ks),
+            "truth_tube_mm": round(1000.0 * float(np.mean([tube[k] for k in ks])), 2),
+            "served_tube_mm_range": [round(float(np.nanmin(served)), 2), round(float(np.nanmax(served)), 2)]
+            if np.isfinite(served).any()
+            else None,
+        }
+        for s in scales:
+            ratio = [_num(by[s][k].get("tube_radius_m")) / tube[k] for k in ks]
+            entry[f"{s:g}"] = {
+                **_scores([by[s][k] for k in ks]),
+                "served_over_true_tube": round(float(np.nanmean(ratio)), 4),
+            }
+        result["by_tube_radius_mm"][f"{lo:g}-{hi:g}"] = entry
     result["chosen_per_window"] = {
         "best_cd_needs_truth": picked(lambda k: min(scales, key=lambda s: _num(by[s][k]["cd_mm"]))),
         "lowest_residual": picked(lowest("residual_median_mm")),
@@ -196,6 +240,7 @@ def main(argv: list[str] | None = None) -> None:
         sizes = [
             {
                 "size_m": x.size_m,
+                "tube_radius_m": x.tube_radius_m,
                 "residual_median_mm": x.residual_median_mm,
                 "feedforward_median_mm": x.feedforward_median_mm,
             }

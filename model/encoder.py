@@ -33,13 +33,22 @@ class FourierFeatures(nn.Module):
         return torch.cat([torch.cos(proj), torch.sin(proj)], dim=-1)  # (..., 2m)
 
 
+REPEAT_TOLERANCE = 1e-6
+"""Points closer than this in every coordinate (model units: 0.15 micrometres for the default frame)
+are one point repeated: a copy turned by a test-time view may differ from its original in the last bit."""
+
+
 @torch.no_grad()
 def repeats(points: torch.Tensor) -> torch.Tensor:
-    """(F, N) float, 1 where a point repeats an earlier point of its frame exactly (points (F, N, 3)):
-    a cloud of M < N points brought up to N (``core.sampling.fixed_count``) has N - M of them."""
-    p = points
-    same = (p[..., :, None, 0] == p[..., None, :, 0]) & (p[..., :, None, 1] == p[..., None, :, 1])
-    same = same & (p[..., :, None, 2] == p[..., None, :, 2])  # (F, N, N): [i, j]
+    """(F, N) float, 1 where a point repeats an earlier point of its frame (points (F, N, 3), within
+    ``REPEAT_TOLERANCE``): a cloud of M < N points brought up to N (``core.sampling.fixed_count``) has
+    N - M of them."""
+    p = points.float()
+
+    def near(c: int) -> torch.Tensor:
+        return (p[..., :, None, c] - p[..., None, :, c]).abs() <= REPEAT_TOLERANCE
+
+    same = near(0) & near(1) & near(2)  # (F, N, N): [i, j]
     n = torch.arange(p.shape[-2], device=p.device)
     earlier = (n[:, None] < n[None, :]).to(p.dtype)  # i < j
     return (same.to(p.dtype) * earlier).amax(dim=-2)

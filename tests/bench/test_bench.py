@@ -3,6 +3,8 @@
 import json
 import os
 
+import numpy as np
+import pytest
 import torch
 
 from parco.bench.run import format_table, run_bench
@@ -83,3 +85,15 @@ def test_bench_reports_every_part(tmp_path):
         assert t[kind]["pushes"] == 6 and 0 < t[kind]["p50_ms"] <= t[kind]["p95_ms"]
         assert t[kind]["frames_per_s"] > 0
     assert t["http_over_grpc_stream_p50"] > 0 and "(e) transport" in table
+
+
+def test_tube_radius_of_a_closed_tube_is_its_radius():
+    import trimesh
+
+    from parco.bench.band_size import tube_radius
+    from parco.core.mesh import Mesh
+
+    for r in (0.015, 0.025, 0.04):
+        t = trimesh.creation.torus(0.075, r, major_sections=128, minor_sections=64)
+        assert tube_radius(Mesh(np.asarray(t.vertices), np.asarray(t.faces))) == pytest.approx(r, rel=0.01)
+    assert np.isnan(tube_radius(Mesh.empty()))

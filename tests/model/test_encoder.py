@@ -84,8 +84,8 @@ def test_frame_encoder_shape_and_permutation_invariance(first_graph):
 
 
 def test_repeats_marks_every_copy_but_the_first():
-    p = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 0, 1e-7], [1, 0, 0], [0, 0, 0]]])
-    assert repeats(p).tolist() == [[0, 0, 1, 0, 1, 1]]  # exact copies only: 1e-7 apart is distinct
+    p = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 0, 1e-5], [1, 0, 0], [0, 1e-7, 0]]])
+    assert repeats(p).tolist() == [[0, 0, 1, 0, 1, 1]]  # 1e-7 apart (a rotation's last bit) repeats, 1e-5 not
 
 
 @pytest.mark.parametrize("first_graph", ["xyz", "features"])
