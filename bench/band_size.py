@@ -105,16 +105,19 @@ class ScaledBackend:
         return r
 
 
+def _sequence(data: BandDataset, index: int):
+    return next(s for s in data.sequences if s.index == index)
+
+
 def truth_size(data: BandDataset, sequence: int, frame: int) -> float:
     """The size (m, ``principal_size``) of a frame's complete true cloud."""
-    seq = next(s for s in data.sequences if s.index == sequence)
+    seq = _sequence(data, sequence)
     return principal_size(data.frame.to_world(seq.surface(frame)[0]))
 
 
 def truth_tube_radius(data: BandDataset, sequence: int, frame: int) -> float:
     """The mean radius (m) of a frame's true tube (its nodes' radii: the band's, thinned where stretched)."""
-    seq = next(s for s in data.sequences if s.index == sequence)
-    return float(np.mean(seq.state.radii[frame]))
+    return float(np.mean(_sequence(data, sequence).state.radii[frame]))
 
 
 def _num(v: Any) -> float:
