@@ -165,9 +165,9 @@ class MeshInfo:
     sparse and the window's older frames lent theirs, 0 when nothing was refined; None from a server
     that does not say."""
     scale: float | None = None
-    """The scale the window was served at: 1 as sent; above 1 the band looked far larger than the model's
-    trained ones and was shown to the network that many times smaller, below 1 larger; None from a
-    server that does not say."""
+    """The scale the window was served at: 1 as sent; above 1 the window was shown to the network that
+    many times smaller (a model's scale frame, or a band far larger than the trained ones), below 1
+    larger; None from a server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:

@@ -13,6 +13,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from parco.core.metrics import principal_size
+
 
 @dataclass(frozen=True)
 class ModelFrame:
@@ -101,4 +103,39 @@ def observation_anchor(points: np.ndarray) -> np.ndarray:
     return np.median(p, axis=0)
 
 
-__all__ = ["ANCHORS", "DEFAULT_FRAME", "ModelFrame", "asdict", "observation_anchor"]
+SCALE_BOUNDS = (0.7, 1.5)
+"""The range ``observation_scale`` keeps s in: a cloud's size is a noisy estimate of its band's (its
+log differs from the true surface's by a standard deviation of 0.09-0.13 on the camera windows of
+``data/select`` and ``data/select_shifted``), so no window is shown at a size far from the one sent."""
+
+
+def observation_scale(
+    points: np.ndarray, reference: float, bounds: tuple[float, float] = SCALE_BOUNDS
+) -> float:
+    """The canonical frame's scale s for a window whose newest cloud is ``points`` (M, 3), model units:
+    the window is shown to the network divided by s, and its surface served as f(x) = s g(x / s).
+
+    s is the cloud's in-plane size (``core.metrics.principal_size`` of its distinct points) over
+    ``reference``, the size the network sees every band at, kept within ``bounds``; 1 when
+    ``reference`` is 0 (a model without a scale frame) or the cloud has too few points to measure.
+    The one implementation used by training windows and by the engine: a ratio of sizes, so it is the
+    same function in meters and in model units, and independent of translation and rotation.
+    """
+    if reference <= 0:
+        return 1.0
+    size = principal_size(np.unique(np.asarray(points, np.float64).reshape(-1, 3), axis=0))
+    if not np.isfinite(size) or size <= 0:
+        return 1.0
+    lo, hi = bounds
+    return float(np.clip(size / reference, lo, hi))
+
+
+__all__ = [
+    "ANCHORS",
+    "DEFAULT_FRAME",
+    "SCALE_BOUNDS",
+    "ModelFrame",
+    "asdict",
+    "observation_anchor",
+    "observation_scale",
+]

@@ -115,6 +115,12 @@ class Manifest:
     """Where a window's model frame sits (``parco.core.frames.ANCHORS``): "fixed" at
     ``frame.center`` (format v1 models) or "observed_median", the canonical frame centred on the
     coordinate-wise median of the window's newest cloud, as the model was trained."""
+    scale_reference: float = 0.0
+    """The canonical frame's scale (``core.frames.observation_scale``): a window is shown to the network
+    divided by its newest cloud's in-plane size over this reference (model units), kept within
+    ``scale_bounds``, and served as s g(x / s), as the model was trained; 0: no scale frame."""
+    scale_bounds: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    """(low, high) of that scale."""
     band_size_m: float = 0.0
     """The mean size (m) of the training distribution's bands (``core.metrics.principal_size`` of each
     true surface), which test-time rescaling measures served surfaces against

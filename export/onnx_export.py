@@ -307,6 +307,8 @@ def export_model(
         metrics=_jsonable(metrics or {}),
         checkpoint=_jsonable(checkpoint or {}),
         anchor="observed_median" if cfg.data.canonical else "fixed",
+        scale_reference=float(cfg.data.scale_reference),
+        scale_bounds=[float(v) for v in cfg.data.scale_bounds],
         band_size_m=float(band_size_m),
         created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )

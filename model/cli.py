@@ -89,15 +89,14 @@ def _data_band_size(args: argparse.Namespace) -> None:
     from parco.model.data.stats import mean_band_size
 
     split = None if args.split == "all" else args.split
-    print(
-        json.dumps(
-            {
-                "data": args.data,
-                "split": args.split,
-                "band_size_m": round(mean_band_size(args.data, split), 5),
-            }
-        )
-    )
+    out = {"data": args.data, "split": args.split, "band_size_m": round(mean_band_size(args.data, split), 5)}
+    if args.observed:
+        from parco.model.data.stats import observed_size_reference
+
+        if split is None:
+            raise SystemExit("--observed measures one split's windows: --split train or val")
+        out["observed_size_model_units"] = round(observed_size_reference(args.data, split), 4)
+    print(json.dumps(out))
 
 
 def _train(args: argparse.Namespace) -> None:
@@ -210,6 +209,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     b.add_argument("--data", required=True, help="dataset folder")
     b.add_argument("--split", default="val", help="train, val or all (default: val)")
+    b.add_argument(
+        "--observed",
+        action="store_true",
+        help="also the median size (model units) of its windows' newest camera clouds: a scale_reference",
+    )
     b.set_defaults(func=_data_band_size)
 
     t = sub.add_parser(

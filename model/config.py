@@ -42,6 +42,9 @@ Widths = Annotated[tuple[int, ...], BeforeValidator(_comma_separated)]
 PointRange = Annotated[tuple[int, int], BeforeValidator(_comma_separated)]
 """A (low, high) point count, given as a list in a saved config or ``50,400`` in an override."""
 
+ScaleRange = Annotated[tuple[float, float], BeforeValidator(_comma_separated)]
+"""A (low, high) scale, given as a list in a saved config or ``0.7,1.5`` in an override."""
+
 _STRICT_KEYS = with_config(ConfigDict(extra="forbid"))
 """Unknown keys in a saved config or an override are errors, at every level."""
 
@@ -222,6 +225,15 @@ class DataConfig:
     window cut to one point count drawn log-uniformly in ``sparse_points`` (``windows.thin_clouds``)."""
     sparse_points: PointRange = (50, 400)
     """Range of that point count (inclusive), e.g. ``50,400`` on the command line."""
+    scale_reference: float = 0.0
+    """Ours, with ``canonical``: the canonical frame's scale. Each window is divided by s, its newest
+    observation's in-plane size over this reference (model units; ``core.frames.observation_scale``),
+    targets included (exact), so the network sees every band near one size and a band larger or
+    smaller than the trained ones looks like a trained one; the engine serves s g(x / s). 0: no scale
+    frame (every model before it). 0.34 is the median size of the newest camera clouds of the broad
+    training set's windows (0.3413: ``parco data band-size --data data/broad --split train --observed``)."""
+    scale_bounds: ScaleRange = (0.7, 1.5)
+    """The range s is kept in (``core.frames.SCALE_BOUNDS``)."""
 
 
 @_STRICT_KEYS
@@ -313,6 +325,10 @@ class ParcoConfig:
         for name in ("chord_share", "gap_share", "camera_share", "sparse_share"):
             if not 0.0 <= getattr(d, name) <= 1.0:
                 errors.append(f"data.{name}={getattr(d, name)} must be in [0, 1]")
+        if d.scale_reference < 0 or (d.scale_reference > 0 and not d.canonical):
+            errors.append(f"data.scale_reference={d.scale_reference} must be 0, or > 0 with data.canonical")
+        if not 0 < d.scale_bounds[0] <= 1 <= d.scale_bounds[1]:
+            errors.append(f"data.scale_bounds={d.scale_bounds} must be a range 0 < low <= 1 <= high")
         lo, hi = d.sparse_points
         if not 1 <= lo <= hi:
             errors.append(f"data.sparse_points={d.sparse_points} must be a range 1 <= low <= high")

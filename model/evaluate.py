@@ -159,10 +159,10 @@ def write_error_meshes(
             continue
         truth = item_truth(seq, item)
         err_mm = nearest_distances(mesh.vertices, truth.cloud) * truth.mm_per_unit
-        # Back to the dataset's model units (x = R^T (x' + centre)), then to world meters.
+        # Back to the dataset's model units (x = R^T (s x' + centre)), then to world meters.
         r = item.get("rotation", np.eye(3)).astype(np.float64)
         c = item.get("centre", np.zeros(3)).astype(np.float64)
-        verts = (mesh.vertices.astype(np.float64) + c) @ r
+        verts = (mesh.vertices.astype(np.float64) * float(item.get("scale", 1.0)) + c) @ r
         normals = mesh.vertex_normals.astype(np.float64) @ r if mesh.vertex_normals is not None else None
         back = Mesh(verts, mesh.faces, normals)
         world = back.transformed(data.frame.scale, np.asarray(data.frame.center)).colored_by(

@@ -45,16 +45,23 @@ class GroundTruth:
     """Cache key of its genus (None: not cached, e.g. a window-specific frame)."""
 
 
-def frame_truth(seq: Sequence, f: int, rotation: np.ndarray | None = None, centre: np.ndarray | None = None):
-    """Frame ``f``'s truth in the dataset's model units, moved by x -> R x - centre (a window's
-    canonical frame) when given."""
+def frame_truth(
+    seq: Sequence,
+    f: int,
+    rotation: np.ndarray | None = None,
+    centre: np.ndarray | None = None,
+    scale: float | None = None,
+):
+    """Frame ``f``'s truth in the dataset's model units, moved by x -> (R x - centre) / scale (a
+    window's canonical frame) when given; its millimetres per unit then grow by the scale."""
     tube, cloud = seq.tube(f), seq.surface(f)[0].astype(np.float64)
     mm = 1000.0 * seq.frame.scale
-    if rotation is None and centre is None:
+    if rotation is None and centre is None and scale is None:
         return GroundTruth(tube, cloud, mm, key=(str(seq.directory), f))
     r = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
     c = np.zeros(3) if centre is None else np.asarray(centre, np.float64)
-    return GroundTruth(Tube(tube.points @ r.T - c, tube.radii), cloud @ r.T - c, mm)
+    s = 1.0 if scale is None else float(scale)
+    return GroundTruth(Tube((tube.points @ r.T - c) / s, tube.radii / s), (cloud @ r.T - c) / s, mm * s)
 
 
 def world_truth(seq: Sequence, f: int, frame: ModelFrame, center: np.ndarray) -> GroundTruth:
@@ -102,7 +109,9 @@ def score_mesh(mesh: Mesh, truth: GroundTruth, frame: ModelFrame, resolution: in
 
 def item_truth(seq: Sequence, item: dict[str, np.ndarray]) -> GroundTruth:
     """The truth of a window sample's target frame, in the sample's frame (canonical or the dataset's)."""
-    return frame_truth(seq, int(item["frame"]), item.get("rotation"), item.get("centre"))
+    s = item.get("scale")
+    scale = None if s is None else float(s)
+    return frame_truth(seq, int(item["frame"]), item.get("rotation"), item.get("centre"), scale)
 
 
 def scene_tilt_deg(seq: Sequence) -> float:

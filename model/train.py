@@ -75,6 +75,8 @@ def window_config(
         rotate_any=augment and d.augment_rotate_any,
         sparse_share=d.sparse_share if augment else 0.0,
         sparse_points=tuple(d.sparse_points),
+        scale_reference=d.scale_reference,
+        scale_bounds=tuple(d.scale_bounds),
     )
     return dataclasses.replace(layout, **changes)
 

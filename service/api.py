@@ -172,6 +172,8 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         refine_window_below=engine.window_below,
         rescale_outside=[float(v) for v in engine.cfg.rescale.outside],
         band_size_m=engine.band_size_m,
+        scale_reference=engine.scale_reference,
+        scale_bounds=list(engine.scale_bounds),
         views=engine.default_quality.views,
         blend=engine.default_quality.blend,
         reanchor_m=engine.cfg.reanchor_m,

@@ -164,9 +164,11 @@ class ObservationResidual(BaseModel):
     )
     scale: float = Field(
         1.0,
-        description="The scale s the window was served at: 1 as sent; above 1 its first surface was far "
-        "larger than the model's trained bands (rescale_outside) and the network saw the window s times "
-        "smaller, below 1 larger (the surface and the residuals are in the window's own metres).",
+        description="The scale s the window was served at: 1 as sent; above 1 the network saw the window s "
+        "times smaller, below 1 larger: a model with a scale frame (scale_reference) shows every window at "
+        "its newest cloud's size over that reference, and test-time rescaling (rescale_outside) a window "
+        "whose first surface was far larger than the model's trained bands (the surface and the residuals "
+        "are in the window's own metres either way).",
     )
 
 
@@ -262,6 +264,15 @@ class ModelInfo(BaseModel):
     band_size_m: float = Field(
         description="Mean size (m) of the model's trained bands (standard deviation of a true surface along "
         "its principal axis); 0: not known."
+    )
+    scale_reference: float = Field(
+        0.0,
+        description="The model's scale frame (model units): every window is shown to the network divided "
+        "by its newest cloud's in-plane size over this reference, kept within scale_bounds, and its "
+        "surface scaled back (residual.scale); 0: none, windows are shown as sent.",
+    )
+    scale_bounds: list[float] = Field(
+        default_factory=lambda: [1.0, 1.0], description="[low, high] of that scale."
     )
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "

@@ -107,6 +107,21 @@ def mean_band_size(root: str | Path, split: str | None = "val", every: int = 4) 
     return float(np.mean(sizes))
 
 
+def observed_size_reference(root: str | Path, split: str = "val", stride: int = 12) -> float:
+    """The median in-plane size (model units, ``principal_size``) of the newest camera cloud of every
+    ``stride``-th window (4 frames, in the canonical frame, cropped to the domain) of the ``split``'s
+    sequences: a scale frame's ``data.scale_reference`` (``core.frames.observation_scale``)."""
+    from parco.model.data.windows import WindowConfig, WindowDataset
+
+    layout = WindowConfig(observation="camera", canonical=True, stride=stride)
+    ds = WindowDataset(BandDataset(root), split, layout)
+    sizes = [principal_size(np.unique(ds[i]["observations"][-1], axis=0)) for i in range(len(ds))]
+    sizes = [v for v in sizes if np.isfinite(v)]
+    if not sizes:
+        raise ValueError(f"{root}: no camera windows to measure in split {split!r}")
+    return float(np.median(sizes))
+
+
 def dataset_stats(root: str | Path, resolution: int = 128, every: int = 20, workers: int = 2) -> dict:
     ds = BandDataset(root)
     r0 = ds.band.tube_radius

@@ -15,7 +15,7 @@ import numpy as np
 
 from parco.model.data.dataset import BandDataset, Sequence
 from parco.model.data.observe import MaskingConfig, mask_augment
-from parco.core.frames import observation_anchor
+from parco.core.frames import observation_anchor, observation_scale
 from parco.core.sampling import cap, fixed_count
 
 
@@ -50,6 +50,11 @@ class WindowConfig:
     episode). Thinning happens on the raw clouds, before the anchor and the crop, like the cap."""
     sparse_points: tuple[int, int] = (50, 400)
     """Range of that point count (inclusive)."""
+    scale_reference: float = 0.0
+    """With ``canonical``: divide the window (targets included) by ``observation_scale`` of its newest
+    cropped observation against this reference size (model units); 0: no scale frame."""
+    scale_bounds: tuple[float, float] = (0.7, 1.5)
+    """The range that scale is kept in."""
     stride: int = 1
     """Step between consecutive window ends."""
     min_obs_points: int = 16
@@ -144,8 +149,10 @@ class WindowDataset:
         centred on the newest cloud's anchor, cropped to the domain, brought to the point count.
 
         Everything (observations, target cloud, normals, centerline) is moved by the same rigid
-        motion, so the targets stay exact. ``centre`` records the anchor in the dataset's model units
-        and ``rotation`` the turn, so a sample maps back: x_dataset = R^T (x + centre)."""
+        motion, and with a scale frame (``scale_reference``) divided by the same scale, so the targets
+        stay exact. ``centre`` records the anchor in the dataset's model units, ``rotation`` the turn
+        and ``scale`` the scale (1 without a scale frame), so a sample maps back:
+        x_dataset = R^T (scale x + centre)."""
         cfg = self.cfg
         si, t = (int(v) for v in self.index[i])
         seq = self._by_index[si]
@@ -168,11 +175,17 @@ class WindowDataset:
             v = rng.normal(size=3)
             centre = centre + v / np.linalg.norm(v) * cfg.anchor_jitter * rng.uniform() ** (1 / 3)
         h = self.data.frame.half_extent
+        clouds = [pts - centre for pts in raw]
+        if cfg.canonical:
+            clouds = [p[np.all(np.abs(p) <= h, axis=1)] for p in clouds]
+        scale = 1.0
+        if cfg.canonical and len(clouds[-1]):
+            scale = observation_scale(clouds[-1], cfg.scale_reference, cfg.scale_bounds)
+        if scale != 1.0:  # the engine's ``rescaled_window``: divided, then cropped again
+            clouds = [p / scale for p in clouds]
+            clouds = [p[np.all(np.abs(p) <= h, axis=1)] for p in clouds]
         obs, last_good = [], None
-        for pts in raw:
-            pts = pts - centre
-            if cfg.canonical:
-                pts = pts[np.all(np.abs(pts) <= h, axis=1)]
+        for pts in clouds:
             if len(pts) >= cfg.min_obs_points:
                 last_good = pts
             elif last_good is not None:
@@ -189,14 +202,15 @@ class WindowDataset:
         tube = seq.tube(t)
         return {
             "observations": np.stack(obs).astype(np.float32),  # (T, N, 3)
-            "surface_points": (surf[pick] @ r.T - centre).astype(np.float32),  # (S, 3)
+            "surface_points": ((surf[pick] @ r.T - centre) / scale).astype(np.float32),  # (S, 3)
             "surface_normals": (nrm[pick] @ r.T).astype(np.float32),  # (S, 3)
-            "centerline": (tube.points @ r.T - centre).astype(np.float32),  # (M, 3)
-            "centerline_radii": tube.radii.astype(np.float32),  # (M,)
+            "centerline": ((tube.points @ r.T - centre) / scale).astype(np.float32),  # (M, 3)
+            "centerline_radii": (tube.radii / scale).astype(np.float32),  # (M,)
             "sequence": np.int64(si),
             "frame": np.int64(t),
             "centre": centre.astype(np.float32),  # (3,) dataset model units (after the rotation)
             "rotation": r.astype(np.float32),  # (3, 3)
+            "scale": np.float32(scale),
             "camera": np.bool_(kind == "camera"),
         }
 

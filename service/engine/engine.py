@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from parco.core.frames import ModelFrame, observation_anchor
+from parco.core.frames import ModelFrame, observation_anchor, observation_scale
 from parco.core.layer import surface_variation
 from parco.core.manifest import AGGREGATOR, DECODER, DECODER_GRAD, ENCODER, MODULATOR, Manifest
 from parco.core.mesh import FORMATS, Mesh
@@ -256,8 +256,9 @@ class Residual:
     newest had fewer than ``Engine.window_below`` points (``WindowFit``); 0 when nothing was
     refined (no refinement, or one the guard reverted)."""
     scale: float = 1.0
-    """The scale s the window was served at (``EngineConfig.rescale``): 1 as sent; above 1 the network saw
-    it s times smaller (a band larger than the trained ones), below 1 larger."""
+    """The scale s the window was served at (the bundle's scale frame, ``Engine.window_scale``, or
+    ``EngineConfig.rescale``): 1 as sent; above 1 the network saw it s times smaller (a band larger than
+    the trained ones), below 1 larger."""
     size_ratio: float | None = None
     """The served surface's size over the bundle's trained one that the gate measured (``Engine.size_ratio``;
     None with rescaling off). Evaluation reads it; responses carry ``scale``."""
@@ -669,18 +670,23 @@ class BlendedField(SDFField):
 
 
 class ScaledField(SDFField):
-    """A field served for the window scaled by 1/s (``rescale.py``), answering in the window's own
-    frame: f(x) = s g(x / s), exact for a signed distance. Where x / s leaves the domain the network
-    was trained on (s < 1), the value is at least s times the distance to that domain, g taken at its
-    nearest point (as a turned view's: no surface is invented there). The facts (view, blend,
-    refinement, guard topology) are the inner field's; the feed-forward residual is in the window's mm.
-    Evaluation only: its inner field was refined before."""
+    """A field served for the window scaled by 1/s (a bundle's scale frame, ``Engine.scaled_window``, or
+    test-time rescaling, ``rescale.py``), answering in the window's own frame: f(x) = s g(x / s), exact
+    for a signed distance. Where x / s leaves the domain the network was trained on (s < 1), the value
+    is at least s times the distance to that domain, g taken at its nearest point (as a turned view's:
+    no surface is invented there). The facts (view, blend, refinement, guard topology) are the inner
+    field's; the feed-forward residual is in the window's mm."""
 
     def __init__(self, inner: SDFField, scale: float):
         if not scale > 0:
             raise ValueError(f"scale must be > 0, got {scale}")
         self.inner, self.scale = inner, float(scale)
         self.engine, self.center, self.rotation, self.view = inner.engine, inner.center, None, inner.view
+        self._facts()
+
+    def _facts(self) -> None:
+        """The inner field's facts, its feed-forward residual in the window's mm."""
+        inner = self.inner
         ff = inner.feedforward_residual_mm
         self.feedforward_residual_mm = None if ff is None else ff * self.scale
         self.refinement, self.refine_steps = inner.refinement, inner.refine_steps
@@ -694,7 +700,17 @@ class ScaledField(SDFField):
     def refine_to(
         self, frame: PreparedFrame, timings: Timings | None = None, fit: WindowFit | None = None
     ) -> SDFField:
-        return self  # its inner field was refined, at its own scale
+        """Refine the inner field towards a frame of the window's own units (nothing to do for one
+        refined before, as ``served_field``'s are): its points divided by s, as the network saw them."""
+        s = np.float32(self.scale)
+        held = None if frame.held_out is None else frame.held_out / s
+        self.inner.refine_to(
+            replace(frame, points=frame.points / s, held_out=held),
+            timings,
+            None if fit is None else replace(fit, points=fit.points / s),
+        )
+        self._facts()
+        return self
 
     def sdf_local(self, points: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
@@ -749,6 +765,15 @@ class Engine:
         self.min_points = max(int(cfg.min_points), int(self.manifest.neighbours))
         self.band_size_m = float(getattr(self.manifest, "band_size_m", 0.0) or 0.0)
         """The mean size of the bundle's trained bands (``Manifest.band_size_m``; 0: not known)."""
+        self.scale_reference = float(getattr(self.manifest, "scale_reference", 0.0) or 0.0)
+        """The bundle's scale frame (``Manifest.scale_reference``, model units; 0: none): every window is
+        shown to the network divided by ``window_scale`` and served as s g(x / s)."""
+        self.scale_bounds = tuple(float(v) for v in getattr(self.manifest, "scale_bounds", (1.0, 1.0)))
+        if self.scale_reference > 0 and cfg.rescale.enabled:
+            raise ValueError(
+                "test-time rescaling (rescale_outside) is for bundles without a scale frame; this bundle "
+                f"scales every window itself (scale_reference {self.scale_reference}): leave it at [0, 0]"
+            )
         self.max_points = int(cfg.max_points)
         self.pool = siren.BlockPool(cfg.workers or None)
         self.sessions = {
@@ -1065,9 +1090,14 @@ class Engine:
     ) -> SDFField:
         """The field the engine serves for a prepared window (``_served_views``), and with rescaling
         (``EngineConfig.rescale``) the same window served again scaled by 1/s when the first surface's
-        size leaves the gate (a ``ScaledField``; stage ``rescale`` measures the size). ``codes`` and
+        size leaves the gate (a ``ScaledField``; stage ``rescale`` measures the size). A bundle with a
+        scale frame serves every window at its ``window_scale`` instead, as it was trained. ``codes`` and
         ``refined`` cache the window as sent; a rescaled window is encoded afresh."""
         t = Timings() if timings is None else timings
+        if self.scale_reference > 0:  # the bundle's scale frame: the window as the network was trained
+            shown, s = self.scaled_window(frames)
+            if s != 1.0:
+                return ScaledField(self._served_views(shown, None, t, quality, None), s)
         served = self._served_views(frames, codes, t, quality, refined)
         if not self.rescales:
             return served
@@ -1097,6 +1127,19 @@ class Engine:
         if mesh.is_empty:
             return float("nan")
         return principal_size(mesh.vertices) * self.frame.scale / self.band_size_m
+
+    def window_scale(self, frames: Sequence[PreparedFrame]) -> float:
+        """The scale frame's s for a prepared window (``core.frames.observation_scale`` of its newest
+        frame's kept points, as training measured its newest cropped cloud); 1 without a scale frame."""
+        return observation_scale(frames[-1].kept_points, self.scale_reference, self.scale_bounds)
+
+    def scaled_window(self, frames: Sequence[PreparedFrame]) -> tuple[Sequence[PreparedFrame], float]:
+        """A prepared window as the bundle's scale frame shows it to the network, and its scale s: the
+        window divided by ``window_scale`` (``rescaled_window``); as sent with s = 1 without a scale
+        frame, or when too few of the newest frame's points stay in the domain."""
+        s = self.window_scale(frames)
+        shown = self.rescaled_window(frames, s) if s != 1.0 else None
+        return (frames, 1.0) if shown is None else (shown, s)
 
     def rescaled_window(self, frames: Sequence[PreparedFrame], scale: float) -> list[PreparedFrame] | None:
         """A prepared window as the window scaled by 1/``scale`` about its anchor shows it: each frame's
@@ -1231,8 +1274,9 @@ class Engine:
     ) -> SDFField:
         """World-frame clouds, oldest first -> the window's feed-forward SDF around its anchor
         (``reconstruct`` and streams refine it; ``SDFField.refine_to`` does so here)."""
-        frames = self.prepare_window(clouds, center)
-        return self.field(self.aggregate(self.encode_frames(frames)), frames[-1].center)
+        frames, s = self.scaled_window(self.prepare_window(clouds, center))
+        field = self.field(self.aggregate(self.encode_frames(frames)), frames[-1].center)
+        return field if s == 1.0 else ScaledField(field, s)
 
     # ---- surfaces ----------------------------------------------------------------------------------
 

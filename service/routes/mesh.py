@@ -52,9 +52,9 @@ OBSERVATION_HEADERS = {
     "Parco-Refine-Frames": "How many frames' points the refinement fitted: 1 (the newest frame), more when "
     "the newest had fewer than the server's refine_window_below points and the window's older frames lent "
     "theirs; 0 when nothing was refined.",
-    "Parco-Scale": "The scale s the window was served at: 1 as sent; above 1 the band's first surface was "
-    "far larger than the model's trained bands (the server's rescale_outside) and the network saw the "
-    "window s times smaller, below 1 larger; the surface is in the window's own metres either way.",
+    "Parco-Scale": "The scale s the window was served at: 1 as sent; above 1 the network saw the window s "
+    "times smaller, below 1 larger (a model's scale frame, or the server's rescale_outside for a band far "
+    "larger than the trained ones); the surface is in the window's own metres either way.",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "

@@ -258,3 +258,65 @@ def test_sparse_views_are_a_training_only_setting_with_a_checked_range():
         apply_overrides(get_preset("broad"), ["data.sparse_points=300,40"]).validate()
     with pytest.raises(ValueError, match="sparse_share"):
         apply_overrides(get_preset("broad"), ["data.sparse_share=1.5"]).validate()
+
+
+def test_a_scale_frame_divides_the_window_and_its_targets_by_the_newest_cloud_s_scale(broad):
+    from parco.core.frames import observation_scale
+    from parco.core.tube import Tube
+    from parco.model.scoring import item_truth
+
+    out, _ = broad
+    ds = BandDataset(out)
+    base = WindowConfig(
+        window=3,
+        points_per_frame=512,
+        surface_points=256,
+        observation="mixed",
+        canonical=True,
+        rotate_any=True,
+    )
+    plain = WindowDataset(ds, "train", base, seed=5)
+    scaled = WindowDataset(
+        ds, "train", dataclasses.replace(base, scale_reference=0.3, scale_bounds=(0.7, 1.5)), seed=5
+    )
+    scales = []
+    for i in range(len(plain)):
+        a, b = plain[i], scaled[i]
+        assert a["scale"] == 1.0  # no scale frame: every window as it was
+        s = float(b["scale"])
+        scales.append(s)
+        for key in ("centre", "rotation", "sequence", "frame", "camera"):  # the same window, draws and all
+            np.testing.assert_array_equal(a[key], b[key])
+        # s is the newest cropped cloud's size over the reference, as the engine measures it.
+        newest = np.unique(a["observations"][-1], axis=0)
+        assert s == pytest.approx(observation_scale(newest, 0.3, (0.7, 1.5)), rel=0.05)
+        # Targets divided by the same s stay exact: the cloud lies on the scaled tube, radii scaled.
+        np.testing.assert_allclose(b["surface_points"], a["surface_points"] / s, atol=1e-5)
+        np.testing.assert_allclose(b["centerline_radii"], a["centerline_radii"] / s, rtol=1e-5)
+        tube = Tube(b["centerline"].astype(np.float64), b["centerline_radii"].astype(np.float64))
+        assert np.abs(tube.sdf(b["surface_points"].astype(np.float64))).max() < 3e-3
+        # The observations too: what the network sees is the window divided by s (cropped to the domain).
+        seen = np.unique(b["observations"][-1], axis=0)
+        assert np.all(np.abs(b["observations"]) <= 1.6 + 1e-5)
+        gap = np.linalg.norm(seen[:, None] * s - newest[None], axis=2).min(axis=1)
+        assert gap.max() < 1e-4
+        # Scoring maps the truth into the window's frame, millimetres per unit grown by s.
+        seq = ds.sequences[int(b["sequence"])]
+        truth, unscaled = item_truth(seq, b), item_truth(seq, a)
+        np.testing.assert_allclose(truth.cloud, unscaled.cloud / s, atol=1e-6)
+        assert truth.mm_per_unit == pytest.approx(unscaled.mm_per_unit * s)
+    assert len(set(np.round(scales, 3))) > 1 and all(0.7 <= v <= 1.5 for v in scales)
+
+
+def test_a_scale_frame_is_a_checked_setting_that_needs_the_canonical_frame():
+    from parco.model.config import apply_overrides, get_preset
+    from parco.model.train import window_config
+
+    cfg = apply_overrides(get_preset("broad"), ["data.scale_reference=0.34", "data.scale_bounds=0.8,1.4"])
+    layout = window_config(cfg, observation="camera")  # training and evaluation alike
+    assert (layout.scale_reference, layout.scale_bounds) == (0.34, (0.8, 1.4))
+    assert window_config(get_preset("broad"), observation="camera").scale_reference == 0.0  # off by default
+    with pytest.raises(ValueError, match="scale_reference"):
+        apply_overrides(get_preset("cpu"), ["data.scale_reference=0.34"]).validate()  # not canonical
+    with pytest.raises(ValueError, match="scale_bounds"):
+        apply_overrides(get_preset("broad"), ["data.scale_bounds=1.2,1.5"]).validate()

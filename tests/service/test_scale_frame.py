@@ -1,0 +1,139 @@
+"""A bundle's scale frame (``Manifest.scale_reference``): every window is shown to the network divided by
+its newest cloud's size over the reference, as the model was trained (``WindowConfig.scale_reference``),
+and its surface is served back in the window's own metres, f(x) = s g(x / s)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import httpx
+import numpy as np
+import pytest
+
+from parco.clients import ParcoClient
+from parco.core.frames import observation_scale
+from parco.core.metrics import principal_size
+from parco.service.engine import Engine, EngineConfig
+from parco.service.engine.engine import ScaledField
+from parco.service.engine.refine import RefineConfig
+from parco.service.engine.rescale import RescaleConfig
+
+CFG = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=10, reference_points=128), views=1)
+BOUNDS = (0.7, 1.5)
+
+
+@pytest.fixture(scope="module")
+def scaled_bundle(service_bundle, band_clouds, tmp_path_factory):
+    """The test bundle with a scale frame whose reference makes the test window's scale 1.2 (only the
+    manifest differs: the graphs, and their sha256, are the same)."""
+    plain = Engine.load(service_bundle, CFG)
+    try:
+        size = principal_size(np.unique(plain.prepare_window(band_clouds[:3])[-1].kept_points, axis=0))
+    finally:
+        plain.close()
+    out = tmp_path_factory.mktemp("scaled_bundle")
+    shutil.copytree(service_bundle, out, dirs_exist_ok=True)
+    m = json.loads((out / "manifest.json").read_text())
+    m["scale_reference"], m["scale_bounds"] = size / 1.2, list(BOUNDS)
+    (out / "manifest.json").write_text(json.dumps(m))
+    return out
+
+
+@pytest.fixture(scope="module")
+def engines(service_bundle, scaled_bundle):
+    plain, scaled = Engine.load(service_bundle, CFG), Engine.load(scaled_bundle, CFG)
+    yield plain, scaled
+    plain.close()
+    scaled.close()
+
+
+def test_the_scale_is_the_newest_cloud_s_size_over_the_reference_within_bounds():
+    rng = np.random.default_rng(0)
+    ring = np.stack([np.cos(t := rng.uniform(0, 2 * np.pi, 300)), np.sin(t), 0.05 * rng.normal(size=300)], 1)
+    size = principal_size(ring)
+    assert observation_scale(ring, size) == pytest.approx(1.0)
+    assert observation_scale(ring, size / 1.3) == pytest.approx(1.3)
+    assert observation_scale(ring * 1.2, size) == pytest.approx(1.2)  # a ratio of sizes
+    # Independent of where the cloud is and how it is turned, and of points sent twice.
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    moved = ring @ q.T + [0.3, -2.0, 1.0]
+    assert observation_scale(moved, size / 1.3) == pytest.approx(1.3)
+    assert observation_scale(np.concatenate([ring, ring[:100]]), size / 1.3) == pytest.approx(1.3)
+    # Kept within its bounds; 1 without a reference or with too few points to measure.
+    assert observation_scale(ring, size / 3) == 1.5 and observation_scale(ring, size * 3) == 0.7
+    assert observation_scale(ring, size / 3, (0.5, 2.0)) == 2.0
+    assert observation_scale(ring, 0.0) == 1.0
+    assert observation_scale(ring[:3], size) == 1.0
+    assert observation_scale(np.repeat(ring[:1], 50, axis=0), size) == 1.0
+
+
+def test_a_scale_frame_serves_the_window_scaled_and_answers_in_its_own_metres(engines, band_clouds):
+    plain, scaled = engines
+    clouds = band_clouds[:3]
+    frames = plain.prepare_window(clouds)
+    assert plain.scale_reference == 0.0 and plain.window_scale(frames) == 1.0
+    assert scaled.scale_bounds == BOUNDS
+    s = scaled.window_scale(frames)
+    assert s == pytest.approx(1.2)
+    served = scaled.served_field(frames)
+    assert isinstance(served, ScaledField) and served.scale == s
+    # What the network saw: the window divided by s about its anchor, at the trained count.
+    shown = plain.rescaled_window(frames, s)
+    by_hand = ScaledField(plain.served_field(shown), s)
+    h = plain.frame.half_extent
+    x = np.random.default_rng(1).uniform(-0.5 * h, 0.5 * h, (300, 3)).astype(np.float32)
+    np.testing.assert_allclose(served.sdf(x), by_hand.sdf(x), atol=1e-5)
+    assert served.refinement == by_hand.refinement != "off"
+    # Whatever the request: the reconstruction, its residual and its scale are that field's.
+    rec = scaled.reconstruct(clouds, resolution=24)
+    assert rec.residual.scale == pytest.approx(s)
+    assert rec.residual.to_dict()["scale"] == pytest.approx(s, abs=1e-3)
+    assert rec.residual.median_mm == pytest.approx(plain.residual(by_hand, frames[-1]).median_mm, abs=1e-4)
+    np.testing.assert_allclose(rec.mesh.vertices, plain.mesh(by_hand, 24).mesh.vertices, atol=1e-6)
+    # A session's stream serves the same window the same way.
+    stream = scaled.stream()
+    for cloud in clouds:
+        stream.add_frame(cloud)
+    np.testing.assert_allclose(stream.mesh(24).mesh.vertices, rec.mesh.vertices, atol=1e-6)
+
+
+def test_the_feed_forward_field_of_a_scale_frame_refines_at_its_scale(engines, band_clouds):
+    plain, scaled = engines
+    clouds = band_clouds[:3]
+    field = scaled.window_field(clouds)
+    frames = plain.prepare_window(clouds)
+    s = scaled.window_scale(frames)
+    assert isinstance(field, ScaledField) and field.scale == s and field.refinement == "off"
+    shown = plain.rescaled_window(frames, s)
+    inner = plain.field(plain.aggregate(plain.encode_frames(shown)), shown[-1].center)
+    h = plain.frame.half_extent
+    x = np.random.default_rng(2).uniform(-0.5 * h, 0.5 * h, (200, 3)).astype(np.float32)
+    np.testing.assert_allclose(field.sdf(x), s * inner.sdf(x / np.float32(s)), atol=1e-5)
+    # Refined towards a frame of the window's own units: the inner field towards that frame divided by s.
+    field.refine_to(frames[-1])
+    newest = frames[-1]
+    held = None if newest.held_out is None else newest.held_out / np.float32(s)
+    inner.refine_to(dataclasses.replace(newest, points=newest.points / np.float32(s), held_out=held))
+    assert field.refinement == inner.refinement != "off" and field.refine_steps == inner.refine_steps
+    np.testing.assert_allclose(field.sdf(x), s * inner.sdf(x / np.float32(s)), atol=1e-5)
+
+
+def test_a_scale_frame_is_reported_and_excludes_test_time_rescaling(scaled_bundle, live_server, band_clouds):
+    with pytest.raises(ValueError, match="scale frame"):
+        Engine.load(scaled_bundle, dataclasses.replace(CFG, rescale=RescaleConfig(outside=(0.0, 1.125))))
+    engine = Engine.load(scaled_bundle, CFG)
+    try:
+        with live_server(engine=engine) as srv, ParcoClient(srv.url) as c:
+            with httpx.Client(base_url=srv.url) as http:
+                model = http.get("/v1/model").json()
+            assert model["scale_reference"] == pytest.approx(engine.scale_reference)
+            assert model["scale_bounds"] == list(BOUNDS)
+            session = c.create_session()
+            for cloud in band_clouds[:3]:
+                session.push(cloud)
+            _, info = session.mesh_with_info("ply", 24)
+            assert info.scale == pytest.approx(1.2, abs=1e-3)
+    finally:
+        engine.close()
