@@ -118,8 +118,9 @@ def observation_scale(
     s is the cloud's in-plane size (``core.metrics.principal_size`` of its distinct points) over
     ``reference``, the size the network sees every band at, kept within ``bounds``; 1 when
     ``reference`` is 0 (a model without a scale frame) or the cloud has too few points to measure.
-    The one implementation used by training windows and by the engine: a ratio of sizes, so it is the
-    same function in meters and in model units, and independent of translation and rotation.
+    The one implementation used by training windows and by the engine. ``reference`` is in the units of
+    ``points`` (model units in both callers); s is a ratio of sizes, so it is independent of the
+    window's translation and rotation.
     """
     if reference <= 0:
         return 1.0
