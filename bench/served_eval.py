@@ -35,6 +35,7 @@ TILT_BINS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
 # Bins of ``breakdown``: the newest frame's point count and the band's size against the rest size.
 POINT_BINS = (0.0, 100.0, 300.0, 1000.0, 5000.0, float("inf"))
 SCALE_BINS = (0.0, 0.8, 0.9, 1.1, 1.2, float("inf"))
+SERVED_SCALE_BINS = (0.0, 0.85, 0.95, 1.05, 1.15, float("inf"))
 
 
 @dataclass(frozen=True)
@@ -595,7 +596,9 @@ def read_rows(path: str | Path) -> list[dict[str, Any]]:
 def breakdown(frames_csv: str | Path, worst: int = 5) -> dict[str, Any]:
     """Where a run's Chamfer error comes from, per observation kind: the windows binned by the newest
     frame's point count and by the band's size, each bin's TSR, mean CD and share of the summed CD,
-    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count). Over the
+    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count). Where some
+    window was served at a scale other than 1 (rescaling or a scale frame), also binned by that scale
+    s, with the correlation of s with the true band scale (how well s measured the size). Over the
     windows that were meshed (a rejected window has no CD to attribute)."""
     rows = read_rows(frames_csv)
     return {
@@ -623,11 +626,23 @@ def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
         return {bin_name(i, edges, fmt): stats(by[i]) for i in sorted(by)}
 
     ranked = sorted(by_episode(rows).values(), key=lambda rs: -scores(rs)["cd_mm_mean"])
+    served = [_served_scale(r) for r in rows]
+    by_scale: dict[str, Any] = {}
+    if any(s != 1.0 for s in served):
+        for r, s in zip(rows, served, strict=True):
+            r["served_scale"] = s
+        truth = [float(r["band_scale"]) for r in rows]
+        r_scale = float(np.corrcoef(served, truth)[0, 1]) if len(rows) > 1 else float("nan")
+        by_scale = {
+            "by_served_scale": binned("served_scale", SERVED_SCALE_BINS, ".2f"),
+            "served_scale_vs_band_scale": r_scale,
+        }
     return {
         "windows": len(rows),
         "cd_mm_mean": scores(rows)["cd_mm_mean"] if rows else float("nan"),
         "by_points_newest": binned("points_newest", POINT_BINS, ".0f"),
         "by_band_scale": binned("band_scale", SCALE_BINS, ".1f"),
+        **by_scale,
         "worst_episodes": [
             {
                 "sequence": rs[0]["sequence"],
@@ -640,6 +655,12 @@ def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
             for rs in ranked[:worst]
         ],
     }
+
+
+def _served_scale(row: dict[str, Any]) -> float:
+    """The scale a window was served at (the ``scale`` column; 1 where empty or absent)."""
+    s = row.get("scale")
+    return float(s) if s not in (None, "") else 1.0
 
 
 def paired_difference(a_csv: str | Path, b_csv: str | Path) -> dict[str, Any]:

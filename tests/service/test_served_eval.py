@@ -210,6 +210,39 @@ def test_breakdown_bins_the_error_by_points_and_size_and_ranks_the_episodes(tmp_
     assert [e["sequence"] for e in d["worst_episodes"]] == [3, 2]
     assert d["worst_episodes"][0]["cd_mm_mean"] == pytest.approx(10.0)
     assert d["worst_episodes"][0]["points_newest"] == 2000
+    assert "by_served_scale" not in d  # every window served as sent
+
+
+def test_breakdown_bins_by_the_served_scale_and_measures_it_against_the_truth(tmp_path):
+    from parco.bench.served_eval import breakdown
+
+    # Episode e's windows served at s = 0.8 + 0.2 e (e = 1: as sent, an empty cell); the true band
+    # scale grows with s, so the correlation is 1.
+    rows = [
+        dict(
+            observation="camera",
+            sequence=e,
+            frame=t,
+            genus_match=e != 0,
+            cd_mm=4.0 + e,
+            fscore=0.5,
+            action="twist",
+            band_scale=0.7 + 0.3 * e,
+            tilt_deg=10.0,
+            points_newest=500,
+            scale="" if e == 1 else 0.8 + 0.2 * e,
+        )
+        for e in range(3)
+        for t in (3, 7)
+    ]
+    write_frames(tmp_path / "frames.csv", rows)
+    d = breakdown(tmp_path / "frames.csv")["camera"]
+    assert list(d["by_served_scale"]) == ["0.00-0.85", "0.95-1.05", "1.15-inf"]
+    low, one, high = d["by_served_scale"].values()
+    assert low["frames"] == one["frames"] == high["frames"] == 2
+    assert low["tsr"] == 0.0 and high["tsr"] == 1.0
+    assert low["cd_mm_mean"] == pytest.approx(4.0) and high["cd_mm_mean"] == pytest.approx(6.0)
+    assert d["served_scale_vs_band_scale"] == pytest.approx(1.0)
 
 
 def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, suite):
