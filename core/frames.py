@@ -109,15 +109,24 @@ log differs from the true surface's by a standard deviation of 0.09-0.13 on the 
 ``data/select`` and ``data/select_shifted``), so no window is shown at a size far from the one sent."""
 
 
+NO_DEAD_ZONE = (1.0, 1.0)
+"""``observation_scale``'s default dead zone: none, every window is brought to the reference."""
+
+
 def observation_scale(
-    points: np.ndarray, reference: float, bounds: tuple[float, float] = SCALE_BOUNDS
+    points: np.ndarray,
+    reference: float,
+    bounds: tuple[float, float] = SCALE_BOUNDS,
+    dead_zone: tuple[float, float] = NO_DEAD_ZONE,
 ) -> float:
     """The canonical frame's scale s for a window whose newest cloud is ``points`` (M, 3), model units:
     the window is shown to the network divided by s, and its surface served as f(x) = s g(x / s).
 
-    s is the cloud's in-plane size (``core.metrics.principal_size`` of its distinct points) over
-    ``reference``, the size the network sees every band at, kept within ``bounds``; 1 when
-    ``reference`` is 0 (a model without a scale frame) or the cloud has too few points to measure.
+    With r the cloud's in-plane size (``core.metrics.principal_size`` of its distinct points) over
+    ``reference``, s is 1 while r is within ``dead_zone`` (low, high; the sizes a window is shown as
+    sent), r / high above it and r / low below it (so a window is brought to the zone's nearer edge),
+    then kept within ``bounds``; 1 when ``reference`` is 0 (a model without a scale frame) or the cloud
+    has too few points to measure. Without a dead zone ((1, 1), the default) s is r, kept within bounds.
     The one implementation used by training windows and by the engine. ``reference`` is in the units of
     ``points`` (model units in both callers); s is a ratio of sizes, so it is independent of the
     window's translation and rotation.
@@ -127,13 +136,17 @@ def observation_scale(
     size = principal_size(np.unique(np.asarray(points, np.float64).reshape(-1, 3), axis=0))
     if not np.isfinite(size) or size <= 0:
         return 1.0
+    r = size / reference
+    z_lo, z_hi = dead_zone
+    s = r / z_hi if r > z_hi else r / z_lo if r < z_lo else 1.0
     lo, hi = bounds
-    return float(np.clip(size / reference, lo, hi))
+    return float(np.clip(s, lo, hi))
 
 
 __all__ = [
     "ANCHORS",
     "DEFAULT_FRAME",
+    "NO_DEAD_ZONE",
     "SCALE_BOUNDS",
     "ModelFrame",
     "asdict",

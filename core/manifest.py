@@ -121,6 +121,8 @@ class Manifest:
     ``scale_bounds``, and served as s g(x / s), as the model was trained; 0: no scale frame."""
     scale_bounds: list[float] = field(default_factory=lambda: [1.0, 1.0])
     """(low, high) of that scale."""
+    scale_dead_zone: list[float] = field(default_factory=lambda: [1.0, 1.0])
+    """(low, high) of the measured sizes (over the reference) shown as sent; [1, 1]: none."""
     band_size_m: float = 0.0
     """The mean size (m) of the training distribution's bands (``core.metrics.principal_size`` of each
     true surface), which test-time rescaling measures served surfaces against

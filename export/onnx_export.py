@@ -309,6 +309,7 @@ def export_model(
         anchor="observed_median" if cfg.data.canonical else "fixed",
         scale_reference=float(cfg.data.scale_reference),
         scale_bounds=[float(v) for v in cfg.data.scale_bounds],
+        scale_dead_zone=[float(v) for v in cfg.data.scale_dead_zone],
         band_size_m=float(band_size_m),
         created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )

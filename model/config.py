@@ -234,6 +234,10 @@ class DataConfig:
     training set's windows (0.3413: ``parco data band-size --data data/broad --split train --observed``)."""
     scale_bounds: ScaleRange = (0.7, 1.5)
     """The range s is kept in (``core.frames.SCALE_BOUNDS``)."""
+    scale_dead_zone: ScaleRange = (1.0, 1.0)
+    """Sizes over the reference shown as sent (s = 1; ``core.frames.observation_scale``): a window whose
+    newest observation measures inside this range is not scaled, one outside is brought to its nearer
+    edge. (1, 1): none, every window is brought to the reference."""
 
 
 @_STRICT_KEYS
@@ -329,6 +333,8 @@ class ParcoConfig:
             errors.append(f"data.scale_reference={d.scale_reference} must be 0, or > 0 with data.canonical")
         if not 0 < d.scale_bounds[0] <= 1 <= d.scale_bounds[1]:
             errors.append(f"data.scale_bounds={d.scale_bounds} must be a range 0 < low <= 1 <= high")
+        if not 0 < d.scale_dead_zone[0] <= 1 <= d.scale_dead_zone[1]:
+            errors.append(f"data.scale_dead_zone={d.scale_dead_zone} must be a range 0 < low <= 1 <= high")
         lo, hi = d.sparse_points
         if not 1 <= lo <= hi:
             errors.append(f"data.sparse_points={d.sparse_points} must be a range 1 <= low <= high")

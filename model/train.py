@@ -77,6 +77,7 @@ def window_config(
         sparse_points=tuple(d.sparse_points),
         scale_reference=d.scale_reference,
         scale_bounds=tuple(d.scale_bounds),
+        scale_dead_zone=tuple(d.scale_dead_zone),
     )
     return dataclasses.replace(layout, **changes)
 

@@ -174,6 +174,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         band_size_m=engine.band_size_m,
         scale_reference=engine.scale_reference,
         scale_bounds=list(engine.scale_bounds),
+        scale_dead_zone=list(engine.scale_dead_zone),
         views=engine.default_quality.views,
         blend=engine.default_quality.blend,
         reanchor_m=engine.cfg.reanchor_m,

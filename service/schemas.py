@@ -274,6 +274,11 @@ class ModelInfo(BaseModel):
     scale_bounds: list[float] = Field(
         default_factory=lambda: [1.0, 1.0], description="[low, high] of that scale."
     )
+    scale_dead_zone: list[float] = Field(
+        default_factory=lambda: [1.0, 1.0],
+        description="[low, high] of the newest cloud's size over scale_reference within which a window "
+        "is shown as sent (scale 1); outside it a window is brought to the nearer edge. [1, 1]: none.",
+    )
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "
         "and the one that fits the newest frame best is served, preferring those whose surface has a "

@@ -55,6 +55,8 @@ class WindowConfig:
     cropped observation against this reference size (model units); 0: no scale frame."""
     scale_bounds: tuple[float, float] = (0.7, 1.5)
     """The range that scale is kept in."""
+    scale_dead_zone: tuple[float, float] = (1.0, 1.0)
+    """Measured sizes (over the reference) shown as sent; (1, 1): none."""
     stride: int = 1
     """Step between consecutive window ends."""
     min_obs_points: int = 16
@@ -180,7 +182,7 @@ class WindowDataset:
             clouds = [p[np.all(np.abs(p) <= h, axis=1)] for p in clouds]
         scale = 1.0
         if cfg.canonical and len(clouds[-1]):
-            scale = observation_scale(clouds[-1], cfg.scale_reference, cfg.scale_bounds)
+            scale = observation_scale(clouds[-1], cfg.scale_reference, cfg.scale_bounds, cfg.scale_dead_zone)
         if scale != 1.0:  # the engine's ``rescaled_window``: divided, then cropped again
             clouds = [p / scale for p in clouds]
             clouds = [p[np.all(np.abs(p) <= h, axis=1)] for p in clouds]

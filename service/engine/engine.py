@@ -769,6 +769,9 @@ class Engine:
         """The bundle's scale frame (``Manifest.scale_reference``, model units; 0: none): every window is
         shown to the network divided by ``window_scale`` and served as s g(x / s)."""
         self.scale_bounds = tuple(float(v) for v in getattr(self.manifest, "scale_bounds", (1.0, 1.0)))
+        self.scale_dead_zone = tuple(float(v) for v in getattr(self.manifest, "scale_dead_zone", (1.0, 1.0)))
+        """Measured sizes (over ``scale_reference``) the scale frame shows as sent
+        (``Manifest.scale_dead_zone``; (1, 1): none)."""
         if self.scale_reference > 0 and cfg.rescale.enabled:
             raise ValueError(
                 "test-time rescaling (rescale_outside) is for bundles without a scale frame; this bundle "
@@ -1131,7 +1134,9 @@ class Engine:
     def window_scale(self, frames: Sequence[PreparedFrame]) -> float:
         """The scale frame's s for a prepared window (``core.frames.observation_scale`` of its newest
         frame's kept points, as training measured its newest cropped cloud); 1 without a scale frame."""
-        return observation_scale(frames[-1].kept_points, self.scale_reference, self.scale_bounds)
+        return observation_scale(
+            frames[-1].kept_points, self.scale_reference, self.scale_bounds, self.scale_dead_zone
+        )
 
     def scaled_window(self, frames: Sequence[PreparedFrame]) -> tuple[Sequence[PreparedFrame], float]:
         """A prepared window as the bundle's scale frame shows it to the network, and its scale s: the

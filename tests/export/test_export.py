@@ -245,13 +245,25 @@ def test_export_records_served_evaluations_of_this_checkpoint_only(tmp_path):
 def test_a_scale_frame_travels_in_the_manifest(tmp_path):
     """A model trained in a scale frame declares it, so the engine serves its windows as it was trained;
     one without declares none (``scale_reference`` 0), and older manifests read the same way."""
-    cfg = small_cfg("data.canonical=true", "data.scale_reference=0.34", "data.scale_bounds=0.75,1.4")
+    cfg = small_cfg(
+        "data.canonical=true",
+        "data.scale_reference=0.34",
+        "data.scale_bounds=0.75,1.4",
+        "data.scale_dead_zone=0.85,1.2",
+    )
     ckpt = save_checkpoint(
         tmp_path / "m.pt", build_model(cfg, fit_init=False).eval(), cfg, ModelFrame(), step=1, strip=True
     )
     m = export_checkpoint(ckpt, tmp_path / "b", check=False)
-    assert (m.scale_reference, m.scale_bounds) == (0.34, [0.75, 1.4])
+    assert (m.scale_reference, m.scale_bounds, m.scale_dead_zone) == (0.34, [0.75, 1.4], [0.85, 1.2])
     assert Manifest.read(tmp_path / "b").scale_reference == 0.34
+    from parco.service.engine import Engine
+
+    engine = Engine.load(tmp_path / "b")
+    try:
+        assert engine.scale_dead_zone == (0.85, 1.2)
+    finally:
+        engine.close()
     plain = save_checkpoint(
         tmp_path / "p.pt",
         build_model(small_cfg(), fit_init=False),
@@ -262,6 +274,6 @@ def test_a_scale_frame_travels_in_the_manifest(tmp_path):
     )
     assert export_checkpoint(plain, tmp_path / "e", check=False).scale_reference == 0.0
     d = json.loads((tmp_path / "e" / "manifest.json").read_text())
-    del d["scale_reference"], d["scale_bounds"]  # written before the scale frame existed
+    del d["scale_reference"], d["scale_bounds"], d["scale_dead_zone"]  # written before the scale frame
     old = Manifest.from_dict(d)
-    assert old.scale_reference == 0.0 and old.scale_bounds == [1.0, 1.0]
+    assert old.scale_reference == 0.0 and old.scale_bounds == [1.0, 1.0] and old.scale_dead_zone == [1.0, 1.0]

@@ -69,6 +69,22 @@ def test_the_scale_is_the_newest_cloud_s_size_over_the_reference_within_bounds()
     assert observation_scale(np.repeat(ring[:1], 50, axis=0), size) == 1.0
 
 
+def test_a_dead_zone_shows_windows_inside_it_as_sent_and_brings_the_rest_to_its_edge():
+    rng = np.random.default_rng(3)
+    ring = np.stack([np.cos(t := rng.uniform(0, 2 * np.pi, 300)), np.sin(t), 0.05 * rng.normal(size=300)], 1)
+    size = principal_size(ring)
+    zone = (0.8, 1.25)
+    for r in (0.8, 0.9, 1.0, 1.2, 1.25):  # inside (edges included): as sent
+        assert observation_scale(ring, size / r, dead_zone=zone) == pytest.approx(1.0)
+    # Outside: divided so that it measures at the nearer edge, within the bounds.
+    assert observation_scale(ring, size / 1.5, dead_zone=zone) == pytest.approx(1.5 / 1.25)
+    assert observation_scale(ring, size / 0.6, dead_zone=zone) == pytest.approx(0.6 / 0.8)
+    assert observation_scale(ring, size / 3.0, dead_zone=zone) == 1.5
+    # No dead zone (the default, (1, 1)) is the plain ratio.
+    for r in (0.75, 1.0, 1.3):
+        assert observation_scale(ring, size / r, dead_zone=(1.0, 1.0)) == observation_scale(ring, size / r)
+
+
 def test_a_scale_frame_serves_the_window_scaled_and_answers_in_its_own_metres(engines, band_clouds):
     plain, scaled = engines
     clouds = band_clouds[:3]
@@ -86,6 +102,13 @@ def test_a_scale_frame_serves_the_window_scaled_and_answers_in_its_own_metres(en
     x = np.random.default_rng(1).uniform(-0.5 * h, 0.5 * h, (300, 3)).astype(np.float32)
     np.testing.assert_allclose(served.sdf(x), by_hand.sdf(x), atol=1e-5)
     assert served.refinement == by_hand.refinement != "off"
+    # A manifest's dead zone reaches the engine's scale: 1.2 is inside (0.8, 1.25), outside (0.8, 1.1).
+    for zone, expected in (((0.8, 1.25), 1.0), ((0.8, 1.1), 1.2 / 1.1)):
+        scaled.scale_dead_zone = zone
+        try:
+            assert scaled.window_scale(frames) == pytest.approx(expected)
+        finally:
+            scaled.scale_dead_zone = (1.0, 1.0)
     # Whatever the request: the reconstruction, its residual and its scale are that field's.
     rec = scaled.reconstruct(clouds, resolution=24)
     assert rec.residual.scale == pytest.approx(s)
@@ -130,6 +153,7 @@ def test_a_scale_frame_is_reported_and_excludes_test_time_rescaling(scaled_bundl
                 model = http.get("/v1/model").json()
             assert model["scale_reference"] == pytest.approx(engine.scale_reference)
             assert model["scale_bounds"] == list(BOUNDS)
+            assert model["scale_dead_zone"] == [1.0, 1.0]
             session = c.create_session()
             for cloud in band_clouds[:3]:
                 session.push(cloud)

@@ -279,7 +279,14 @@ def test_a_scale_frame_divides_the_window_and_its_targets_by_the_newest_cloud_s_
     scaled = WindowDataset(
         ds, "train", dataclasses.replace(base, scale_reference=0.3, scale_bounds=(0.7, 1.5)), seed=5
     )
-    scales = []
+    zone = (0.9, 1.1)
+    zoned = WindowDataset(
+        ds,
+        "train",
+        dataclasses.replace(base, scale_reference=0.3, scale_bounds=(0.7, 1.5), scale_dead_zone=zone),
+        seed=5,
+    )
+    scales, zoned_scales = [], []
     for i in range(len(plain)):
         a, b = plain[i], scaled[i]
         assert a["scale"] == 1.0  # no scale frame: every window as it was
@@ -290,6 +297,10 @@ def test_a_scale_frame_divides_the_window_and_its_targets_by_the_newest_cloud_s_
         # s is the newest cropped cloud's size over the reference, as the engine measures it.
         newest = np.unique(a["observations"][-1], axis=0)
         assert s == pytest.approx(observation_scale(newest, 0.3, (0.7, 1.5)), rel=0.05)
+        # With a dead zone, the same measure: 1 inside it, brought to its nearer edge outside.
+        in_zone = observation_scale(newest, 0.3, (0.7, 1.5), zone)
+        assert float(zoned[i]["scale"]) == pytest.approx(in_zone, rel=0.05)
+        zoned_scales.append(float(zoned[i]["scale"]))
         # Targets divided by the same s stay exact: the cloud lies on the scaled tube, radii scaled.
         np.testing.assert_allclose(b["surface_points"], a["surface_points"] / s, atol=1e-5)
         np.testing.assert_allclose(b["centerline_radii"], a["centerline_radii"] / s, rtol=1e-5)
@@ -306,17 +317,25 @@ def test_a_scale_frame_divides_the_window_and_its_targets_by_the_newest_cloud_s_
         np.testing.assert_allclose(truth.cloud, unscaled.cloud / s, atol=1e-6)
         assert truth.mm_per_unit == pytest.approx(unscaled.mm_per_unit * s)
     assert len(set(np.round(scales, 3))) > 1 and all(0.7 <= v <= 1.5 for v in scales)
+    assert 1.0 in zoned_scales and any(v != 1.0 for v in zoned_scales)  # both sides of the zone drawn
 
 
 def test_a_scale_frame_is_a_checked_setting_that_needs_the_canonical_frame():
     from parco.model.config import apply_overrides, get_preset
     from parco.model.train import window_config
 
-    cfg = apply_overrides(get_preset("broad"), ["data.scale_reference=0.34", "data.scale_bounds=0.8,1.4"])
+    cfg = apply_overrides(
+        get_preset("broad"),
+        ["data.scale_reference=0.34", "data.scale_bounds=0.8,1.4", "data.scale_dead_zone=0.85,1.2"],
+    )
     layout = window_config(cfg, observation="camera")  # training and evaluation alike
     assert (layout.scale_reference, layout.scale_bounds) == (0.34, (0.8, 1.4))
+    assert layout.scale_dead_zone == (0.85, 1.2)
+    assert window_config(get_preset("broad"), observation="camera").scale_dead_zone == (1.0, 1.0)
     assert window_config(get_preset("broad"), observation="camera").scale_reference == 0.0  # off by default
     with pytest.raises(ValueError, match="scale_reference"):
         apply_overrides(get_preset("cpu"), ["data.scale_reference=0.34"]).validate()  # not canonical
     with pytest.raises(ValueError, match="scale_bounds"):
         apply_overrides(get_preset("broad"), ["data.scale_bounds=1.2,1.5"]).validate()
+    with pytest.raises(ValueError, match="scale_dead_zone"):
+        apply_overrides(get_preset("broad"), ["data.scale_dead_zone=1.1,1.3"]).validate()
