@@ -24,6 +24,8 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BeforeValidator, ConfigDict, TypeAdapter, ValidationError, with_config
 
+from parco.core.frames import NO_DEAD_ZONE, SCALE_BOUNDS
+
 Method = Literal["parco", "parco_no_temporal", "inr_dom"]
 METHODS: tuple[str, ...] = get_args(Method)
 
@@ -232,9 +234,9 @@ class DataConfig:
     smaller than the trained ones looks like a trained one; the engine serves s g(x / s). 0: no scale
     frame (every model before it). 0.34 is the median size of the newest camera clouds of the broad
     training set's windows (0.3413: ``parco data band-size --data data/broad --split train --observed``)."""
-    scale_bounds: ScaleRange = (0.7, 1.5)
+    scale_bounds: ScaleRange = SCALE_BOUNDS
     """The range s is kept in (``core.frames.SCALE_BOUNDS``)."""
-    scale_dead_zone: ScaleRange = (1.0, 1.0)
+    scale_dead_zone: ScaleRange = NO_DEAD_ZONE
     """Sizes over the reference shown as sent (s = 1; ``core.frames.observation_scale``): a window whose
     newest observation measures inside this range is not scaled, one outside is brought to its nearer
     edge. (1, 1): none, every window is brought to the reference."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from parco.model.data.dataset import BandDataset, Sequence
 from parco.model.data.observe import MaskingConfig, mask_augment
-from parco.core.frames import observation_anchor, observation_scale
+from parco.core.frames import NO_DEAD_ZONE, SCALE_BOUNDS, observation_anchor, observation_scale
 from parco.core.sampling import cap, fixed_count
 
 
@@ -53,9 +53,9 @@ class WindowConfig:
     scale_reference: float = 0.0
     """With ``canonical``: divide the window (targets included) by ``observation_scale`` of its newest
     cropped observation against this reference size (model units); 0: no scale frame."""
-    scale_bounds: tuple[float, float] = (0.7, 1.5)
+    scale_bounds: tuple[float, float] = SCALE_BOUNDS
     """The range that scale is kept in."""
-    scale_dead_zone: tuple[float, float] = (1.0, 1.0)
+    scale_dead_zone: tuple[float, float] = NO_DEAD_ZONE
     """Measured sizes (over the reference) shown as sent; (1, 1): none."""
     stride: int = 1
     """Step between consecutive window ends."""
