@@ -16,6 +16,13 @@ built on it would add, whatever its reference) and its correlation with the band
 of log(band scale) itself (``band_scale_log_std``: what the network sees without a frame). A frame
 built on a measure helps only where that measure's spread is below the band scale's own.
 
+A partial frame (``data.scale_power`` p < 1) divides a window by (measure / reference) ** p instead,
+which shrinks the measure towards the reference: the window is then shown at a size whose log spreads
+as std(log band scale - p log measure). ``powers`` reports that spread for the newest cloud's measure
+(the one ``observation_scale`` uses) at p = 0, 0.25, ..., 1 (0 is no frame, 1 the full frame), and the
+power that minimises it with its spread (``best``, from the least-squares slope of log band scale on
+log measure).
+
     python -m parco.bench.size_measures data/select [--split val] [--stride 4] [--out FILE]
 """
 
@@ -31,6 +38,7 @@ import numpy as np
 from parco.core.metrics import principal_size
 
 MEASURES = ("newest", "window", "circle", "surface")
+POWERS = (0.0, 0.25, 0.5, 0.75, 1.0)
 
 
 def circle_radius(points: np.ndarray) -> float:
@@ -79,7 +87,26 @@ def summarize(rows: list[dict[str, float]]) -> dict[str, Any]:
             "corr_log": float(np.corrcoef(lm, lb)[0, 1]) if np.ptp(lb) > 0 else float("nan"),
             "median": float(np.median(pairs[:, 0])),
         }
+    out["powers"] = shown_spread(rows, "newest")
     return out
+
+
+def shown_spread(rows: list[dict[str, float]], m: str) -> dict[str, Any]:
+    """The log spread of the size a window is shown at under a partial frame on measure ``m``:
+    std(log band scale - p log measure) for each p in ``POWERS``, and the minimising p (``best``)."""
+    pairs = np.array([(r[m], r["band_scale"]) for r in rows if np.isfinite(r[m]) and r[m] > 0])
+    if len(pairs) < 3:
+        return {"measure": m, "windows": len(pairs)}
+    lm, lb = np.log(pairs[:, 0]), np.log(pairs[:, 1])
+    spread = {f"{p:g}": float(np.std(lb - p * lm)) for p in POWERS}
+    var_m = float(np.var(lm))
+    best = float(np.cov(lb, lm, bias=True)[0, 1] / var_m) if var_m > 0 else 0.0
+    return {
+        "measure": m,
+        "windows": len(pairs),
+        "spread": spread,
+        "best": {"power": best, "spread": float(np.std(lb - best * lm))},
+    }
 
 
 def measure(root: str | Path, split: str = "val", stride: int = 4) -> dict[str, Any]:

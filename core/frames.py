@@ -118,6 +118,7 @@ def observation_scale(
     reference: float,
     bounds: tuple[float, float] = SCALE_BOUNDS,
     dead_zone: tuple[float, float] = NO_DEAD_ZONE,
+    power: float = 1.0,
 ) -> float:
     """The canonical frame's scale s for a window whose newest cloud is ``points`` (M, 3), model units:
     the window is shown to the network divided by s, and its surface served as f(x) = s g(x / s).
@@ -127,6 +128,9 @@ def observation_scale(
     sent), r / high above it and r / low below it (so a window is brought to the zone's nearer edge),
     then kept within ``bounds``; 1 when ``reference`` is 0 (a model without a scale frame) or the cloud
     has too few points to measure. Without a dead zone ((1, 1), the default) s is r, kept within bounds.
+    ``power`` p in (0, 1] shrinks the measure towards the reference first (r -> r ** p; 1, the default:
+    the full frame): a partial frame for measures noisier than the sizes they measure, its window shown
+    at a size whose log is log(band) - p log(measure) (``bench/size_measures.py`` measures that spread).
     The one implementation used by training windows and by the engine. ``reference`` is in the units of
     ``points`` (model units in both callers); s is a ratio of sizes, so it is independent of the
     window's translation and rotation.
@@ -136,7 +140,7 @@ def observation_scale(
     size = principal_size(np.unique(np.asarray(points, np.float64).reshape(-1, 3), axis=0))
     if not np.isfinite(size) or size <= 0:
         return 1.0
-    r = size / reference
+    r = (size / reference) ** power
     z_lo, z_hi = dead_zone
     s = r / z_hi if r > z_hi else r / z_lo if r < z_lo else 1.0
     lo, hi = bounds

@@ -123,6 +123,8 @@ class Manifest:
     """(low, high) of that scale."""
     scale_dead_zone: list[float] = field(default_factory=lambda: [1.0, 1.0])
     """(low, high) of the measured sizes (over the reference) shown as sent; [1, 1]: none."""
+    scale_power: float = 1.0
+    """The partial frame's power: the measured size over the reference is raised to it; 1: the full frame."""
     band_size_m: float = 0.0
     """The mean size (m) of the training distribution's bands (``core.metrics.principal_size`` of each
     true surface), which test-time rescaling measures served surfaces against

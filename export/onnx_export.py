@@ -310,6 +310,7 @@ def export_model(
         scale_reference=float(cfg.data.scale_reference),
         scale_bounds=[float(v) for v in cfg.data.scale_bounds],
         scale_dead_zone=[float(v) for v in cfg.data.scale_dead_zone],
+        scale_power=float(cfg.data.scale_power),
         band_size_m=float(band_size_m),
         created_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )

@@ -240,6 +240,11 @@ class DataConfig:
     """Sizes over the reference shown as sent (s = 1; ``core.frames.observation_scale``): a window whose
     newest observation measures inside this range is not scaled, one outside is brought to its nearer
     edge. (1, 1): none, every window is brought to the reference."""
+    scale_power: float = 1.0
+    """The partial frame's power p in (0, 1] (``core.frames.observation_scale``): s is the measured size
+    over the reference raised to p, so a window is brought p of the way (in log) to the reference. 1:
+    the full frame. 0.5 halves the log spread of the sizes a cloud's noise adds in exchange for keeping
+    half of the bands' own (``python -m parco.bench.size_measures`` reports both for a dataset)."""
 
 
 @_STRICT_KEYS
@@ -337,6 +342,8 @@ class ParcoConfig:
             errors.append(f"data.scale_bounds={d.scale_bounds} must be a range 0 < low <= 1 <= high")
         if not 0 < d.scale_dead_zone[0] <= 1 <= d.scale_dead_zone[1]:
             errors.append(f"data.scale_dead_zone={d.scale_dead_zone} must be a range 0 < low <= 1 <= high")
+        if not 0 < d.scale_power <= 1:
+            errors.append(f"data.scale_power={d.scale_power} must be in (0, 1]")
         lo, hi = d.sparse_points
         if not 1 <= lo <= hi:
             errors.append(f"data.sparse_points={d.sparse_points} must be a range 1 <= low <= high")

@@ -78,6 +78,7 @@ def window_config(
         scale_reference=d.scale_reference,
         scale_bounds=tuple(d.scale_bounds),
         scale_dead_zone=tuple(d.scale_dead_zone),
+        scale_power=d.scale_power,
     )
     return dataclasses.replace(layout, **changes)
 

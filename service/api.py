@@ -175,6 +175,7 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         scale_reference=engine.scale_reference,
         scale_bounds=list(engine.scale_bounds),
         scale_dead_zone=list(engine.scale_dead_zone),
+        scale_power=engine.scale_power,
         views=engine.default_quality.views,
         blend=engine.default_quality.blend,
         reanchor_m=engine.cfg.reanchor_m,

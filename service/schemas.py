@@ -279,6 +279,12 @@ class ModelInfo(BaseModel):
         description="[low, high] of the newest cloud's size over scale_reference within which a window "
         "is shown as sent (scale 1); outside it a window is brought to the nearer edge. [1, 1]: none.",
     )
+    scale_power: float = Field(
+        1.0,
+        description="The scale frame's power: the newest cloud's size over scale_reference is raised to "
+        "it before the bounds, so a window is brought that share (in log) of the way to the reference; "
+        "1: all the way.",
+    )
     views: int = Field(
         description="Test-time views per window: the window is reconstructed in this many orientations "
         "and the one that fits the newest frame best is served, preferring those whose surface has a "

@@ -57,6 +57,8 @@ class WindowConfig:
     """The range that scale is kept in."""
     scale_dead_zone: tuple[float, float] = NO_DEAD_ZONE
     """Measured sizes (over the reference) shown as sent; (1, 1): none."""
+    scale_power: float = 1.0
+    """The partial frame's power (``observation_scale``'s ``power``); 1: the full frame."""
     stride: int = 1
     """Step between consecutive window ends."""
     min_obs_points: int = 16
@@ -182,7 +184,9 @@ class WindowDataset:
             clouds = [p[np.all(np.abs(p) <= h, axis=1)] for p in clouds]
         scale = 1.0
         if cfg.canonical and len(clouds[-1]):
-            scale = observation_scale(clouds[-1], cfg.scale_reference, cfg.scale_bounds, cfg.scale_dead_zone)
+            scale = observation_scale(
+                clouds[-1], cfg.scale_reference, cfg.scale_bounds, cfg.scale_dead_zone, cfg.scale_power
+            )
         if scale != 1.0:  # the engine's ``rescaled_window``: divided, then cropped again
             clouds = [p / scale for p in clouds]
             clouds = [p[np.all(np.abs(p) <= h, axis=1)] for p in clouds]

@@ -772,6 +772,8 @@ class Engine:
         self.scale_dead_zone = tuple(float(v) for v in getattr(self.manifest, "scale_dead_zone", (1.0, 1.0)))
         """Measured sizes (over ``scale_reference``) the scale frame shows as sent
         (``Manifest.scale_dead_zone``; (1, 1): none)."""
+        self.scale_power = float(getattr(self.manifest, "scale_power", 1.0))
+        """The scale frame's power (``Manifest.scale_power``; 1: the full frame)."""
         if self.scale_reference > 0 and cfg.rescale.enabled:
             raise ValueError(
                 "test-time rescaling (rescale_outside) is for bundles without a scale frame; this bundle "
@@ -1135,7 +1137,11 @@ class Engine:
         """The scale frame's s for a prepared window (``core.frames.observation_scale`` of its newest
         frame's kept points, as training measured its newest cropped cloud); 1 without a scale frame."""
         return observation_scale(
-            frames[-1].kept_points, self.scale_reference, self.scale_bounds, self.scale_dead_zone
+            frames[-1].kept_points,
+            self.scale_reference,
+            self.scale_bounds,
+            self.scale_dead_zone,
+            self.scale_power,
         )
 
     def scaled_window(self, frames: Sequence[PreparedFrame]) -> tuple[Sequence[PreparedFrame], float]:

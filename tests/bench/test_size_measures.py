@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from parco.bench.size_measures import MEASURES, circle_radius, measure, summarize
+from parco.bench.size_measures import MEASURES, POWERS, circle_radius, measure, shown_spread, summarize
 
 
 def test_circle_radius_reads_a_rings_radius_off_an_arc_in_any_pose():
@@ -31,6 +31,27 @@ def test_summary_finds_an_exact_measure_and_a_noisy_one():
     assert d["window"]["log_ratio_std"] == pytest.approx(np.std(np.log(noise)))
     assert d["window"]["corr_log"] < 0.9
     assert d["circle"] == {"windows": 0}
+
+
+def test_a_partial_frame_spread_is_lowest_between_no_frame_and_the_full_one_for_a_noisy_measure():
+    """log measure = log scale + noise of the same spread: shrinking by p leaves
+    std((1 - p) log scale - p noise), lowest at p = 1/2 with 1/sqrt(2) of either end's spread."""
+    rng = np.random.default_rng(2)
+    log_scale = 0.15 * rng.standard_normal(4000)
+    noise = 0.15 * rng.standard_normal(4000)
+    rows = [
+        dict(newest=float(np.exp(a + b)), band_scale=float(np.exp(a)), window=1.0, circle=1.0, surface=1.0)
+        for a, b in zip(log_scale, noise, strict=True)
+    ]
+    d = shown_spread(rows, "newest")
+    assert set(d["spread"]) == {f"{p:g}" for p in POWERS}
+    assert d["spread"]["0"] == pytest.approx(np.std(log_scale))  # no frame: the bands' own spread
+    assert d["spread"]["1"] == pytest.approx(np.std(noise), rel=1e-6)  # the full frame: the noise's
+    assert d["best"]["power"] == pytest.approx(0.5, abs=0.03)
+    assert d["best"]["spread"] == pytest.approx(0.15 / np.sqrt(2), rel=0.05)
+    assert d["best"]["spread"] <= min(d["spread"].values()) + 1e-12
+    assert summarize(rows)["powers"] == d
+    assert shown_spread(rows[:2], "newest") == {"measure": "newest", "windows": 2}
 
 
 def test_measure_runs_over_a_datasets_camera_windows(tiny_data):

@@ -250,18 +250,20 @@ def test_a_scale_frame_travels_in_the_manifest(tmp_path):
         "data.scale_reference=0.34",
         "data.scale_bounds=0.75,1.4",
         "data.scale_dead_zone=0.85,1.2",
+        "data.scale_power=0.5",
     )
     ckpt = save_checkpoint(
         tmp_path / "m.pt", build_model(cfg, fit_init=False).eval(), cfg, ModelFrame(), step=1, strip=True
     )
     m = export_checkpoint(ckpt, tmp_path / "b", check=False)
     assert (m.scale_reference, m.scale_bounds, m.scale_dead_zone) == (0.34, [0.75, 1.4], [0.85, 1.2])
+    assert m.scale_power == 0.5
     assert Manifest.read(tmp_path / "b").scale_reference == 0.34
     from parco.service.engine import Engine
 
     engine = Engine.load(tmp_path / "b")
     try:
-        assert engine.scale_dead_zone == (0.85, 1.2)
+        assert engine.scale_dead_zone == (0.85, 1.2) and engine.scale_power == 0.5
     finally:
         engine.close()
     plain = save_checkpoint(
@@ -274,6 +276,7 @@ def test_a_scale_frame_travels_in_the_manifest(tmp_path):
     )
     assert export_checkpoint(plain, tmp_path / "e", check=False).scale_reference == 0.0
     d = json.loads((tmp_path / "e" / "manifest.json").read_text())
-    del d["scale_reference"], d["scale_bounds"], d["scale_dead_zone"]  # written before the scale frame
+    del d["scale_reference"], d["scale_bounds"], d["scale_dead_zone"], d["scale_power"]  # older manifests
     old = Manifest.from_dict(d)
     assert old.scale_reference == 0.0 and old.scale_bounds == [1.0, 1.0] and old.scale_dead_zone == [1.0, 1.0]
+    assert old.scale_power == 1.0

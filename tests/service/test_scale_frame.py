@@ -85,6 +85,20 @@ def test_a_dead_zone_shows_windows_inside_it_as_sent_and_brings_the_rest_to_its_
         assert observation_scale(ring, size / r, dead_zone=(1.0, 1.0)) == observation_scale(ring, size / r)
 
 
+def test_a_partial_frame_brings_a_window_its_power_of_the_way_to_the_reference():
+    rng = np.random.default_rng(4)
+    ring = np.stack([np.cos(t := rng.uniform(0, 2 * np.pi, 300)), np.sin(t), 0.05 * rng.normal(size=300)], 1)
+    size = principal_size(ring)
+    for r in (0.6, 0.9, 1.0, 1.3, 1.7):
+        assert observation_scale(ring, size / r, power=0.5) == pytest.approx(np.sqrt(r))
+        assert observation_scale(ring, size / r, power=0.75) == pytest.approx(np.clip(r**0.75, 0.7, 1.5))
+        assert observation_scale(ring, size / r, power=1.0) == observation_scale(ring, size / r)
+    # The bounds and the dead zone apply to the shrunk ratio: 4 ** 0.5 = 2 is kept at 1.5, and 1.21 ** 0.5
+    # = 1.1 lies inside a (0.9, 1.15) zone.
+    assert observation_scale(ring, size / 4.0, power=0.5) == 1.5
+    assert observation_scale(ring, size / 1.21, dead_zone=(0.9, 1.15), power=0.5) == pytest.approx(1.0)
+
+
 def test_a_scale_frame_serves_the_window_scaled_and_answers_in_its_own_metres(engines, band_clouds):
     plain, scaled = engines
     clouds = band_clouds[:3]
@@ -109,6 +123,12 @@ def test_a_scale_frame_serves_the_window_scaled_and_answers_in_its_own_metres(en
             assert scaled.window_scale(frames) == pytest.approx(expected)
         finally:
             scaled.scale_dead_zone = (1.0, 1.0)
+    # And its power: 1.2 measured, served at 1.2 ** 0.5.
+    scaled.scale_power = 0.5
+    try:
+        assert scaled.window_scale(frames) == pytest.approx(1.2**0.5)
+    finally:
+        scaled.scale_power = 1.0
     # Whatever the request: the reconstruction, its residual and its scale are that field's.
     rec = scaled.reconstruct(clouds, resolution=24)
     assert rec.residual.scale == pytest.approx(s)
@@ -154,6 +174,7 @@ def test_a_scale_frame_is_reported_and_excludes_test_time_rescaling(scaled_bundl
             assert model["scale_reference"] == pytest.approx(engine.scale_reference)
             assert model["scale_bounds"] == list(BOUNDS)
             assert model["scale_dead_zone"] == [1.0, 1.0]
+            assert model["scale_power"] == 1.0
             session = c.create_session()
             for cloud in band_clouds[:3]:
                 session.push(cloud)

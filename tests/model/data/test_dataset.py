@@ -286,6 +286,9 @@ def test_a_scale_frame_divides_the_window_and_its_targets_by_the_newest_cloud_s_
         dataclasses.replace(base, scale_reference=0.3, scale_bounds=(0.7, 1.5), scale_dead_zone=zone),
         seed=5,
     )
+    powered = WindowDataset(
+        ds, "train", dataclasses.replace(base, scale_reference=0.3, scale_bounds=(0.7, 1.5), scale_power=0.5), seed=5
+    )
     scales, zoned_scales = [], []
     for i in range(len(plain)):
         a, b = plain[i], scaled[i]
@@ -301,6 +304,11 @@ def test_a_scale_frame_divides_the_window_and_its_targets_by_the_newest_cloud_s_
         in_zone = observation_scale(newest, 0.3, (0.7, 1.5), zone)
         assert float(zoned[i]["scale"]) == pytest.approx(in_zone, rel=0.05)
         zoned_scales.append(float(zoned[i]["scale"]))
+        # A partial frame: the same measure raised to its power before the bounds.
+        half_way = observation_scale(newest, 0.3, (0.7, 1.5), power=0.5)
+        assert float(powered[i]["scale"]) == pytest.approx(half_way, rel=0.05)
+        if 0.7 < s < 1.5:
+            assert half_way == pytest.approx(np.sqrt(observation_scale(newest, 0.3, (0.7, 1.5))))
         # Targets divided by the same s stay exact: the cloud lies on the scaled tube, radii scaled.
         np.testing.assert_allclose(b["surface_points"], a["surface_points"] / s, atol=1e-5)
         np.testing.assert_allclose(b["centerline_radii"], a["centerline_radii"] / s, rtol=1e-5)
@@ -326,11 +334,16 @@ def test_a_scale_frame_is_a_checked_setting_that_needs_the_canonical_frame():
 
     cfg = apply_overrides(
         get_preset("broad"),
-        ["data.scale_reference=0.34", "data.scale_bounds=0.8,1.4", "data.scale_dead_zone=0.85,1.2"],
+        [
+            "data.scale_reference=0.34",
+            "data.scale_bounds=0.8,1.4",
+            "data.scale_dead_zone=0.85,1.2",
+            "data.scale_power=0.5",
+        ],
     )
     layout = window_config(cfg, observation="camera")  # training and evaluation alike
     assert (layout.scale_reference, layout.scale_bounds) == (0.34, (0.8, 1.4))
-    assert layout.scale_dead_zone == (0.85, 1.2)
+    assert layout.scale_dead_zone == (0.85, 1.2) and layout.scale_power == 0.5
     assert window_config(get_preset("broad"), observation="camera").scale_dead_zone == (1.0, 1.0)
     assert window_config(get_preset("broad"), observation="camera").scale_reference == 0.0  # off by default
     with pytest.raises(ValueError, match="scale_reference"):
@@ -339,3 +352,6 @@ def test_a_scale_frame_is_a_checked_setting_that_needs_the_canonical_frame():
         apply_overrides(get_preset("broad"), ["data.scale_bounds=1.2,1.5"]).validate()
     with pytest.raises(ValueError, match="scale_dead_zone"):
         apply_overrides(get_preset("broad"), ["data.scale_dead_zone=1.1,1.3"]).validate()
+    for bad in ("0", "1.5", "-0.5"):
+        with pytest.raises(ValueError, match="scale_power"):
+            apply_overrides(get_preset("broad"), [f"data.scale_power={bad}"]).validate()
