@@ -774,6 +774,8 @@ class Engine:
         (``Manifest.scale_dead_zone``; (1, 1): none)."""
         self.scale_power = float(getattr(self.manifest, "scale_power", 1.0))
         """The scale frame's power (``Manifest.scale_power``; 1: the full frame)."""
+        if not 0 < self.scale_power <= 1:
+            raise ValueError(f"manifest scale_power {self.scale_power} must be in (0, 1]")
         if self.scale_reference > 0 and cfg.rescale.enabled:
             raise ValueError(
                 "test-time rescaling (rescale_outside) is for bundles without a scale frame; this bundle "

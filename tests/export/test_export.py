@@ -266,6 +266,10 @@ def test_a_scale_frame_travels_in_the_manifest(tmp_path):
         assert engine.scale_dead_zone == (0.85, 1.2) and engine.scale_power == 0.5
     finally:
         engine.close()
+    edited = json.loads((tmp_path / "b" / "manifest.json").read_text())
+    (tmp_path / "b" / "manifest.json").write_text(json.dumps({**edited, "scale_power": -0.5}))
+    with pytest.raises(ValueError, match="scale_power"):
+        Engine.load(tmp_path / "b")
     plain = save_checkpoint(
         tmp_path / "p.pt",
         build_model(small_cfg(), fit_init=False),
