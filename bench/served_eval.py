@@ -619,29 +619,30 @@ def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
             "cd_share": sum(r["cd_mm"] for r in rs) / total if total else float("nan"),
         }
 
-    def binned(field: str, edges: tuple[float, ...], fmt: str) -> dict[str, Any]:
+    def binned(values: list[float], edges: tuple[float, ...], fmt: str) -> dict[str, Any]:
+        """The rows binned by ``values`` (one per row)."""
         by: dict[int, list[dict[str, Any]]] = {}
-        for r in rows:
-            by.setdefault(bin_index(float(r[field]), edges), []).append(r)
+        for r, v in zip(rows, values, strict=True):
+            by.setdefault(bin_index(v, edges), []).append(r)
         return {bin_name(i, edges, fmt): stats(by[i]) for i in sorted(by)}
+
+    def column(field: str) -> list[float]:
+        return [float(r[field]) for r in rows]
 
     ranked = sorted(by_episode(rows).values(), key=lambda rs: -scores(rs)["cd_mm_mean"])
     served = [_served_scale(r) for r in rows]
     by_scale: dict[str, Any] = {}
     if any(s != 1.0 for s in served):
-        for r, s in zip(rows, served, strict=True):
-            r["served_scale"] = s
-        truth = [float(r["band_scale"]) for r in rows]
-        r_scale = float(np.corrcoef(served, truth)[0, 1]) if len(rows) > 1 else float("nan")
+        r_scale = float(np.corrcoef(served, column("band_scale"))[0, 1]) if len(rows) > 1 else float("nan")
         by_scale = {
-            "by_served_scale": binned("served_scale", SERVED_SCALE_BINS, ".2f"),
+            "by_served_scale": binned(served, SERVED_SCALE_BINS, ".2f"),
             "served_scale_vs_band_scale": r_scale,
         }
     return {
         "windows": len(rows),
         "cd_mm_mean": scores(rows)["cd_mm_mean"] if rows else float("nan"),
-        "by_points_newest": binned("points_newest", POINT_BINS, ".0f"),
-        "by_band_scale": binned("band_scale", SCALE_BINS, ".1f"),
+        "by_points_newest": binned(column("points_newest"), POINT_BINS, ".0f"),
+        "by_band_scale": binned(column("band_scale"), SCALE_BINS, ".1f"),
         **by_scale,
         "worst_episodes": [
             {

@@ -177,19 +177,21 @@ def test_paired_difference_resamples_episodes_and_keeps_windows_paired(tmp_path)
     assert d["cd_mm_mean"]["ci95"] == pytest.approx([-1.0, -1.0])
 
 
+def camera_row(e, t, **fields):
+    """One camera window's row of a frames.csv for the breakdown tests: episode e, frame t."""
+    return dict(observation="camera", sequence=e, frame=t, fscore=0.5, action="twist", **fields)
+
+
 def test_breakdown_bins_the_error_by_points_and_size_and_ranks_the_episodes(tmp_path):
     from parco.bench.served_eval import breakdown
 
     # Episode e: 3 windows, CD 4 + 2e mm; e 0-1 sparse (50 points) and small, 2-3 dense and large.
     rows = [
-        dict(
-            observation="camera",
-            sequence=e,
-            frame=t,
+        camera_row(
+            e,
+            t,
             genus_match=e != 3,
             cd_mm=4.0 + 2 * e,
-            fscore=0.5,
-            action="twist",
             band_scale=0.75 if e < 2 else 1.25,
             tilt_deg=50.0,
             points_newest=50 if e < 2 else 2000,
@@ -219,14 +221,11 @@ def test_breakdown_bins_by_the_served_scale_and_measures_it_against_the_truth(tm
     # Episode e's windows served at s = 0.8 + 0.2 e (e = 1: as sent, an empty cell); the true band
     # scale grows with s, so the correlation is 1.
     rows = [
-        dict(
-            observation="camera",
-            sequence=e,
-            frame=t,
+        camera_row(
+            e,
+            t,
             genus_match=e != 0,
             cd_mm=4.0 + e,
-            fscore=0.5,
-            action="twist",
             band_scale=0.7 + 0.3 * e,
             tilt_deg=10.0,
             points_newest=500,
