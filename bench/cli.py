@@ -33,6 +33,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.refine_window_below,
                 args.choose_on_fit,
                 args.rescale_outside,
+                args.refine_scale,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -142,6 +143,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="--bundle: when the newest frame has fewer than N points in the domain, the refinement also "
         "fits the window's older frames' points; 0: never (default: the engine's)",
+    )
+    e.add_argument(
+        "--refine-scale",
+        type=float,
+        default=None,
+        metavar="LR",
+        help="--bundle: the refinement also moves the surface's scale about the window's anchor, at this "
+        "Adam step size on log s; 0: the biases alone (default: the engine's)",
     )
     e.add_argument(
         "--rescale-outside",

@@ -123,6 +123,7 @@ class EngineBackend:
         window_below: int | None = None,
         choose_on_fit: bool = False,
         rescale_outside: tuple[float, float] | None = None,
+        scale_lr: float | None = None,
     ):
         import dataclasses
 
@@ -141,6 +142,8 @@ class EngineBackend:
             refine = dataclasses.replace(refine, reference_points=reference_points)
         if window_below is not None:
             refine = dataclasses.replace(refine, window_below=window_below)
+        if scale_lr is not None:
+            refine = dataclasses.replace(refine, scale_lr=scale_lr)
         cfg = dataclasses.replace(EngineConfig(), refine=refine)
         if views is not None:
             cfg = dataclasses.replace(cfg, views=views)
@@ -161,6 +164,8 @@ class EngineBackend:
             guard += f", open {refine.open_ratio:g}"
         if refine.steps and refine.reference_points != EngineConfig.refine.reference_points:
             guard += f", reference points {refine.reference_points}"
+        if refine.steps and refine.scale_lr:
+            guard += f", scale step {refine.scale_lr:g}"
         if refine.steps and self.engine.window_below:
             guard += f", window points below {self.engine.window_below}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""

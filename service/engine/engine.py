@@ -461,10 +461,15 @@ class SDFField:
                 self.refinement = "reverted"
                 return self
         self.params = p
-        # The same biases for decoder.onnx (names as in SirenParams.from_onnx: b0 .. b{L-1}, b_out).
+        # The same parameters for decoder.onnx (names as in SirenParams.from_onnx: b0 .. b{L-1}, b_out;
+        # with a refined scale also w0, transposed there, and w_out).
         for i, b in enumerate(p.biases):
             self.onnx_params[f"b{i}"] = b.reshape(self.onnx_params[f"b{i}"].shape)
         self.onnx_params["b_out"] = np.asarray(p.b_out, np.float32).reshape(self.onnx_params["b_out"].shape)
+        if cfg.scale_lr > 0:
+            w0, w_out = self.onnx_params["w0"], self.onnx_params["w_out"]
+            self.onnx_params["w0"] = np.ascontiguousarray(p.weights[0].T).reshape(w0.shape)
+            self.onnx_params["w_out"] = p.w_out.reshape(w_out.shape)
         self.refine_steps = steps
         self.refine_frames = 1 if fit is None else fit.frames
         self.refinement = "applied" if steps == cfg.steps else "shortened"

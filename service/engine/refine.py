@@ -63,6 +63,22 @@ class RefineConfig:
     dozen points leave most of the surface free. 0: the newest frame's points alone; None: the
     bundle's points per frame, below which its prepared points repeat (``Engine.window_below``)."""
 
+    scale_lr: float = 0.0
+    """Adam step size on the log of a scale s of the whole surface about the window's anchor, refined
+    with the biases: f(x) = s g(x / s), exact for a signed distance and folded into the parameters
+    (the first layer's weights over s, the output's times s). The reference points keep g's values,
+    not f's, so s moves the unseen side with the seen one (a band larger than the network's guess is
+    grown whole, not bent where it was seen). 0: no scale, the biases alone."""
+    scale_bounds: tuple[float, float] = (0.8, 1.3)
+    """The range s is kept in."""
+
+    def __post_init__(self) -> None:
+        lo, hi = (float(v) for v in self.scale_bounds)
+        if not 0.0 < lo <= 1.0 <= hi:
+            raise ValueError(f"scale_bounds must be 0 < low <= 1 <= high, got {self.scale_bounds}")
+        if self.scale_lr < 0:
+            raise ValueError(f"scale_lr must be >= 0, got {self.scale_lr}")
+
     @property
     def shorter_steps(self) -> tuple[int, ...]:
         """The ``fallback_steps`` the guard tries, longest first: distinct, and between 0 and ``steps``."""
@@ -84,6 +100,12 @@ def _forward(p: SirenParams, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray
 def _bias_grads(p: SirenParams, cos: list[np.ndarray], coef: np.ndarray) -> list[np.ndarray]:
     """Gradients of sum_i coef_i f(x_i) with respect to each sine layer's bias (the output bias's is
     sum_i coef_i)."""
+    return _reverse(p, cos, coef)[0]
+
+
+def _reverse(p: SirenParams, cos: list[np.ndarray], coef: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """``_bias_grads`` and the per-row gradient (N, H) of coef_i f(x_i) with respect to the first sine
+    layer's pre-activation."""
     g = (coef[:, None] * p.w_out[None, :]) * cos[-1]  # (N, H): d/d a_L
     grads: list[np.ndarray] = [np.empty(0)] * len(p.weights)
     for layer in range(len(p.weights) - 1, -1, -1):
@@ -91,7 +113,21 @@ def _bias_grads(p: SirenParams, cos: list[np.ndarray], coef: np.ndarray) -> list
         if layer:
             g = g @ p.weights[layer].T
             g *= cos[layer - 1]
-    return grads
+    return grads, g
+
+
+def scaled(p: SirenParams, s: float) -> SirenParams:
+    """The parameters of x -> s f(x / s), f the sine MLP of ``p``: exact for a signed distance (the
+    surface scaled by s about the origin), and the same MLP with other first and output weights."""
+    if s == 1.0:
+        return p
+    s32 = np.float32(s)
+    return replace(
+        p,
+        weights=(np.ascontiguousarray(p.weights[0] / s32), *p.weights[1:]),
+        w_out=np.ascontiguousarray(p.w_out * s32),
+        b_out=np.float32(p.b_out * s32),
+    )
 
 
 def refine(p: SirenParams, observed: np.ndarray, half_extent: float, cfg: RefineConfig) -> SirenParams:
@@ -116,30 +152,63 @@ def refine_path(
         return [p] * len(at)  # nothing the field is near: leave it (the residual reports the miss)
     rng = np.random.default_rng(cfg.seed)
     y = rng.uniform(-half_extent, half_extent, (cfg.reference_points, 3)).astype(np.float32)
-    xy = np.concatenate([x, y])  # one batch through the MLP per step
     n = len(x)
+    xy = np.concatenate([x, y])  # one batch through the MLP per step
     fy0 = _forward(p, y)[0]
     params = [*(b.astype(np.float64) for b in p.biases), np.array([float(p.b_out)])]
+    with_scale = cfg.scale_lr > 0
+    if with_scale:
+        params.append(np.zeros(1))  # log s
+    lrs = [cfg.lr] * (len(params) - with_scale) + [cfg.scale_lr] * with_scale
+    log_lo, log_hi = (float(np.log(v)) for v in cfg.scale_bounds)
     m = [np.zeros_like(q) for q in params]
     v = [np.zeros_like(q) for q in params]
     b1, b2, eps = 0.9, 0.999, 1e-12
-    cur = p
+    inner = cur = p
     out = [p] if at and at[0] == 0 else []
     for t in range(1, at[-1] + 1 if at else 1):
-        f, cos = _forward(cur, xy)
-        coef = np.empty(len(xy), np.float32)
-        coef[:n] = np.clip(f[:n] / cfg.delta, -1.0, 1.0) / n  # d/df of the mean Huber term (/ delta)
-        coef[n:] = 2.0 * cfg.keep / len(y) * (f[n:] - fy0)
-        grads = [*_bias_grads(cur, cos, coef), np.array([float(coef.sum(dtype=np.float64))])]
+        if with_scale:  # the points see f = s g(. / s); the reference points keep g
+            grads, sgrad = _scaled_grads(inner, float(np.exp(params[-1][0])), x, y, fy0, cfg)
+            grads.append(np.array([sgrad]))
+        else:
+            f, cos = _forward(cur, xy)
+            coef = np.empty(len(xy), np.float32)
+            coef[:n] = np.clip(f[:n] / cfg.delta, -1.0, 1.0) / n  # d/df of the mean Huber term (/ delta)
+            coef[n:] = 2.0 * cfg.keep / len(y) * (f[n:] - fy0)
+            grads = [*_bias_grads(cur, cos, coef), np.array([float(coef.sum(dtype=np.float64))])]
         for k, g in enumerate(grads):
             m[k] = b1 * m[k] + (1 - b1) * g
             v[k] = b2 * v[k] + (1 - b2) * g * g
-            params[k] = params[k] - cfg.lr * (m[k] / (1 - b1**t)) / (np.sqrt(v[k] / (1 - b2**t)) + eps)
-        cur = replace(
+            params[k] = params[k] - lrs[k] * (m[k] / (1 - b1**t)) / (np.sqrt(v[k] / (1 - b2**t)) + eps)
+        if with_scale:
+            params[-1] = np.clip(params[-1], log_lo, log_hi)
+        inner = replace(
             p,
-            biases=tuple(np.ascontiguousarray(q, np.float32) for q in params[:-1]),
-            b_out=np.float32(params[-1][0]),
+            biases=tuple(np.ascontiguousarray(q, np.float32) for q in params[: len(p.biases)]),
+            b_out=np.float32(params[len(p.biases)][0]),
         )
+        cur = scaled(inner, float(np.exp(params[-1][0]))) if with_scale else inner
         if t in at:
             out.append(cur)
     return out
+
+
+def _scaled_grads(
+    inner: SirenParams, s: float, x: np.ndarray, y: np.ndarray, fy0: np.ndarray, cfg: RefineConfig
+) -> tuple[list[np.ndarray], float]:
+    """The gradients of one step of the refinement with a scale (``RefineConfig.scale_lr``): of the
+    sine layers' biases, of g's output bias, and of log s. The points x see f = s g(x / s) (``cur``),
+    the reference points y keep g's feed-forward values (``inner``: s = 1)."""
+    n = len(x)
+    cur = scaled(inner, s)
+    f, cos_x = _forward(cur, x)
+    cx = (np.clip(f / cfg.delta, -1.0, 1.0) / n).astype(np.float32)
+    gx, g0 = _reverse(cur, cos_x, cx)
+    fy, cos_y = _forward(inner, y)
+    cy = (2.0 * cfg.keep / len(y) * (fy - fy0)).astype(np.float32)
+    gy = _reverse(inner, cos_y, cy)[0]
+    grads = [a + b for a, b in zip(gx, gy, strict=True)]
+    grads.append(np.array([s * float(cx.sum(dtype=np.float64)) + float(cy.sum(dtype=np.float64))]))
+    # d f / d log s = f - (d f / d a_0) . (x W_0 / s): the output's scale and the input's
+    sgrad = float(np.dot(cx, f)) - float(np.einsum("ij,ij->", g0, x @ cur.weights[0], dtype=np.float64))
+    return grads, sgrad

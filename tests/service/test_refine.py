@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 
 from parco.service.engine import Engine, EngineConfig
-from parco.service.engine.refine import RefineConfig, _bias_grads, _forward, refine, refine_path
+from parco.service.engine.refine import (
+    RefineConfig,
+    _bias_grads,
+    _forward,
+    _scaled_grads,
+    refine,
+    refine_path,
+    scaled,
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,6 +45,90 @@ def test_bias_gradients_match_finite_differences(window):
             fd = _forward(dataclasses.replace(p, biases=tuple(b.astype(np.float32) for b in dn)), x)[0]
             numeric = float(coef @ (fu - fd)) / (2 * eps)
             assert grads[layer][j] == pytest.approx(numeric, rel=0.05, abs=2e-3)
+
+
+def test_a_scale_folds_into_the_parameters_exactly(window):
+    p, _ = window
+    x = np.random.default_rng(2).uniform(-1.2, 1.2, (300, 3)).astype(np.float32)
+    for s in (0.8, 1.25):
+        np.testing.assert_allclose(
+            _forward(scaled(p, s), x)[0], s * _forward(p, x / np.float32(s))[0], rtol=1e-4, atol=1e-5
+        )
+    assert scaled(p, 1.0) is p
+
+
+def test_scaled_refinement_gradients_match_finite_differences(window):
+    p, frame = window
+    rng = np.random.default_rng(3)
+    x = frame.points[:60].astype(np.float32)
+    y = rng.uniform(-1.6, 1.6, (80, 3)).astype(np.float32)
+    fy0 = _forward(p, y)[0]
+    cfg = RefineConfig(steps=1, scale_lr=0.01, delta=0.05)
+    inner = dataclasses.replace(p, biases=tuple((b + 0.02).astype(np.float32) for b in p.biases))
+
+    def loss(q, s):
+        f = _forward(scaled(q, s), x)[0].astype(np.float64)
+        d = cfg.delta
+        huber = np.where(np.abs(f) <= d, 0.5 * f**2, d * (np.abs(f) - 0.5 * d)) / d
+        return huber.mean() + cfg.keep * np.mean((_forward(q, y)[0] - fy0).astype(np.float64) ** 2)
+
+    s = 1.1
+    grads, log_s = _scaled_grads(inner, s, x, y, fy0, cfg)
+    eps = 1e-3
+    numeric = (loss(inner, s * np.exp(eps)) - loss(inner, s * np.exp(-eps))) / (2 * eps)
+    assert log_s == pytest.approx(numeric, rel=0.02, abs=1e-5)
+    for layer, j in ((0, 7), (len(p.biases) - 1, 3)):
+        up = [b.astype(np.float64).copy() for b in inner.biases]
+        dn = [b.copy() for b in up]
+        up[layer][j] += 1e-2
+        dn[layer][j] -= 1e-2
+        fu = loss(dataclasses.replace(inner, biases=tuple(b.astype(np.float32) for b in up)), s)
+        fd = loss(dataclasses.replace(inner, biases=tuple(b.astype(np.float32) for b in dn)), s)
+        assert grads[layer][j] == pytest.approx((fu - fd) / 2e-2, rel=0.05, abs=2e-5)
+    bu = loss(dataclasses.replace(inner, b_out=np.float32(inner.b_out + 1e-3)), s)
+    bd = loss(dataclasses.replace(inner, b_out=np.float32(inner.b_out - 1e-3)), s)
+    assert grads[-1][0] == pytest.approx((bu - bd) / 2e-3, rel=0.02)
+
+
+def test_a_scaled_refinement_grows_the_surface_to_a_larger_band(window):
+    p, _ = window
+    # Points on the field's own surface (projected along the gradient), shown 1.2 times larger.
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-1.0, 1.0, (4000, 3)).astype(np.float32)
+    for _ in range(4):
+        f, _ = _forward(p, q)
+        eps = 1e-3
+        grad = np.stack(
+            [
+                (_forward(p, q + eps * e)[0] - _forward(p, q - eps * e)[0]) / (2 * eps)
+                for e in np.eye(3, dtype=np.float32)
+            ],
+            axis=1,
+        )
+        q = (q - f[:, None] * grad / np.maximum((grad**2).sum(1, keepdims=True), 1e-6)).astype(np.float32)
+    on = q[np.abs(_forward(p, q)[0]) < 0.01][:400]
+    assert len(on) >= 100
+    target = (1.2 * on).astype(np.float32)
+    cfg = RefineConfig(steps=40, reference_points=256, scale_lr=0.01, scale_bounds=(0.8, 1.3))
+    grown = refine(p, target, 1.6, cfg)
+    s = float(grown.w_out[0] / p.w_out[0])
+    assert 1.1 < s <= 1.3
+    np.testing.assert_allclose(grown.weights[0], p.weights[0] / np.float32(s), rtol=1e-5)
+    for a, b in zip(p.weights[1:], grown.weights[1:], strict=True):
+        np.testing.assert_array_equal(a, b)  # the hidden layers' weights never move
+    biases_only = refine(p, target, 1.6, dataclasses.replace(cfg, scale_lr=0.0))
+    assert np.median(np.abs(_forward(grown, target)[0])) < np.median(np.abs(_forward(biases_only, target)[0]))
+    # Bounded: a band larger than the bounds allow stops at the bound.
+    capped = refine(p, target, 1.6, dataclasses.replace(cfg, scale_bounds=(0.8, 1.05)))
+    assert float(capped.w_out[0] / p.w_out[0]) == pytest.approx(1.05, rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"scale_lr": -0.1}, {"scale_bounds": (1.1, 1.3)}, {"scale_bounds": (0.0, 1.2)}]
+)
+def test_refine_config_refuses_a_bad_scale(kwargs):
+    with pytest.raises(ValueError, match="scale"):
+        RefineConfig(**kwargs)
 
 
 def test_refinement_pulls_the_surface_onto_the_points_and_keeps_the_rest(window):
@@ -188,6 +280,28 @@ def test_engine_refines_once_per_window_and_both_backends_agree(service_bundle, 
     finally:
         for e in (plain, refined, ort):
             e.close()
+
+
+def test_a_refined_scale_reaches_decoder_onnx_too(service_bundle, band_clouds):
+    clouds = band_clouds[:3]
+    refine_cfg = RefineConfig(steps=15, reference_points=128, scale_lr=0.02, scale_bounds=(0.7, 1.4))
+    cfg = EngineConfig(workers=1, encoder_threads=1, refine=refine_cfg, views=1)
+    numpy_engine = Engine.load(service_bundle, cfg)
+    ort = Engine.load(service_bundle, dataclasses.replace(cfg, backend="onnxruntime"))
+    try:
+        field = numpy_engine.field(
+            numpy_engine.aggregate(numpy_engine.encode_frames(numpy_engine.prepare_window(clouds)))
+        )
+        w0 = field.onnx_params["w0"].copy()
+        field.refine_to(numpy_engine.prepare_window(clouds)[-1])
+        assert field.refined
+        assert not np.allclose(field.onnx_params["w0"], w0)  # the scale moved the first layer
+        np.testing.assert_allclose(field.onnx_params["w0"], field.params.weights[0].T)
+        a, b = (e.reconstruct(clouds, resolution=24) for e in (numpy_engine, ort))
+        np.testing.assert_allclose(b.mesh.vertices, a.mesh.vertices, atol=1e-4)
+    finally:
+        numpy_engine.close()
+        ort.close()
 
 
 def test_the_guard_lets_refinement_open_a_hole_the_points_ask_for(service_bundle, band_clouds):

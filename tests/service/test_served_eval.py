@@ -296,3 +296,16 @@ def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, 
     assert written["all"]["lag0_median_mm"] == pytest.approx(
         np.median([r["lags"][0] for r in rows]), abs=1e-3
     )
+
+
+def test_the_engine_backend_passes_a_refined_scale_on(service_bundle):
+    b = EngineBackend(service_bundle, scale_lr=0.005)
+    try:
+        assert b.engine.cfg.refine.scale_lr == 0.005 and "scale step 0.005" in b.label
+    finally:
+        b.engine.close()
+    plain = EngineBackend(service_bundle)
+    try:
+        assert plain.engine.cfg.refine.scale_lr == 0.0 and "scale step" not in plain.label
+    finally:
+        plain.engine.close()
