@@ -34,6 +34,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.choose_on_fit,
                 args.rescale_outside,
                 args.refine_scale,
+                args.companion,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -151,6 +152,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="LR",
         help="--bundle: the refinement also moves the surface's scale about the window's anchor, at this "
         "Adam step size on log s; 0: the biases alone (default: the engine's)",
+    )
+    e.add_argument(
+        "--companion",
+        default=None,
+        metavar="BUNDLE",
+        help="--bundle: average the served surface with this second bundle's where their topologies agree "
+        "(EngineConfig.companion; default: none)",
     )
     e.add_argument(
         "--rescale-outside",

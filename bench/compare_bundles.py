@@ -7,7 +7,9 @@ engine's default refinement; ``--old-refine-steps N`` gives the old one the engi
 guard and fallbacks too) with N steps, so ``--old-refine-steps 40`` serves both as the engine does;
 ``--old-window-below N`` gives the old one that ``RefineConfig.window_below`` (0: a sparse newest frame
 refined on its own points, as before; default the engine's), so one bundle against itself times that;
-``--old-rescale-outside LOW HIGH`` likewise its ``RescaleConfig.outside`` (``0 0``: never rescaled).
+``--old-rescale-outside LOW HIGH`` likewise its ``RescaleConfig.outside`` (``0 0``: never rescaled);
+``--new-companion BUNDLE`` serves the new one with that companion bundle (``EngineConfig.companion``), so
+one bundle against itself with a companion times what the companion costs.
 Both engines get the same windows (the suite's depth-camera clouds), timed in alternation so that
 the machine's load hits both alike; the best of ``--repeats`` is kept per window. Reported per
 bundle: the median over windows of mesh extraction at 128 on its field (the same work whatever the
@@ -38,6 +40,7 @@ def compare(
     resolution: int = 128,
     old_window_below: int | None = None,
     old_rescale_outside: tuple[float, float] | None = None,
+    new_companion: str | None = None,
 ) -> dict:
     """Median seconds per bundle of mesh extraction and of end to end at ``resolution``, and new / old."""
     refine = dataclasses.replace(EngineConfig.refine, steps=old_refine)
@@ -47,7 +50,10 @@ def compare(
     if old_rescale_outside is not None:
         rescale = dataclasses.replace(rescale, outside=tuple(float(v) for v in old_rescale_outside))
     old_cfg = EngineConfig(refine=refine, rescale=rescale)
-    engines = {"old": Engine.load(old, old_cfg), "new": Engine.load(new, EngineConfig())}
+    engines = {
+        "old": Engine.load(old, old_cfg),
+        "new": Engine.load(new, EngineConfig(companion=new_companion)),
+    }
     seqs = BandDataset(data).split("val")[:windows]
     times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
     for s in seqs:
@@ -68,6 +74,7 @@ def compare(
             "refine_steps": engines[name].cfg.refine.steps,
             "window_below": engines[name].window_below,
             "rescale_outside": list(engines[name].cfg.rescale.outside),
+            "companion": engines[name].cfg.companion,
         }
         for name, t in times.items()
     }
@@ -98,6 +105,7 @@ def main() -> None:
         metavar=("LOW", "HIGH"),
         help="the old one's rescaling gate (0 0: never; default the engine's)",
     )
+    p.add_argument("--new-companion", default=None, metavar="BUNDLE", help="the new one's companion bundle")
     p.add_argument("--out", default=None)
     a = p.parse_args()
     r = compare(
@@ -110,6 +118,7 @@ def main() -> None:
         a.resolution,
         a.old_window_below,
         a.old_rescale_outside,
+        a.new_companion,
     )
     r["data"] = a.data
     print(json.dumps(r, indent=2))

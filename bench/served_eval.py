@@ -124,6 +124,7 @@ class EngineBackend:
         choose_on_fit: bool = False,
         rescale_outside: tuple[float, float] | None = None,
         scale_lr: float | None = None,
+        companion: str | None = None,
     ):
         import dataclasses
 
@@ -151,6 +152,8 @@ class EngineBackend:
             cfg = dataclasses.replace(cfg, blend=blend)
         if choose_on_fit:
             cfg = dataclasses.replace(cfg, choose_on_fit=True)
+        if companion is not None:
+            cfg = dataclasses.replace(cfg, companion=str(companion))
         if rescale_outside is not None:
             cfg = dataclasses.replace(
                 cfg,
@@ -171,6 +174,7 @@ class EngineBackend:
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""
+        shown += f", companion {companion}" if companion is not None else ""
         if self.engine.rescales:
             lo, hi = cfg.rescale.outside
             shown += f", rescaled outside {lo:g}-{hi:g} of the trained size"

@@ -168,6 +168,10 @@ class MeshInfo:
     """The scale the window was served at: 1 as sent; above 1 the window was shown to the network that
     many times smaller (a model's scale frame, or a band far larger than the trained ones), below 1
     larger; None from a server that does not say."""
+    companion: str | None = None
+    """Whether the server's companion model's surface was averaged in: "off", "blended" or "declined"
+    (the topologies differed, or the mean changed it or left the points); None from a server that does
+    not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:
@@ -204,6 +208,7 @@ class MeshInfo:
             surface_variation=None if sv is None else float(sv),
             refine_frames=None if h.get("parco-refine-frames") is None else int(h["parco-refine-frames"]),
             scale=None if h.get("parco-scale") is None else float(h["parco-scale"]),
+            companion=h.get("parco-companion"),
         )
 
 

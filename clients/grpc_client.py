@@ -126,6 +126,7 @@ def mesh_info(m: pb.Mesh) -> MeshInfo:
         ),
         refine_frames=int(r.refine_frames) if r is not None and r.HasField("refine_frames") else None,
         scale=float(r.scale) if r is not None and r.HasField("scale") else None,
+        companion=r.companion if r is not None and r.HasField("companion") else None,
     )
 
 

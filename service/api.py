@@ -184,6 +184,9 @@ def model_info(service: Service, engine: Engine) -> ModelInfo:
         versions=m.versions,
         metrics=m.metrics,
         checkpoint=m.checkpoint,
+        companion=None
+        if engine.companion is None
+        else {"method": engine.companion.manifest.method, "checkpoint": engine.companion.manifest.checkpoint},
         limits={
             "min_points": engine.min_points,
             "max_points": min(s.max_points, engine.max_points),

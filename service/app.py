@@ -81,6 +81,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         residual_p90_alarm_mm=settings.residual_p90_alarm_mm,
         volume_alarm=settings.volume_alarm,
         reanchor_m=settings.reanchor_m,
+        companion=None if settings.companion_model is None else str(settings.companion_model),
         views=settings.views,
         blend=settings.blend,
         rescale=dataclasses.replace(EngineConfig.rescale, outside=tuple(settings.rescale_outside)),

@@ -84,6 +84,8 @@ def main(args: argparse.Namespace) -> None:
     )
     try:
         load_bundle(settings.model_dir)  # refuse to start on a missing or tampered bundle (sha256 checked)
+        if settings.companion_model is not None:
+            load_bundle(settings.companion_model)
     except BundleError as e:
         sys.exit(f"parco serve: {e}")
     try:

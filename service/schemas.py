@@ -170,6 +170,12 @@ class ObservationResidual(BaseModel):
         "whose first surface was far larger than the model's trained bands (the surface and the residuals "
         "are in the window's own metres either way).",
     )
+    companion: Literal["off", "blended", "declined"] = Field(
+        "off",
+        description="Whether the companion model's surface (companion_model) was averaged in: off (no "
+        "companion, or a request without blending), blended, or declined (the surfaces' topologies "
+        "differed, or the mean changed it or left the newest frame).",
+    )
 
 
 class SdfQuery(BaseModel):
@@ -302,6 +308,11 @@ class ModelInfo(BaseModel):
     versions: dict[str, str] = Field(description="Library versions at export.")
     metrics: dict[str, Any] = Field(description="The checkpoint's evaluation summary.")
     checkpoint: dict[str, Any] = Field(description="Where the weights came from.")
+    companion: dict[str, Any] | None = Field(
+        None,
+        description="The companion model (companion_model): its method and where its weights came from; "
+        "null when there is none.",
+    )
     limits: dict[str, Any] = Field(description="Service limits: points, resolutions, body size, sessions.")
 
 

@@ -29,6 +29,13 @@ class Settings(BaseSettings):
     model_dir: Path = Field(
         DEFAULT_MODEL_DIR, description="Model bundle folder (manifest.json + ONNX graphs)."
     )
+    companion_model: Path | None = Field(
+        None,
+        description="A second model bundle folder whose surface is averaged with the model's where their "
+        "topologies agree and the mean still fits the newest frame (Parco-Companion); twice the work of a "
+        "window. Unset: off. It must share the model's frame, anchor, window and point count. The package "
+        "ships one for the bundled model: service/companion/ (stage 14's weights).",
+    )
     host: str = Field("127.0.0.1", description="Interface to listen on (0.0.0.0 in a container).")
     port: int = Field(8000, ge=0, le=65535, description="TCP port.")
     api_key: SecretStr | None = Field(

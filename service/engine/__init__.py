@@ -7,7 +7,7 @@ and one timing record per call (``timing``).
     glb = rec.to_bytes("glb")
 """
 
-from parco.service.engine.bundle import DEFAULT_MODEL_DIR, Bundle, load_bundle
+from parco.service.engine.bundle import COMPANION_MODEL_DIR, DEFAULT_MODEL_DIR, Bundle, load_bundle
 from parco.service.engine.engine import (
     BACKENDS,
     MAX_POINTS,
@@ -49,6 +49,7 @@ from parco.service.engine.timing import Timings
 
 __all__ = [
     "BACKENDS",
+    "COMPANION_MODEL_DIR",
     "DEFAULT_MODEL_DIR",
     "MAX_POINTS",
     "MAX_RESOLUTION",

@@ -160,6 +160,13 @@ class EngineConfig:
     rescale: RescaleConfig = RescaleConfig()
     """Test-time rescaling (``rescale.py``): a window whose served surface is far larger or smaller than
     the bundle's trained bands (``Manifest.band_size_m``) is served again scaled into their sizes."""
+    companion: str | None = None
+    """A second bundle folder (``Engine.companion``): its served field, from the same prepared window
+    with the same refinement and views, is averaged with this bundle's where their guarded surfaces
+    have the same topology, the mean's surface keeps it and still fits the newest frame where this
+    bundle's does (``Engine._blend``); else this bundle's field alone. Off (None) by default: twice the
+    work of a window. With stage 14's weights beside the bundled model, on ``data/select`` and
+    ``data/select_shifted``: TSR unchanged, CD -0.24 and -0.47 mm (README "A companion model")."""
     choose_on_fit: bool = False
     """Where the refinement fitted the window's points (a sparse newest frame: ``WindowFit``), rank the
     views by their median |SDF| at those points instead of at the newest frame's (a few dozen points
@@ -259,6 +266,8 @@ class Residual:
     """The scale s the window was served at (the bundle's scale frame, ``Engine.window_scale``, or
     ``EngineConfig.rescale``): 1 as sent; above 1 the network saw it s times smaller (a band larger than
     the trained ones), below 1 larger."""
+    companion: str = "off"
+    """Whether the companion bundle's surface was averaged in (``SDFField.companion``)."""
     size_ratio: float | None = None
     """The served surface's size over the bundle's trained one that the gate measured (``Engine.size_ratio``;
     None with rescaling off). Evaluation reads it; responses carry ``scale``."""
@@ -287,6 +296,7 @@ class Residual:
         d["views"] = self.views
         d["refine_frames"] = self.refine_frames
         d["scale"] = round(self.scale, 4)
+        d["companion"] = self.companion
         return d
 
 
@@ -376,6 +386,10 @@ def _level_set_topology(sdf_fn: Any, engine: Engine, resolution: int) -> tuple[i
 class SDFField:
     """One window's signed distance function; model units in, model units out."""
 
+    companion: str = "off"
+    """Whether the companion bundle's field was averaged in (``Engine.served_field``): "off" (no
+    companion, or a quality without blending), "blended" or "declined" (the blend rules kept this
+    bundle's alone)."""
     size_ratio: float | None = None
     """Its surface's size over the bundle's trained one, as the rescaling gate measured it
     (``Engine.served_field``); None where no gate ran."""
@@ -799,6 +813,20 @@ class Engine:
         each with one BLAS thread, as the block pool's: a refinement's products are small, and one thread
         of multi-threaded BLAS left a core idle in its sin and cos (1.6x measured for five views on two
         cores, the same bits). Its tasks use the block pool, never their own."""
+        self.companion: Engine | None = None
+        """The companion bundle's engine (``EngineConfig.companion``; None: off): same frame, anchor,
+        window and point count, its own weights, this engine's refinement, views and blend."""
+        if cfg.companion:
+            try:
+                own = replace(cfg, companion=None, rescale=RescaleConfig())
+                self.companion = Engine(load_bundle(cfg.companion), own)
+            except Exception:
+                self.close()
+                raise
+            mismatch = self._companion_mismatch(self.companion)
+            if mismatch:
+                self.close()
+                raise ValueError(f"companion bundle {cfg.companion}: {mismatch} differs from this bundle's")
 
     @classmethod
     def load(cls, directory: str | Path = DEFAULT_MODEL_DIR, cfg: EngineConfig = EngineConfig()) -> Engine:
@@ -806,8 +834,22 @@ class Engine:
         return cls(load_bundle(directory), cfg)
 
     def close(self) -> None:
+        if self.companion is not None:
+            self.companion.close()
+            self.companion = None
         self.view_pool.close()
         self.pool.close()
+
+    def _companion_mismatch(self, other: Engine) -> str:
+        """What keeps ``other`` from reading this engine's prepared windows ("" when nothing does)."""
+        facts = {
+            "frame": lambda e: e.frame.to_dict(),
+            "anchor": lambda e: e.anchor_mode,
+            "window": lambda e: e.window,
+            "points_per_frame": lambda e: e.points_per_frame,
+            "min_points": lambda e: e.min_points,
+        }
+        return ", ".join(name for name, fact in facts.items() if fact(self) != fact(other))
 
     # ---- inputs ------------------------------------------------------------------------------------
 
@@ -1000,6 +1042,7 @@ class Engine:
             views=int(views),
             refine_frames=sdf_field.refine_frames,
             scale=sdf_field.scale,
+            companion=sdf_field.companion,
             size_ratio=sdf_field.size_ratio,
         )
 
@@ -1100,7 +1143,33 @@ class Engine:
         quality: Quality | None = None,
         refined: dict[int, tuple[SDFField, Residual | None]] | None = None,
     ) -> SDFField:
-        """The field the engine serves for a prepared window (``_served_views``), and with rescaling
+        """The field the engine serves for a prepared window: this bundle's (``own_field``), averaged
+        with the companion bundle's (``EngineConfig.companion``) where the blend rules let it
+        (``_blend``); ``companion`` on the field says which ("off", "blended", "declined"). A quality
+        asking for no blend (``blend`` 1) serves this bundle's alone. Stage ``companion``: the
+        companion's whole field and the blend's checks."""
+        t = Timings() if timings is None else timings
+        own = self.own_field(frames, codes, t, quality, refined)
+        q = self.default_quality if quality is None else self.quality(quality.views, quality.blend)
+        if self.companion is None or q.blend < 2:
+            return own
+        newest = frames[-1]
+        cancel.check(cancel.token())
+        with t.stage("companion"):
+            other = self.companion.own_field(frames, None, Timings(), q)
+            served = self._blend(own, self.residual(own, newest), [other], newest, 2)
+        served.companion = "blended" if served is not own else "declined"
+        return served
+
+    def own_field(
+        self,
+        frames: Sequence[PreparedFrame],
+        codes: Sequence[np.ndarray | None] | None = None,
+        timings: Timings | None = None,
+        quality: Quality | None = None,
+        refined: dict[int, tuple[SDFField, Residual | None]] | None = None,
+    ) -> SDFField:
+        """This bundle's field for a prepared window (``_served_views``), and with rescaling
         (``EngineConfig.rescale``) the same window served again scaled by 1/s when the first surface's
         size leaves the gate (a ``ScaledField``; stage ``rescale`` measures the size). A bundle with a
         scale frame serves every window at its ``window_scale`` instead, as it was trained. ``codes`` and

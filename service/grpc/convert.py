@@ -161,6 +161,7 @@ def residual(r: Residual | None) -> pb.ObservationResidual | None:
         views=int(r.views),
         refine_frames=int(r.refine_frames),
         scale=float(r.scale),
+        companion=r.companion,
     )
     if r.feedforward_median_mm is not None:
         msg.feedforward_median_mm = r.feedforward_median_mm

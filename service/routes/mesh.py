@@ -55,6 +55,8 @@ OBSERVATION_HEADERS = {
     "Parco-Scale": "The scale s the window was served at: 1 as sent; above 1 the network saw the window s "
     "times smaller, below 1 larger (a model's scale frame, or the server's rescale_outside for a band far "
     "larger than the trained ones); the surface is in the window's own metres either way.",
+    "Parco-Companion": "Whether the companion model's surface (the server's companion_model) was averaged "
+    "in: off, blended, or declined (the topologies differed, or the mean changed it or left the points).",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "
@@ -82,6 +84,7 @@ def observation_headers(residual: Residual | None, center: Sequence[float] | Non
         headers["Parco-Views"] = str(int(residual.views))
         headers["Parco-Refine-Frames"] = str(int(residual.refine_frames))
         headers["Parco-Scale"] = f"{residual.scale:g}"
+        headers["Parco-Companion"] = residual.companion
     if center is not None:
         headers["Parco-Domain-Center"] = ",".join(repr(float(v)) for v in center)
     return headers

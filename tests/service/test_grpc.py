@@ -172,6 +172,7 @@ def test_unary_calls_answer_as_http_does_on_the_same_session(grpc_client, http_c
         http_facts.scale,
     )
     assert http_facts.scale == 1.0
+    assert facts.companion == http_facts.companion == "off"  # no companion model
     assert http_facts.refine_frames == (0 if http_facts.refinement in ("off", "reverted") else 1)
     assert http_facts.blend == 1  # the test server's setting: the served view alone
     assert http_facts.surface_variation is not None  # the newest cloud's: a band's surface

@@ -225,6 +225,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
             assert float(r.headers["parco-observation-surface-variation"]) == info.surface_variation
             assert int(r.headers["parco-refine-frames"]) == info.refine_frames == expected.refine_frames
             assert r.headers["parco-scale"] == "1" and info.scale == 1.0  # no rescaling by default
+            assert r.headers["parco-companion"] == "off" and info.companion == "off"  # no companion
         for r in (answers[2], answers[3]):  # the JSON forms carry the same facts
             doc = r.json()
             assert doc["center"] == center
@@ -243,6 +244,7 @@ def test_residual_and_domain_centre_on_mesh_sdf_and_reconstruct(server, service_
                 "views": 1,
                 "refine_frames": expected.refine_frames,
                 "scale": 1.0,
+                "companion": "off",
             }
 
         _, rec = c.reconstruct_with_info(clouds, format="ply", resolution=32)

@@ -271,6 +271,11 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
     )  # unset: the bundle's own count
     r = compare(str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, old_window_below=0)
     assert (r["old"]["window_below"], r["old"]["refine_steps"]) == (0, EngineConfig.refine.steps)
+    assert r["old"]["companion"] is None and r["new"]["companion"] is None
+    r = compare(
+        str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, new_companion=str(service_bundle)
+    )
+    assert r["new"]["companion"] == str(service_bundle) and r["old"]["companion"] is None
 
 
 def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, tmp_path):

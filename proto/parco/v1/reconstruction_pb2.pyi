@@ -177,7 +177,7 @@ class FrameAck(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame_idx: _Optional[int] = ..., frames_held: _Optional[int] = ..., window: _Optional[int] = ..., frames_seen: _Optional[int] = ..., points_received: _Optional[int] = ..., points_inside: _Optional[int] = ..., replayed: _Optional[bool] = ...) -> None: ...
 
 class ObservationResidual(_message.Message):
-    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement", "view", "surface_variation", "blend", "views", "refine_frames", "scale")
+    __slots__ = ("median_mm", "p90_mm", "fits", "feedforward_median_mm", "refinement", "view", "surface_variation", "blend", "views", "refine_frames", "scale", "companion")
     MEDIAN_MM_FIELD_NUMBER: _ClassVar[int]
     P90_MM_FIELD_NUMBER: _ClassVar[int]
     FITS_FIELD_NUMBER: _ClassVar[int]
@@ -189,6 +189,7 @@ class ObservationResidual(_message.Message):
     VIEWS_FIELD_NUMBER: _ClassVar[int]
     REFINE_FRAMES_FIELD_NUMBER: _ClassVar[int]
     SCALE_FIELD_NUMBER: _ClassVar[int]
+    COMPANION_FIELD_NUMBER: _ClassVar[int]
     median_mm: float
     p90_mm: float
     fits: bool
@@ -200,7 +201,8 @@ class ObservationResidual(_message.Message):
     views: int
     refine_frames: int
     scale: float
-    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ..., view: _Optional[int] = ..., surface_variation: _Optional[float] = ..., blend: _Optional[int] = ..., views: _Optional[int] = ..., refine_frames: _Optional[int] = ..., scale: _Optional[float] = ...) -> None: ...
+    companion: str
+    def __init__(self, median_mm: _Optional[float] = ..., p90_mm: _Optional[float] = ..., fits: _Optional[bool] = ..., feedforward_median_mm: _Optional[float] = ..., refinement: _Optional[_Union[Refinement, str]] = ..., view: _Optional[int] = ..., surface_variation: _Optional[float] = ..., blend: _Optional[int] = ..., views: _Optional[int] = ..., refine_frames: _Optional[int] = ..., scale: _Optional[float] = ..., companion: _Optional[str] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("stage", "ms")
