@@ -22,6 +22,7 @@ function; the tests hold them to 1e-4 model units of each other and of torch.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -1158,7 +1159,11 @@ class Engine:
         with t.stage("companion"):
             other = self.companion.own_field(frames, None, Timings(), q)
             served = self._blend(own, self.residual(own, newest), [other], newest, 2)
-        served.companion = "blended" if served is not own else "declined"
+        if served is own:  # a copy: ``own`` may be a stream's cached view, served to other qualities too
+            served = copy.copy(own)
+            served.companion = "declined"
+        else:
+            served.companion = "blended"
         return served
 
     def own_field(

@@ -75,10 +75,16 @@ def test_a_companion_whose_topology_differs_is_declined(engines, band_clouds, mo
         return f
 
     monkeypatch.setattr(companion, "own_field", other_topology)
+    own_fields = []
+    own_field = paired.own_field
+    monkeypatch.setattr(
+        paired, "own_field", lambda *a, **k: own_fields.append(own_field(*a, **k)) or own_fields[-1]
+    )
     frames = paired.prepare_window(clouds)
     served = paired.served_field(frames)
-    own = paired.own_field(frames)
+    own = own_fields[0]
     assert served.companion == "declined" and not isinstance(served, BlendedField)
+    assert own.companion == "off"  # the model's own field is not marked (a stream may cache it)
     x = frames[-1].points
     np.testing.assert_allclose(served.sdf(x), own.sdf(x), atol=1e-6)
 
