@@ -153,10 +153,10 @@ def refine_path(
     rng = np.random.default_rng(cfg.seed)
     y = rng.uniform(-half_extent, half_extent, (cfg.reference_points, 3)).astype(np.float32)
     n = len(x)
-    xy = np.concatenate([x, y])  # one batch through the MLP per step
+    with_scale = cfg.scale_lr > 0
+    xy = None if with_scale else np.concatenate([x, y])  # one batch through the MLP per step
     fy0 = _forward(p, y)[0]
     params = [*(b.astype(np.float64) for b in p.biases), np.array([float(p.b_out)])]
-    with_scale = cfg.scale_lr > 0
     if with_scale:
         params.append(np.zeros(1))  # log s
     lrs = [cfg.lr] * (len(params) - with_scale) + [cfg.scale_lr] * with_scale
@@ -168,7 +168,7 @@ def refine_path(
     out = [p] if at and at[0] == 0 else []
     for t in range(1, at[-1] + 1 if at else 1):
         if with_scale:  # the points see f = s g(. / s); the reference points keep g
-            grads, sgrad = _scaled_grads(inner, float(np.exp(params[-1][0])), x, y, fy0, cfg)
+            grads, sgrad = _scaled_grads(inner, float(np.exp(params[-1][0])), cur, x, y, fy0, cfg)
             grads.append(np.array([sgrad]))
         else:
             f, cos = _forward(cur, xy)
@@ -194,13 +194,18 @@ def refine_path(
 
 
 def _scaled_grads(
-    inner: SirenParams, s: float, x: np.ndarray, y: np.ndarray, fy0: np.ndarray, cfg: RefineConfig
+    inner: SirenParams,
+    s: float,
+    cur: SirenParams,
+    x: np.ndarray,
+    y: np.ndarray,
+    fy0: np.ndarray,
+    cfg: RefineConfig,
 ) -> tuple[list[np.ndarray], float]:
     """The gradients of one step of the refinement with a scale (``RefineConfig.scale_lr``): of the
-    sine layers' biases, of g's output bias, and of log s. The points x see f = s g(x / s) (``cur``),
-    the reference points y keep g's feed-forward values (``inner``: s = 1)."""
+    sine layers' biases, of g's output bias, and of log s. The points x see f = s g(x / s) (``cur``,
+    ``scaled(inner, s)``), the reference points y keep g's feed-forward values (``inner``: s = 1)."""
     n = len(x)
-    cur = scaled(inner, s)
     f, cos_x = _forward(cur, x)
     cx = (np.clip(f / cfg.delta, -1.0, 1.0) / n).astype(np.float32)
     gx, g0 = _reverse(cur, cos_x, cx)

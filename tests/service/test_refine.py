@@ -73,7 +73,7 @@ def test_scaled_refinement_gradients_match_finite_differences(window):
         return huber.mean() + cfg.keep * np.mean((_forward(q, y)[0] - fy0).astype(np.float64) ** 2)
 
     s = 1.1
-    grads, log_s = _scaled_grads(inner, s, x, y, fy0, cfg)
+    grads, log_s = _scaled_grads(inner, s, scaled(inner, s), x, y, fy0, cfg)
     eps = 1e-3
     numeric = (loss(inner, s * np.exp(eps)) - loss(inner, s * np.exp(-eps))) / (2 * eps)
     assert log_s == pytest.approx(numeric, rel=0.02, abs=1e-5)
