@@ -35,6 +35,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.rescale_outside,
                 args.refine_scale,
                 args.companion,
+                args.companion_views,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -159,6 +160,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="BUNDLE",
         help="--bundle: average the served surface with this second bundle's where their topologies agree "
         "(EngineConfig.companion; default: none)",
+    )
+    e.add_argument(
+        "--companion-views",
+        type=int,
+        default=0,
+        metavar="K",
+        help="--companion: share the test-time views instead, the companion serving the last K of them and "
+        "the choice and blend running over all (EngineConfig.companion_views; 0: average the whole fields)",
     )
     e.add_argument(
         "--rescale-outside",

@@ -9,7 +9,8 @@ guard and fallbacks too) with N steps, so ``--old-refine-steps 40`` serves both 
 refined on its own points, as before; default the engine's), so one bundle against itself times that;
 ``--old-rescale-outside LOW HIGH`` likewise its ``RescaleConfig.outside`` (``0 0``: never rescaled);
 ``--new-companion BUNDLE`` serves the new one with that companion bundle (``EngineConfig.companion``), so
-one bundle against itself with a companion times what the companion costs.
+one bundle against itself with a companion times what the companion costs; ``--new-companion-views K``
+has the companion serve K of the new one's views instead (``EngineConfig.companion_views``).
 Both engines get the same windows (the suite's depth-camera clouds), timed in alternation so that
 the machine's load hits both alike; the best of ``--repeats`` is kept per window. Reported per
 bundle: the median over windows of mesh extraction at 128 on its field (the same work whatever the
@@ -41,6 +42,7 @@ def compare(
     old_window_below: int | None = None,
     old_rescale_outside: tuple[float, float] | None = None,
     new_companion: str | None = None,
+    new_companion_views: int = 0,
 ) -> dict:
     """Median seconds per bundle of mesh extraction and of end to end at ``resolution``, and new / old."""
     refine = dataclasses.replace(EngineConfig.refine, steps=old_refine)
@@ -52,7 +54,7 @@ def compare(
     old_cfg = EngineConfig(refine=refine, rescale=rescale)
     engines = {
         "old": Engine.load(old, old_cfg),
-        "new": Engine.load(new, EngineConfig(companion=new_companion)),
+        "new": Engine.load(new, EngineConfig(companion=new_companion, companion_views=new_companion_views)),
     }
     seqs = BandDataset(data).split("val")[:windows]
     times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
@@ -75,6 +77,7 @@ def compare(
             "window_below": engines[name].window_below,
             "rescale_outside": list(engines[name].cfg.rescale.outside),
             "companion": engines[name].cfg.companion,
+            "companion_views": engines[name].cfg.companion_views,
         }
         for name, t in times.items()
     }
@@ -106,6 +109,13 @@ def main() -> None:
         help="the old one's rescaling gate (0 0: never; default the engine's)",
     )
     p.add_argument("--new-companion", default=None, metavar="BUNDLE", help="the new one's companion bundle")
+    p.add_argument(
+        "--new-companion-views",
+        type=int,
+        default=0,
+        metavar="K",
+        help="of the new one's views, the companion's",
+    )
     p.add_argument("--out", default=None)
     a = p.parse_args()
     r = compare(
@@ -119,6 +129,7 @@ def main() -> None:
         a.old_window_below,
         a.old_rescale_outside,
         a.new_companion,
+        a.new_companion_views,
     )
     r["data"] = a.data
     print(json.dumps(r, indent=2))

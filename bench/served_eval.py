@@ -91,6 +91,8 @@ class Served:
     """The scale the window was served at (``EngineConfig.rescale``; 1: as sent; None: not reported)."""
     size_ratio: float | None = None
     """The gate's measured size over the trained one (in-process with rescaling on; else None)."""
+    companion: str | None = None
+    """What the server's companion model did ("off", "blended", "declined", "chosen"; None: not reported)."""
 
 
 class Refused(Exception):
@@ -125,6 +127,7 @@ class EngineBackend:
         rescale_outside: tuple[float, float] | None = None,
         scale_lr: float | None = None,
         companion: str | None = None,
+        companion_views: int = 0,
     ):
         import dataclasses
 
@@ -153,7 +156,7 @@ class EngineBackend:
         if choose_on_fit:
             cfg = dataclasses.replace(cfg, choose_on_fit=True)
         if companion is not None:
-            cfg = dataclasses.replace(cfg, companion=str(companion))
+            cfg = dataclasses.replace(cfg, companion=str(companion), companion_views=int(companion_views))
         if rescale_outside is not None:
             cfg = dataclasses.replace(
                 cfg,
@@ -175,6 +178,9 @@ class EngineBackend:
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
         shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""
         shown += f", companion {companion}" if companion is not None else ""
+        shown += (
+            f" serving {companion_views} of the views" if companion is not None and companion_views else ""
+        )
         if self.engine.rescales:
             lo, hi = cfg.rescale.outside
             shown += f", rescaled outside {lo:g}-{hi:g} of the trained size"
@@ -214,6 +220,7 @@ class EngineBackend:
             r.blend,
             r.scale,
             r.size_ratio,
+            r.companion,
         )
 
 
@@ -269,6 +276,7 @@ class HttpBackend:
             surface_variation=info.surface_variation,
             blend=info.blend,
             scale=info.scale,
+            companion=info.companion,
         )
 
 
@@ -372,7 +380,7 @@ def evaluate_served(
                 row.update(rejected=True, frames_used=0, residual_median_mm=float("nan"))
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
                 row.update(refinement=None, view=None, surface_variation=None, blend=None, scale=None)
-                row.update(size_ratio=None)
+                row.update(size_ratio=None, companion=None)
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -392,6 +400,7 @@ def evaluate_served(
                     blend=served.blend,
                     scale=served.scale,
                     size_ratio=None if served.size_ratio is None else round(served.size_ratio, 4),
+                    companion=served.companion,
                 )
             per.append(row)
             if w in to_plot:

@@ -170,8 +170,8 @@ class MeshInfo:
     larger; None from a server that does not say."""
     companion: str | None = None
     """Whether the server's companion model's surface was averaged in: "off", "blended" or "declined"
-    (the topologies differed, or the mean changed it or left the points); None from a server that does
-    not say."""
+    (the topologies differed, or the mean changed it or left the points), or with shared views "chosen"
+    (the served view is the companion's); None from a server that does not say."""
 
     @classmethod
     def from_headers(cls, h: httpx.Headers) -> MeshInfo:

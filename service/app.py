@@ -82,6 +82,7 @@ def engine_config(settings: Settings) -> EngineConfig:
         volume_alarm=settings.volume_alarm,
         reanchor_m=settings.reanchor_m,
         companion=None if settings.companion_model is None else str(settings.companion_model),
+        companion_views=settings.companion_views,
         views=settings.views,
         blend=settings.blend,
         rescale=dataclasses.replace(EngineConfig.rescale, outside=tuple(settings.rescale_outside)),

@@ -170,11 +170,12 @@ class ObservationResidual(BaseModel):
         "whose first surface was far larger than the model's trained bands (the surface and the residuals "
         "are in the window's own metres either way).",
     )
-    companion: Literal["off", "blended", "declined"] = Field(
+    companion: Literal["off", "blended", "declined", "chosen"] = Field(
         "off",
         description="Whether the companion model's surface (companion_model) was averaged in: off (no "
         "companion, or a request without blending), blended, or declined (the surfaces' topologies "
-        "differed, or the mean changed it or left the newest frame).",
+        "differed, or the mean changed it or left the newest frame); with companion_views, chosen (the "
+        "served view is the companion's), blended (one of its views is in the blend) or declined (none).",
     )
 
 

@@ -36,6 +36,16 @@ class Settings(BaseSettings):
         "window. Unset: off. It must share the model's frame, anchor, window and point count. The package "
         "ships one for the bundled model: service/companion/ (stage 14's weights).",
     )
+    companion_views: int = Field(
+        0,
+        ge=0,
+        le=7,
+        description="With a companion model: 0 averages its whole surface with the model's (twice the work); "
+        "k > 0 shares the test-time views instead: the companion serves the last k of a request's views (at "
+        "most all but the first), the model the others, and the choice and the blend run over all of them "
+        "(about the work of a window without a companion; Parco-Companion: chosen, blended or declined). "
+        "Not with rescale_outside.",
+    )
     host: str = Field("127.0.0.1", description="Interface to listen on (0.0.0.0 in a container).")
     port: int = Field(8000, ge=0, le=65535, description="TCP port.")
     api_key: SecretStr | None = Field(

@@ -21,6 +21,9 @@ SMALL_MODEL = (
 )
 
 # A tiny ParCo-SDF and training schedule (T = 3, 64 points): trains a few steps in seconds.
+SCALE_BOUNDS = (0.7, 1.5)
+"""The scale frame's bounds of the service tests' scaled bundle (``tests/service/conftest.py``)."""
+
 TINY_TRAIN = (
     "encoder.edge_widths=16,16",
     "encoder.emb_dim=32",

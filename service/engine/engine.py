@@ -168,6 +168,11 @@ class EngineConfig:
     bundle's does (``Engine._blend``); else this bundle's field alone. Off (None) by default: twice the
     work of a window. With stage 14's weights beside the bundled model, on ``data/select`` and
     ``data/select_shifted``: TSR unchanged, CD -0.24 and -0.47 mm (README "A companion model")."""
+    companion_views: int = 0
+    """With a companion: 0 averages its whole served field with this bundle's (above); k > 0 shares the
+    test-time views instead: the companion serves the last k of a request's views (at most all but the
+    first), this bundle the others, and the choice and the blend run over all of them together, so a
+    window costs about what it costs without a companion (``Engine.served_field``)."""
     choose_on_fit: bool = False
     """Where the refinement fitted the window's points (a sparse newest frame: ``WindowFit``), rank the
     views by their median |SDF| at those points instead of at the newest frame's (a few dozen points
@@ -769,6 +774,10 @@ class Engine:
     def __init__(self, bundle: Bundle, cfg: EngineConfig = EngineConfig()):
         if cfg.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {cfg.backend!r}")
+        if cfg.companion_views < 0:
+            raise ValueError(f"companion_views must be >= 0, got {cfg.companion_views}")
+        if cfg.companion_views and cfg.rescale.enabled:
+            raise ValueError("companion_views and test-time rescaling cannot be combined")
         self.bundle = bundle
         self.cfg = cfg
         self.manifest: Manifest = bundle.manifest
@@ -819,7 +828,7 @@ class Engine:
         window and point count, its own weights, this engine's refinement, views and blend."""
         if cfg.companion:
             try:
-                own = replace(cfg, companion=None, rescale=RescaleConfig())
+                own = replace(cfg, companion=None, companion_views=0, rescale=RescaleConfig())
                 self.companion = Engine(load_bundle(cfg.companion), own)
             except Exception:
                 self.close()
@@ -1146,13 +1155,16 @@ class Engine:
     ) -> SDFField:
         """The field the engine serves for a prepared window: this bundle's (``own_field``), averaged
         with the companion bundle's (``EngineConfig.companion``) where the blend rules let it
-        (``_blend``); ``companion`` on the field says which ("off", "blended", "declined"). A quality
-        asking for no blend (``blend`` 1) serves this bundle's alone. Stage ``companion``: the
-        companion's whole field and the blend's checks."""
+        (``_blend``), or with ``companion_views`` the views shared between the two (``shared_field``);
+        ``companion`` on the field says which ("off", "blended", "declined", "chosen"). A quality asking
+        for no blend (``blend`` 1) serves this bundle's alone when the whole fields are averaged. Stage
+        ``companion``: the companion's work and the blend's checks."""
         t = Timings() if timings is None else timings
-        own = self.own_field(frames, codes, t, quality, refined)
         q = self.default_quality if quality is None else self.quality(quality.views, quality.blend)
-        if self.companion is None or q.blend < 2:
+        if self.companion is not None and self.shared_views(q):
+            return self.shared_field(frames, codes, t, q, refined)
+        own = self.own_field(frames, codes, t, quality, refined)
+        if self.companion is None or q.blend < 2 or self.cfg.companion_views:
             return own
         newest = frames[-1]
         cancel.check(cancel.token())
@@ -1165,6 +1177,60 @@ class Engine:
         else:
             served.companion = "blended"
         return served
+
+    def shared_views(self, quality: Quality) -> int:
+        """How many of ``quality``'s views the companion serves (``EngineConfig.companion_views``, at most
+        all but the first; 0 without a companion or a shared split)."""
+        if self.companion is None:
+            return 0
+        return max(0, min(self.cfg.companion_views, quality.views - 1))
+
+    def shared_field(
+        self,
+        frames: Sequence[PreparedFrame],
+        codes: Sequence[np.ndarray | None] | None,
+        t: Timings,
+        q: Quality,
+        refined: dict[int, tuple[SDFField, Residual | None]] | None,
+    ) -> SDFField:
+        """The views shared with the companion: this bundle serves views 0 .. V - k - 1 of the quality's
+        V, the companion the last k (``shared_views``; the same rotations either way), each in its
+        bundle's scale frame (``frame_views``), and the one served is chosen and blended over all V as
+        ``_served_views`` does over one bundle's (``_choose``). ``companion`` on the field: "chosen" (the
+        chosen view is the companion's), "blended" (one of its views is in the blend), "declined" (none
+        is). ``codes`` and ``refined`` cache this bundle's views only."""
+        k = self.shared_views(q)
+        fit = self.fit_points(frames)
+        scored = self.frame_views(frames, range(q.views - k), codes, t, refined)
+        cancel.check(cancel.token())
+        with t.stage("companion"):
+            scored += self.companion.frame_views(frames, range(q.views - k, q.views), None, Timings(), None)
+        served = self._choose(scored, frames[-1], fit, q.blend, t)
+        members = served.members if isinstance(served, BlendedField) else (served,)
+        theirs = [m.engine is self.companion for m in members]
+        if not isinstance(served, BlendedField) and not theirs[0]:
+            served = copy.copy(served)  # ``served`` may be a stream's cached view: marked as a copy
+        served.companion = "chosen" if theirs[0] else "blended" if any(theirs) else "declined"
+        return served
+
+    def frame_views(
+        self,
+        frames: Sequence[PreparedFrame],
+        views: Sequence[int],
+        codes: Sequence[np.ndarray | None] | None,
+        t: Timings,
+        refined: dict[int, tuple[SDFField, Residual | None]] | None,
+    ) -> list[tuple[SDFField, Residual]]:
+        """Views ``views`` of a prepared window as this bundle serves them (``_scored_views``), in its
+        scale frame where it has one (each a ``ScaledField``, ``codes`` and ``refined`` then unused), with
+        their residuals at the window's newest frame as sent."""
+        if self.scale_reference > 0:
+            shown, s = self.scaled_window(frames)
+            if s != 1.0:
+                inner = self._scored_views(shown, views, None, t, None, self.fit_points(shown))
+                out = [ScaledField(f, s) for f, _ in inner]
+                return [(f, self.residual(f, frames[-1])) for f in out]
+        return self._scored_views(frames, views, codes, t, refined, self.fit_points(frames))
 
     def own_field(
         self,
@@ -1277,11 +1343,27 @@ class Engine:
         done: dict[int, tuple[SDFField, Residual | None]] = {} if refined is None else refined
         newest = frames[-1]
         fit = self.fit_points(frames)
-        stop = cancel.token()  # checked between the views' stages (``cancel.py``)
-        fresh = []
-        for v in range(q.views):
-            if v in done:
-                continue
+        if q.views == 1:
+            if 0 not in done:
+                cancel.check(cancel.token())
+                f = self._view_fields(frames, [0], codes, t)[0]
+                done[0] = (f.refine_to(newest, t, fit), None)
+            return done[0][0]
+        scored = self._scored_views(frames, range(q.views), codes, t, done, fit)
+        return self._choose(scored, newest, fit, q.blend, t)
+
+    def _view_fields(
+        self,
+        frames: Sequence[PreparedFrame],
+        views: Sequence[int],
+        codes: Sequence[np.ndarray | None] | None,
+        t: Timings,
+    ) -> list[SDFField]:
+        """Views ``views`` of a prepared window, feed-forward: encoded (or ``codes[v]`` where a stream has
+        them), aggregated and modulated. Stages ``encode``, ``aggregate``, ``modulate``."""
+        stop = cancel.token()
+        out = []
+        for v in views:
             cancel.check(stop)
             with t.stage("encode"):
                 if codes is not None and v < len(codes) and codes[v] is not None:
@@ -1291,12 +1373,25 @@ class Engine:
             with t.stage("aggregate"):
                 z = self.aggregate(c)
             with t.stage("modulate"):
-                fresh.append(self.field(z, newest.center, v))
-        if q.views == 1:
-            if fresh:
-                cancel.check(stop)
-                done[0] = (fresh[0].refine_to(newest, t, fit), None)
-            return done[0][0]
+                out.append(self.field(z, frames[-1].center, v))
+        return out
+
+    def _scored_views(
+        self,
+        frames: Sequence[PreparedFrame],
+        views: Sequence[int],
+        codes: Sequence[np.ndarray | None] | None,
+        t: Timings,
+        refined: dict[int, tuple[SDFField, Residual | None]] | None,
+        fit: WindowFit | None,
+    ) -> list[tuple[SDFField, Residual]]:
+        """Views ``views`` of a prepared window refined towards its newest frame and scored there (their
+        residuals), in the order asked, side by side on ``view_pool``. ``refined``: views refined so far,
+        read and filled in (a stream's cache). Stages ``refine``, ``guard``, ``views``."""
+        done: dict[int, tuple[SDFField, Residual | None]] = {} if refined is None else refined
+        newest = frames[-1]
+        stop = cancel.token()
+        fresh = self._view_fields(frames, [v for v in views if v not in done], codes, t)
         _ = newest.surface_variation  # computed once here, not by each view's residual at once
 
         def finish(f: SDFField) -> Timings:
@@ -1309,24 +1404,36 @@ class Engine:
                 done[f.view] = (f, self.residual(f, newest))
             return own
 
-        unscored = [done[v][0] for v in range(q.views) if v in done and done[v][1] is None]
+        unscored = [done[v][0] for v in views if v in done and done[v][1] is None]
         for own in self.view_pool.each(finish, [*fresh, *unscored]):
             for stage in own:
                 if stage != "total":
                     t.add(stage, own[stage])
         scored: list[tuple[SDFField, Residual]] = []
-        for v in range(q.views):
+        for v in views:
             f, r = done[v]
             assert r is not None  # every view was scored above
             scored.append((f, r))
+        return scored
+
+    def _choose(
+        self,
+        scored: Sequence[tuple[SDFField, Residual]],
+        newest: PreparedFrame,
+        fit: WindowFit | None,
+        blend: int,
+        t: Timings,
+    ) -> SDFField:
+        """Of scored views, the one served: the lowest ``_choice_mm`` among those with a hole (the first
+        on a tie), blended with up to ``blend`` - 1 of the rest (``_blend``). Stage ``blend``."""
         keys = [(f.holeless, self._choice_mm(f, r, fit)) for f, r in scored]
-        order = sorted(range(q.views), key=keys.__getitem__)  # stable: the first on a tie
-        chosen, fit = scored[order[0]]
-        if q.blend < 2:
+        order = sorted(range(len(scored)), key=keys.__getitem__)  # stable: the first on a tie
+        chosen, residual = scored[order[0]]
+        if blend < 2:
             return chosen
-        cancel.check(stop)
+        cancel.check(cancel.token())
         with t.stage("blend"):
-            return self._blend(chosen, fit, [scored[i][0] for i in order[1:]], newest, q.blend)
+            return self._blend(chosen, residual, [scored[i][0] for i in order[1:]], newest, blend)
 
     def _choice_mm(self, f: SDFField, r: Residual, fit: WindowFit | None) -> float:
         """What ranks a refined view (``served_field``): its median residual at the newest frame, or with

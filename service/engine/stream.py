@@ -223,7 +223,7 @@ class FrameStream:
         if served is None:
             turned = [
                 None if v in w.views else np.stack([self._view_code(f, v) for f in s.frames])
-                for v in range(1, q.views)
+                for v in range(1, q.views - e.shared_views(q))  # the companion's views are its own
             ]
             codes = [np.stack(s.codes), *turned]
             served = _Served(q, e.served_field(s.frames, codes, quality=q, refined=w.views))

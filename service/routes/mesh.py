@@ -56,7 +56,8 @@ OBSERVATION_HEADERS = {
     "times smaller, below 1 larger (a model's scale frame, or the server's rescale_outside for a band far "
     "larger than the trained ones); the surface is in the window's own metres either way.",
     "Parco-Companion": "Whether the companion model's surface (the server's companion_model) was averaged "
-    "in: off, blended, or declined (the topologies differed, or the mean changed it or left the points).",
+    "in: off, blended, or declined (the topologies differed, or the mean changed it or left the points); "
+    "with the server's companion_views, chosen (the served view is the companion's), blended or declined.",
     "Parco-Observation-Surface-Variation": "Median surface variation of the newest frame's points (4 "
     "decimals): near 0 when they sample a surface, about 0.2 and more when they fill a volume.",
     "Parco-Observation-Fit": "false when a residual exceeds the server's alarms (residual_alarm_mm, "

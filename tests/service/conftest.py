@@ -9,6 +9,7 @@ Torch builds the bundle here, in the test process; the server code under test ne
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 import socket
 import subprocess
@@ -23,7 +24,7 @@ from parco.service.app import create_app
 from parco.service.engine import Engine, EngineConfig
 from parco.service.server import BackgroundServer
 from parco.service.settings import Settings
-from tests.support import SMALL_MODEL
+from tests.support import SCALE_BOUNDS, SMALL_MODEL
 
 # A small random-init model whose field has a surface (sphere init) and depends visibly on its frames
 # (modulators' last layers at 0.3 instead of 1e-3).
@@ -82,6 +83,23 @@ def band_clouds(tmp_path_factory) -> list[np.ndarray]:
     )
     seq = BandDataset(root).split("val")[0]
     return [seq.camera_points(f).astype(np.float64) for f in range(len(seq))]
+
+
+@pytest.fixture(scope="session")
+def scaled_bundle(service_bundle, service_engine, band_clouds, tmp_path_factory) -> Path:
+    """The test bundle with a scale frame (``Manifest.scale_reference``) whose reference makes the test
+    window's (``band_clouds[:3]``) scale 1.2, bounds ``SCALE_BOUNDS`` (only the manifest differs: the
+    graphs, and their sha256, are the same)."""
+    from parco.core.metrics import principal_size
+
+    newest = service_engine.prepare_window(band_clouds[:3])[-1]
+    size = principal_size(np.unique(newest.kept_points, axis=0))
+    out = tmp_path_factory.mktemp("scaled_bundle")
+    shutil.copytree(service_bundle, out, dirs_exist_ok=True)
+    m = json.loads((out / "manifest.json").read_text())
+    m["scale_reference"], m["scale_bounds"] = size / 1.2, list(SCALE_BOUNDS)
+    (out / "manifest.json").write_text(json.dumps(m))
+    return out
 
 
 class FakeClock:

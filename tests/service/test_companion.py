@@ -15,6 +15,7 @@ from parco.clients import ParcoClient
 from parco.service.app import engine_config
 from parco.service.engine import Engine, EngineConfig
 from parco.service.engine.engine import BlendedField
+from parco.service.engine.timing import Timings
 
 
 def config(companion=None) -> EngineConfig:
@@ -137,6 +138,11 @@ def test_the_evaluation_backend_takes_a_companion(service_bundle):
         assert b.engine.companion is not None and f"companion {service_bundle}" in b.label
     finally:
         b.engine.close()
+    b = EngineBackend(service_bundle, companion=str(service_bundle), companion_views=2)
+    try:
+        assert b.engine.cfg.companion_views == 2 and "serving 2 of the views" in b.label
+    finally:
+        b.engine.close()
 
 
 def test_the_shipped_companion_reads_the_bundled_model_s_windows():
@@ -149,5 +155,136 @@ def test_the_shipped_companion_reads_the_bundled_model_s_windows():
         assert e.companion is not None and e.companion.scale_reference > 0  # stage 14: a scale frame
         assert e.companion.manifest.checkpoint["file"] == "stage14_half.pt"
         assert e.manifest.checkpoint["sha256"] != e.companion.manifest.checkpoint["sha256"]
+    finally:
+        e.close()
+
+
+# ---- shared views (EngineConfig.companion_views) ----------------------------------------------------
+
+
+def shared_config(companion, k=1, views=2, blend=2) -> EngineConfig:
+    return dataclasses.replace(config(companion), views=views, blend=blend, companion_views=k)
+
+
+def test_shared_views_serve_what_one_bundle_serves_when_the_companion_is_the_same(
+    engines, service_bundle, band_clouds, stable_blend_topology
+):
+    plain, _ = engines
+    clouds = band_clouds[:3]
+    shared = Engine.load(service_bundle, shared_config(str(service_bundle)))
+    try:
+        frames = shared.prepare_window(clouds)
+        served = shared.served_field(frames)
+        alone = plain.served_field(plain.prepare_window(clouds))
+        # The companion is the same bundle and serves view 1 with the same rotation: the same choice, the
+        # same blend, the same field; only who served which view differs.
+        assert served.blended == alone.blended and served.view == alone.view
+        x = np.random.default_rng(0).uniform(-1.0, 1.0, (2000, 3)).astype(np.float32)
+        np.testing.assert_allclose(served.sdf(x), alone.sdf(x), atol=1e-6)
+        members = served.members if isinstance(served, BlendedField) else (served,)
+        theirs = [m.engine is shared.companion for m in members]
+        assert [m.view == 1 for m in members] == theirs  # view 1 is the companion's, view 0 this bundle's
+        assert served.companion == ("chosen" if theirs[0] else "blended" if any(theirs) else "declined")
+        rec = shared.reconstruct(clouds, resolution=24)
+        assert rec.residual.companion == served.companion and "companion" in rec.timings
+        # One view: this bundle's alone, the companion not consulted.
+        fast = shared.reconstruct(clouds, resolution=24, quality=shared.quality(1, 1))
+        assert fast.residual.companion == "off" and "companion" not in fast.timings
+    finally:
+        shared.close()
+
+
+def test_shared_views_choose_across_both_bundles(service_bundle, band_clouds, monkeypatch):
+    """The choice runs over all the views: a companion view with a hole that fits the newest frame best is
+    served; one without a hole is not while a view of this bundle has one."""
+    shared = Engine.load(service_bundle, shared_config(str(service_bundle), k=1, blend=1))
+    try:
+        frames = shared.prepare_window(band_clouds[:3])
+
+        def with_topology(engine, genus, median_mm):
+            original = engine._scored_views
+
+            def scored(*args, **kwargs):
+                out = []
+                for f, r in original(*args, **kwargs):
+                    f.guard_topology = (genus, 1)
+                    out.append((f, dataclasses.replace(r, median_mm=median_mm)))
+                return out
+
+            monkeypatch.setattr(engine, "_scored_views", scored)
+
+        with_topology(shared, 1, 3.0)
+        with_topology(shared.companion, 1, 1.0)
+        served = shared.served_field(frames)
+        assert served.engine is shared.companion and served.view == 1 and served.companion == "chosen"
+        monkeypatch.undo()
+        with_topology(shared, 1, 3.0)
+        with_topology(shared.companion, 0, 1.0)  # closer, but without a hole
+        served = shared.served_field(frames)
+        assert served.engine is shared and served.view == 0 and served.companion == "declined"
+    finally:
+        shared.close()
+
+
+def test_shared_views_are_served_in_the_companion_s_scale_frame(service_bundle, scaled_bundle, band_clouds):
+    from parco.service.engine.engine import ScaledField
+
+    shared = Engine.load(service_bundle, shared_config(str(scaled_bundle), k=1, blend=1))
+    scaled = Engine.load(scaled_bundle, dataclasses.replace(config(), views=2, blend=1))
+    try:
+        frames = shared.prepare_window(band_clouds[:3])
+        ((f, r),) = shared.companion.frame_views(frames, [1], None, Timings(), None)
+        assert isinstance(f, ScaledField) and f.scale == pytest.approx(1.2) and f.view == 1
+        # As the scale frame's own engine serves its view 1: the window shown 1.2 times smaller, refined,
+        # its surface s g(x / s), its residual at the newest frame as sent.
+        shown, s = scaled.scaled_window(frames)
+        inner = scaled._scored_views(shown, [1], None, Timings(), None, scaled.fit_points(shown))[0][0]
+        x = np.random.default_rng(1).uniform(-0.8, 0.8, (1000, 3)).astype(np.float32)
+        np.testing.assert_allclose(f.sdf(x), ScaledField(inner, s).sdf(x), atol=1e-6)
+        assert r.median_mm == pytest.approx(scaled.residual(ScaledField(inner, s), frames[-1]).median_mm)
+    finally:
+        shared.close()
+        scaled.close()
+
+
+def test_a_stream_caches_only_this_bundle_s_views(service_bundle, band_clouds, stable_blend_topology):
+    from parco.service.engine.stream import FrameStream
+
+    shared = Engine.load(service_bundle, shared_config(str(service_bundle), k=2, views=3))
+    try:
+        stream = FrameStream(shared)
+        encoded = []
+        view_code = stream._view_code
+        stream._view_code = lambda f, v: encoded.append(v) or view_code(f, v)
+        for cloud in band_clouds[:3]:
+            stream.add_world(cloud)
+        served = stream.field()
+        assert set(encoded) == set()  # views 1 and 2 are the companion's: this bundle encodes no turned view
+        assert set(stream._window.views) == {0}
+        cached = stream._window.views[0][0]
+        assert cached.companion == "off"  # a served copy is marked, never the cached view
+        assert served.companion in ("chosen", "blended", "declined")
+    finally:
+        shared.close()
+
+
+def test_shared_views_settings_and_refusals(service_bundle, monkeypatch):
+    from parco.service.settings import Settings
+
+    monkeypatch.setenv("PARCO_COMPANION_MODEL", str(service_bundle))
+    monkeypatch.setenv("PARCO_COMPANION_VIEWS", "2")
+    cfg = engine_config(Settings())
+    assert cfg.companion == str(service_bundle) and cfg.companion_views == 2
+    with pytest.raises(ValueError, match="companion_views must be >= 0"):
+        Engine.load(service_bundle, shared_config(str(service_bundle), k=-1))
+    rescaled = dataclasses.replace(
+        shared_config(str(service_bundle)),
+        rescale=dataclasses.replace(EngineConfig.rescale, outside=(0.0, 1.1)),
+    )
+    with pytest.raises(ValueError, match="companion_views and test-time rescaling"):
+        Engine.load(service_bundle, rescaled)
+    e = Engine.load(service_bundle, shared_config(str(service_bundle), k=4, views=3))
+    try:
+        assert e.shared_views(e.quality(3, 2)) == 2 and e.shared_views(e.quality(1, 1)) == 0
     finally:
         e.close()

@@ -5,8 +5,6 @@ and its surface is served back in the window's own metres, f(x) = s g(x / s)."""
 from __future__ import annotations
 
 import dataclasses
-import json
-import shutil
 
 import httpx
 import numpy as np
@@ -19,26 +17,10 @@ from parco.service.engine import Engine, EngineConfig
 from parco.service.engine.engine import ScaledField
 from parco.service.engine.refine import RefineConfig
 from parco.service.engine.rescale import RescaleConfig
+from tests.support import SCALE_BOUNDS
 
 CFG = EngineConfig(workers=1, encoder_threads=1, refine=RefineConfig(steps=10, reference_points=128), views=1)
-BOUNDS = (0.7, 1.5)
-
-
-@pytest.fixture(scope="module")
-def scaled_bundle(service_bundle, band_clouds, tmp_path_factory):
-    """The test bundle with a scale frame whose reference makes the test window's scale 1.2 (only the
-    manifest differs: the graphs, and their sha256, are the same)."""
-    plain = Engine.load(service_bundle, CFG)
-    try:
-        size = principal_size(np.unique(plain.prepare_window(band_clouds[:3])[-1].kept_points, axis=0))
-    finally:
-        plain.close()
-    out = tmp_path_factory.mktemp("scaled_bundle")
-    shutil.copytree(service_bundle, out, dirs_exist_ok=True)
-    m = json.loads((out / "manifest.json").read_text())
-    m["scale_reference"], m["scale_bounds"] = size / 1.2, list(BOUNDS)
-    (out / "manifest.json").write_text(json.dumps(m))
-    return out
+BOUNDS = SCALE_BOUNDS
 
 
 @pytest.fixture(scope="module")

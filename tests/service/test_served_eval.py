@@ -3,6 +3,7 @@ the same windows identically, and the scores mean what they say."""
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -49,6 +50,7 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
     assert len(list((tmp_path / "views").glob("*.png"))) == 2  # one picture per observation kind
     rows = (tmp_path / "frames.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2 * 2  # header + kinds x val sequences x window ends (3, 5)
+    assert {r["companion"] for r in csv.DictReader(rows)} == {"off"}  # no companion model
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     for kind in ("camera", "masking"):
         s = summary["observations"][kind]
@@ -276,6 +278,19 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
         str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, new_companion=str(service_bundle)
     )
     assert r["new"]["companion"] == str(service_bundle) and r["old"]["companion"] is None
+    assert r["new"]["companion_views"] == 0
+    r = compare(
+        str(service_bundle),
+        str(service_bundle),
+        str(suite),
+        1,
+        1,
+        40,
+        24,
+        new_companion=str(service_bundle),
+        new_companion_views=2,
+    )
+    assert r["new"]["companion_views"] == 2 and r["old"]["companion_views"] == 0
 
 
 def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, tmp_path):
