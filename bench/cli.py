@@ -36,6 +36,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                 args.refine_scale,
                 args.companion,
                 args.companion_views,
+                args.blend_resolution,
             )
             if args.bundle
             else HttpBackend(args.url, views=args.views, blend=args.blend)
@@ -160,6 +161,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="BUNDLE",
         help="--bundle: average the served surface with this second bundle's where their topologies agree "
         "(EngineConfig.companion; default: none)",
+    )
+    e.add_argument(
+        "--blend-resolution",
+        type=int,
+        default=0,
+        metavar="R",
+        help="--bundle: a blend must keep the chosen view's topology at this grid (EngineConfig."
+        "blend_resolution; 0: the guard's)",
     )
     e.add_argument(
         "--companion-views",

@@ -128,6 +128,7 @@ class EngineBackend:
         scale_lr: float | None = None,
         companion: str | None = None,
         companion_views: int = 0,
+        blend_resolution: int = 0,
     ):
         import dataclasses
 
@@ -155,6 +156,8 @@ class EngineBackend:
             cfg = dataclasses.replace(cfg, blend=blend)
         if choose_on_fit:
             cfg = dataclasses.replace(cfg, choose_on_fit=True)
+        if blend_resolution:
+            cfg = dataclasses.replace(cfg, blend_resolution=int(blend_resolution))
         if companion is not None:
             cfg = dataclasses.replace(cfg, companion=str(companion), companion_views=int(companion_views))
         if rescale_outside is not None:
@@ -176,6 +179,7 @@ class EngineBackend:
             guard += f", window points below {self.engine.window_below}"
         shown = f", views {cfg.views}" if cfg.views > 1 else ""
         shown += f", blend {cfg.blend}" if cfg.blend > 1 else ""
+        shown += f" checked at {cfg.blend_resolution}" if cfg.blend > 1 and cfg.blend_resolution else ""
         shown += ", views chosen on the window's points" if cfg.choose_on_fit else ""
         shown += f", companion {companion}" if companion is not None else ""
         shown += (

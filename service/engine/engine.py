@@ -173,6 +173,11 @@ class EngineConfig:
     test-time views instead: the companion serves the last k of a request's views (at most all but the
     first), this bundle the others, and the choice and the blend run over all of them together, so a
     window costs about what it costs without a companion (``Engine.served_field``)."""
+    blend_resolution: int = 0
+    """The grid at which a blend's surface must keep the chosen view's topology (``Engine._blend``; the
+    chosen view's is the guard's, at ``refine.guard_resolution``); 0: the guard's resolution. A finer grid
+    catches a mean that keeps the topology at the guard's 48^3 and changes it at a mesh's 128^3, for one
+    more mesh of the blend at that resolution per window."""
     choose_on_fit: bool = False
     """Where the refinement fitted the window's points (a sparse newest frame: ``WindowFit``), rank the
     views by their median |SDF| at those points instead of at the newest frame's (a few dozen points
@@ -774,6 +779,8 @@ class Engine:
     def __init__(self, bundle: Bundle, cfg: EngineConfig = EngineConfig()):
         if cfg.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {cfg.backend!r}")
+        if cfg.blend_resolution < 0:
+            raise ValueError(f"blend_resolution must be >= 0, got {cfg.blend_resolution}")
         if cfg.companion_views < 0:
             raise ValueError(f"companion_views must be >= 0, got {cfg.companion_views}")
         if cfg.companion_views and cfg.rescale.enabled:
@@ -1447,7 +1454,8 @@ class Engine:
     ) -> SDFField:
         """The chosen view blended with up to ``blend`` - 1 of the ``others`` (closest to the newest frame
         first) whose guarded surface has the chosen one's topology, if the blend's surface has it too at
-        the guard's resolution (averaging can open or close a hole the members agree on) and it still
+        the guard's resolution, or ``blend_resolution`` (averaging can open or close a hole the members
+        agree on) and it still
         fits the newest frame within the alarms where the chosen view does (a member far from the points
         somewhere can pull the mean off them); else the chosen view alone. Without a guard, topology is
         not known and nothing is blended. ``fit``: the chosen view's residual at ``newest``."""
@@ -1460,7 +1468,8 @@ class Engine:
         blended = BlendedField([chosen, *alike])
         if fit.fits and not self.residual(blended, newest).fits:
             return chosen
-        return blended if blended.topology(resolution) == chosen.guard_topology else chosen
+        check = self.cfg.blend_resolution or resolution
+        return blended if blended.topology(check) == chosen.guard_topology else chosen
 
     def view_frame(self, frame: PreparedFrame, view: int) -> PreparedFrame:
         """A prepared frame as test-time view ``view`` shows it to the network (its points turned)."""

@@ -370,6 +370,35 @@ def test_a_blend_averages_the_views_that_agree_on_the_topology(service_bundle, b
         e.close()
 
 
+def test_a_blend_is_checked_at_the_blend_resolution_when_one_is_set(service_bundle, band_clouds, monkeypatch):
+    """``blend_resolution``: the blend's surface must keep the chosen view's guarded topology at that grid
+    (a mean that keeps it at the guard's grid and changes it at a finer one is not served)."""
+    import parco.service.engine.engine as engine_module
+    from parco.service.engine.engine import BlendedField
+
+    guard = dataclasses.replace(CFG.refine, guard_resolution=16)
+    monkeypatch.setattr(engine_module.SDFField, "_topology", lambda self, p, r: (1, 1))
+    asked = []
+    monkeypatch.setattr(
+        BlendedField, "topology", lambda self, r: asked.append(r) or ((1, 1) if r == 16 else (0, 1))
+    )
+    frames = None
+    for resolution, blended in ((0, True), (24, False)):
+        e = Engine.load(
+            service_bundle,
+            dataclasses.replace(CFG, views=3, blend=3, refine=guard, blend_resolution=resolution),
+        )
+        try:
+            frames = frames or e.prepare_window(band_clouds[:3])
+            asked.clear()
+            served = e.served_field(frames)
+            assert isinstance(served, BlendedField) is blended and asked == [resolution or 16]
+        finally:
+            e.close()
+    with pytest.raises(ValueError, match="blend_resolution must be >= 0"):
+        Engine.load(service_bundle, dataclasses.replace(CFG, blend_resolution=-1))
+
+
 def test_blend_is_a_setting_within_the_views_and_reported_over_http(service_bundle, live_server, band_clouds):
     for bad in (0, MAX_VIEWS + 1):
         with pytest.raises(ValueError, match="blend"):
