@@ -1190,7 +1190,7 @@ class Engine:
         all but the first; 0 without a companion or a shared split)."""
         if self.companion is None:
             return 0
-        return max(0, min(self.cfg.companion_views, quality.views - 1))
+        return min(self.cfg.companion_views, quality.views - 1)  # both >= 0 (checked at start-up)
 
     def shared_field(
         self,
@@ -1207,11 +1207,12 @@ class Engine:
         chosen view is the companion's), "blended" (one of its views is in the blend), "declined" (none
         is). ``codes`` and ``refined`` cache this bundle's views only."""
         k = self.shared_views(q)
-        fit = self.fit_points(frames)
-        scored = self.frame_views(frames, range(q.views - k), codes, t, refined)
+        fit = self.fit_points(frames)  # the companion's is the same: it shares the window and point count
+        scored = self.frame_views(frames, range(q.views - k), codes, t, refined, fit)
         cancel.check(cancel.token())
         with t.stage("companion"):
-            scored += self.companion.frame_views(frames, range(q.views - k, q.views), None, Timings(), None)
+            theirs_views = range(q.views - k, q.views)
+            scored += self.companion.frame_views(frames, theirs_views, None, Timings(), None, fit)
         served = self._choose(scored, frames[-1], fit, q.blend, t)
         members = served.members if isinstance(served, BlendedField) else (served,)
         theirs = [m.engine is self.companion for m in members]
@@ -1227,17 +1228,18 @@ class Engine:
         codes: Sequence[np.ndarray | None] | None,
         t: Timings,
         refined: dict[int, tuple[SDFField, Residual | None]] | None,
+        fit: WindowFit | None,
     ) -> list[tuple[SDFField, Residual]]:
         """Views ``views`` of a prepared window as this bundle serves them (``_scored_views``), in its
-        scale frame where it has one (each a ``ScaledField``, ``codes`` and ``refined`` then unused), with
-        their residuals at the window's newest frame as sent."""
+        scale frame where it has one (each a ``ScaledField``, ``codes``, ``refined`` and ``fit``, the
+        window's ``fit_points``, then unused), with their residuals at the window's newest frame as sent."""
         if self.scale_reference > 0:
             shown, s = self.scaled_window(frames)
             if s != 1.0:
                 inner = self._scored_views(shown, views, None, t, None, self.fit_points(shown))
                 out = [ScaledField(f, s) for f, _ in inner]
                 return [(f, self.residual(f, frames[-1])) for f in out]
-        return self._scored_views(frames, views, codes, t, refined, self.fit_points(frames))
+        return self._scored_views(frames, views, codes, t, refined, fit)
 
     def own_field(
         self,
@@ -1455,10 +1457,10 @@ class Engine:
         """The chosen view blended with up to ``blend`` - 1 of the ``others`` (closest to the newest frame
         first) whose guarded surface has the chosen one's topology, if the blend's surface has it too at
         the guard's resolution, or ``blend_resolution`` (averaging can open or close a hole the members
-        agree on) and it still
-        fits the newest frame within the alarms where the chosen view does (a member far from the points
-        somewhere can pull the mean off them); else the chosen view alone. Without a guard, topology is
-        not known and nothing is blended. ``fit``: the chosen view's residual at ``newest``."""
+        agree on) and it still fits the newest frame within the alarms where the chosen view does (a
+        member far from the points somewhere can pull the mean off them); else the chosen view alone.
+        Without a guard, topology is not known and nothing is blended. ``fit``: the chosen view's residual
+        at ``newest``."""
         resolution = self.cfg.refine.guard_resolution
         if not resolution or chosen.guard_topology is None:
             return chosen

@@ -233,7 +233,7 @@ def test_shared_views_are_served_in_the_companion_s_scale_frame(service_bundle, 
     scaled = Engine.load(scaled_bundle, dataclasses.replace(config(), views=2, blend=1))
     try:
         frames = shared.prepare_window(band_clouds[:3])
-        ((f, r),) = shared.companion.frame_views(frames, [1], None, Timings(), None)
+        ((f, r),) = shared.companion.frame_views(frames, [1], None, Timings(), None, None)
         assert isinstance(f, ScaledField) and f.scale == pytest.approx(1.2) and f.view == 1
         # As the scale frame's own engine serves its view 1: the window shown 1.2 times smaller, refined,
         # its surface s g(x / s), its residual at the newest frame as sent.
