@@ -10,7 +10,9 @@ refined on its own points, as before; default the engine's), so one bundle again
 ``--old-rescale-outside LOW HIGH`` likewise its ``RescaleConfig.outside`` (``0 0``: never rescaled);
 ``--new-companion BUNDLE`` serves the new one with that companion bundle (``EngineConfig.companion``), so
 one bundle against itself with a companion times what the companion costs; ``--new-companion-views K``
-has the companion serve K of the new one's views instead (``EngineConfig.companion_views``).
+has the companion serve K of the new one's views instead (``EngineConfig.companion_views``);
+``--new-views N`` serves the new one with N test-time views (``EngineConfig.views``), so a sixth view for
+the companion (``--new-views 6 --new-companion-views 1``) is timed against the default's five.
 Both engines get the same windows (the suite's depth-camera clouds), timed in alternation so that
 the machine's load hits both alike; the best of ``--repeats`` is kept per window. Reported per
 bundle: the median over windows of mesh extraction at 128 on its field (the same work whatever the
@@ -43,6 +45,7 @@ def compare(
     old_rescale_outside: tuple[float, float] | None = None,
     new_companion: str | None = None,
     new_companion_views: int = 0,
+    new_views: int | None = None,
 ) -> dict:
     """Median seconds per bundle of mesh extraction and of end to end at ``resolution``, and new / old."""
     refine = dataclasses.replace(EngineConfig.refine, steps=old_refine)
@@ -54,7 +57,14 @@ def compare(
     old_cfg = EngineConfig(refine=refine, rescale=rescale)
     engines = {
         "old": Engine.load(old, old_cfg),
-        "new": Engine.load(new, EngineConfig(companion=new_companion, companion_views=new_companion_views)),
+        "new": Engine.load(
+            new,
+            EngineConfig(
+                companion=new_companion,
+                companion_views=new_companion_views,
+                views=EngineConfig.views if new_views is None else new_views,
+            ),
+        ),
     }
     seqs = BandDataset(data).split("val")[:windows]
     times: dict[str, dict[str, list[float]]] = {k: {"mesh": [], "end_to_end": []} for k in engines}
@@ -78,6 +88,7 @@ def compare(
             "rescale_outside": list(engines[name].cfg.rescale.outside),
             "companion": engines[name].cfg.companion,
             "companion_views": engines[name].cfg.companion_views,
+            "views": engines[name].cfg.views,
         }
         for name, t in times.items()
     }
@@ -116,6 +127,9 @@ def main() -> None:
         metavar="K",
         help="of the new one's views, the companion's",
     )
+    p.add_argument(
+        "--new-views", type=int, default=None, metavar="N", help="the new one's test-time views (the engine's)"
+    )
     p.add_argument("--out", default=None)
     a = p.parse_args()
     r = compare(
@@ -130,6 +144,7 @@ def main() -> None:
         a.old_rescale_outside,
         a.new_companion,
         a.new_companion_views,
+        a.new_views,
     )
     r["data"] = a.data
     print(json.dumps(r, indent=2))

@@ -291,6 +291,20 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
         new_companion_views=2,
     )
     assert r["new"]["companion_views"] == 2 and r["old"]["companion_views"] == 0
+    assert r["new"]["views"] == r["old"]["views"] == EngineConfig.views
+    r = compare(
+        str(service_bundle),
+        str(service_bundle),
+        str(suite),
+        1,
+        1,
+        40,
+        24,
+        new_companion=str(service_bundle),
+        new_companion_views=1,
+        new_views=2,
+    )
+    assert (r["new"]["views"], r["new"]["companion_views"]) == (2, 1) and r["old"]["views"] == EngineConfig.views
 
 
 def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, tmp_path):
