@@ -29,7 +29,7 @@ from parco.core.mesh import Mesh
 from parco.model.data.actions import ActionKind
 from parco.model.data.dataset import BandDataset, Sequence
 from parco.model.data.observe import mask_augment
-from parco.model.scoring import scene_tilt_deg, score_mesh, summarise, world_truth
+from parco.model.scoring import SIDE_COLUMNS, scene_tilt_deg, score_mesh, side_errors, summarise, world_truth
 
 TILT_BINS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
 # Bins of ``breakdown``: the newest frame's point count and the band's size against the rest size.
@@ -385,6 +385,7 @@ def evaluate_served(
                 row.update(residual_p90_mm=float("nan"), fits=False, feedforward_residual_mm=None)
                 row.update(refinement=None, view=None, surface_variation=None, blend=None, scale=None)
                 row.update(size_ratio=None, companion=None)
+                row.update(dict.fromkeys(SIDE_COLUMNS, float("nan")))
             else:
                 gt = world_truth(s, t, backend.frame, served.center)
                 model_mesh = served.mesh.transformed(
@@ -406,6 +407,8 @@ def evaluate_served(
                     size_ratio=None if served.size_ratio is None else round(served.size_ratio, 4),
                     companion=served.companion,
                 )
+                seen = (np.concatenate(sendable) - served.center) / backend.frame.scale
+                row.update({k: round(v, 3) for k, v in side_errors(model_mesh, gt, seen).items()})
             per.append(row)
             if w in to_plot:
                 truth_world = data.frame.to_world(s.surface(t)[0])
@@ -618,7 +621,8 @@ def read_rows(path: str | Path) -> list[dict[str, Any]]:
 def breakdown(frames_csv: str | Path, worst: int = 5) -> dict[str, Any]:
     """Where a run's Chamfer error comes from, per observation kind: the windows binned by the newest
     frame's point count and by the band's size, each bin's TSR, mean CD and share of the summed CD,
-    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count). Where some
+    and the ``worst`` episodes by mean CD (with their size, tilt and newest point count); where the run
+    has ``side_errors``' columns, each bin's mean signed error of the unseen and seen sides. Where some
     window was served at a scale other than 1 (rescaling or a scale frame), also binned by that scale
     s, with the correlation of s with the true band scale (how well s measured the size). Over the
     windows that were meshed (a rejected window has no CD to attribute)."""
@@ -634,12 +638,20 @@ def _breakdown(rows: list[dict[str, Any]], worst: int) -> dict[str, Any]:
 
     total = sum(r["cd_mm"] for r in rows)
 
+    sided = any(r.get("unseen_signed_mm") not in (None, "") for r in rows)
+
     def stats(rs: list[dict[str, Any]]) -> dict[str, Any]:
         s = scores(rs)
-        return {
+        out = {
             **{k: s[k] for k in ("frames", "tsr", "cd_mm_mean")},
             "cd_share": sum(r["cd_mm"] for r in rs) / total if total else float("nan"),
         }
+        if sided:  # where the unseen side lies: inside the true band (< 0) or outside it (> 0)
+            for k in ("unseen_signed_mm", "unseen_abs_mm", "seen_signed_mm"):
+                v = np.array([float(r[k]) for r in rs if r.get(k) not in (None, "")])
+                v = v[np.isfinite(v)]
+                out[k] = float(v.mean()) if len(v) else float("nan")
+        return out
 
     def binned(values: list[float], edges: tuple[float, ...], fmt: str) -> dict[str, Any]:
         """The rows binned by ``values`` (one per row)."""

@@ -9,7 +9,10 @@ Training-time validation, ``parco evaluate`` on torch checkpoints and the served
 - Chamfer distance CD = 0.5 * (mean over mesh vertices of the distance to the nearest point of the
   complete cloud P* + mean over P* of the distance to the nearest mesh vertex), in mm; an empty mesh
   scores CD = inf, excluded from the CD mean and counted separately;
-- F-score at 5 mm between the same two point sets.
+- F-score at 5 mm between the same two point sets;
+- where the window's observed points are known (``side_errors``), the same mesh split into the side
+  the window saw and the side it did not, with the exact signed distance of each side's vertices to
+  the true tube: whether the unseen side lies inside the band (too small there) or outside it.
 
 Torch-free.
 """
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
@@ -29,6 +33,10 @@ from parco.core.tube import Tube
 from parco.model.data.dataset import Sequence, ground_truth_mesh
 
 FSCORE_MM = 5.0
+SEEN_MM = 10.0
+"""A mesh vertex (or a true surface point) within this of an observed point is on the seen side
+(``side_errors``): about a quarter of the rest tube's diameter, a few times the depth noise."""
+SIDE_COLUMNS = ("seen_share", "seen_signed_mm", "unseen_signed_mm", "unseen_abs_mm", "truth_unseen_mm")
 
 
 @dataclass
@@ -105,6 +113,40 @@ def score_mesh(mesh: Mesh, truth: GroundTruth, frame: ModelFrame, resolution: in
     row["cd_mm"] = float(chamfer_distance(verts, cloud))
     row["fscore"] = float(fscore(verts, cloud, FSCORE_MM))
     return row
+
+
+def side_errors(
+    mesh: Mesh, truth: GroundTruth, observed: np.ndarray, seen_mm: float = SEEN_MM
+) -> dict[str, float]:
+    """Where a model-unit mesh is wrong, split by what its window saw (``observed``: the window's
+    points, model units of the same frame): ``seen_share``, the share of the mesh's vertices within
+    ``seen_mm`` of an observed point; ``seen_signed_mm`` and ``unseen_signed_mm``, the median exact
+    signed distance (negative inside the true tube) of those vertices and of the rest; ``unseen_abs_mm``,
+    the mean |distance| of the rest; ``truth_unseen_mm``, the mean distance from the true surface points
+    farther than ``seen_mm`` from every observed point to the nearest vertex (the completeness of the
+    unseen side). A negative ``unseen_signed_mm`` says the surface nobody saw lies inside the band: the
+    band guessed too small or too thin there; positive: too large. NaN where a side is empty."""
+    nan = float("nan")
+    out = dict.fromkeys(SIDE_COLUMNS, nan)
+    obs = np.asarray(observed, np.float64).reshape(-1, 3)
+    if mesh.is_empty or not len(obs):
+        return out
+    verts = np.asarray(mesh.vertices, np.float64)
+    limit = seen_mm / truth.mm_per_unit
+    seen_tree = cKDTree(obs)
+    seen = seen_tree.query(verts, distance_upper_bound=limit)[0] <= limit
+    signed = truth.tube.sdf(verts) * truth.mm_per_unit
+    out["seen_share"] = float(seen.mean())
+    if seen.any():
+        out["seen_signed_mm"] = float(np.median(signed[seen]))
+    if (~seen).any():
+        out["unseen_signed_mm"] = float(np.median(signed[~seen]))
+        out["unseen_abs_mm"] = float(np.abs(signed[~seen]).mean())
+    unseen_truth = seen_tree.query(truth.cloud, distance_upper_bound=limit)[0] > limit
+    if unseen_truth.any():
+        d = cKDTree(verts).query(truth.cloud[unseen_truth])[0]
+        out["truth_unseen_mm"] = float(d.mean() * truth.mm_per_unit)
+    return out
 
 
 def item_truth(seq: Sequence, item: dict[str, np.ndarray]) -> GroundTruth:

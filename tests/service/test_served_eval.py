@@ -51,6 +51,13 @@ def test_engine_path_scores_every_window(backend, suite, tmp_path):
     rows = (tmp_path / "frames.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 2 * 2  # header + kinds x val sequences x window ends (3, 5)
     assert {r["companion"] for r in csv.DictReader(rows)} == {"off"}  # no companion model
+    for r in csv.DictReader(rows):  # the seen and unseen sides of every meshed window (side_errors)
+        if r["cd_mm"] != "inf":
+            assert 0.0 <= float(r["seen_share"]) <= 1.0
+            if float(r["seen_share"]) > 0.0:
+                assert np.isfinite(float(r["seen_signed_mm"]))
+            if float(r["seen_share"]) < 1.0:
+                assert float(r["unseen_abs_mm"]) >= 0.0 and np.isfinite(float(r["unseen_signed_mm"]))
     assert json.loads((tmp_path / "summary.json").read_text()) == json.loads(json.dumps(summary))
     for kind in ("camera", "masking"):
         s = summary["observations"][kind]
@@ -215,6 +222,18 @@ def test_breakdown_bins_the_error_by_points_and_size_and_ranks_the_episodes(tmp_
     assert d["worst_episodes"][0]["cd_mm_mean"] == pytest.approx(10.0)
     assert d["worst_episodes"][0]["points_newest"] == 2000
     assert "by_served_scale" not in d  # every window served as sent
+    assert "unseen_signed_mm" not in sparse  # a run without side_errors' columns
+    # With them: each bin's mean signed error of the unseen side (the small bands' outside the band,
+    # the large ones' inside it), NaN rows (a side that was empty) left out.
+    for r in rows:
+        r.update(unseen_signed_mm=3.0 if r["band_scale"] < 1 else -6.0, unseen_abs_mm=6.0, seen_signed_mm=0.5)
+    rows[0]["unseen_signed_mm"] = float("nan")
+    write_frames(tmp_path / "frames.csv", rows)
+    small, large = breakdown(tmp_path / "frames.csv")["camera"]["by_band_scale"].values()
+    assert small["unseen_signed_mm"] == pytest.approx(3.0) and large["unseen_signed_mm"] == pytest.approx(
+        -6.0
+    )
+    assert small["unseen_abs_mm"] == pytest.approx(6.0) and large["seen_signed_mm"] == pytest.approx(0.5)
 
 
 def test_breakdown_bins_by_the_served_scale_and_measures_it_against_the_truth(tmp_path):
@@ -304,7 +323,9 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
         new_companion_views=1,
         new_views=2,
     )
-    assert (r["new"]["views"], r["new"]["companion_views"]) == (2, 1) and r["old"]["views"] == EngineConfig.views
+    assert (r["new"]["views"], r["new"]["companion_views"]) == (2, 1) and r["old"][
+        "views"
+    ] == EngineConfig.views
 
 
 def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, tmp_path):
