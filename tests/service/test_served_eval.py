@@ -290,42 +290,22 @@ def test_compare_bundles_times_both_engines_on_the_same_windows(service_bundle, 
         == r["new"]["window_below"]
         == json.loads((service_bundle / "manifest.json").read_text())["points_per_frame"]
     )  # unset: the bundle's own count
-    r = compare(str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, old_window_below=0)
+
+    def served(**kw):  # the bundle against itself on one window, both refined, at 24^3
+        return compare(str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, **kw)
+
+    r = served(old_window_below=0)
     assert (r["old"]["window_below"], r["old"]["refine_steps"]) == (0, EngineConfig.refine.steps)
     assert r["old"]["companion"] is None and r["new"]["companion"] is None
-    r = compare(
-        str(service_bundle), str(service_bundle), str(suite), 1, 1, 40, 24, new_companion=str(service_bundle)
-    )
+    r = served(new_companion=str(service_bundle))
     assert r["new"]["companion"] == str(service_bundle) and r["old"]["companion"] is None
     assert r["new"]["companion_views"] == 0
-    r = compare(
-        str(service_bundle),
-        str(service_bundle),
-        str(suite),
-        1,
-        1,
-        40,
-        24,
-        new_companion=str(service_bundle),
-        new_companion_views=2,
-    )
+    r = served(new_companion=str(service_bundle), new_companion_views=2)
     assert r["new"]["companion_views"] == 2 and r["old"]["companion_views"] == 0
     assert r["new"]["views"] == r["old"]["views"] == EngineConfig.views
-    r = compare(
-        str(service_bundle),
-        str(service_bundle),
-        str(suite),
-        1,
-        1,
-        40,
-        24,
-        new_companion=str(service_bundle),
-        new_companion_views=1,
-        new_views=2,
-    )
-    assert (r["new"]["views"], r["new"]["companion_views"]) == (2, 1) and r["old"][
-        "views"
-    ] == EngineConfig.views
+    r = served(new_companion=str(service_bundle), new_companion_views=1, new_views=2)
+    assert (r["new"]["views"], r["new"]["companion_views"]) == (2, 1)
+    assert r["old"]["views"] == EngineConfig.views
 
 
 def test_window_points_measures_each_lag_against_the_newest_frame_s_tube(suite, tmp_path):
