@@ -60,6 +60,10 @@ data-broad: $(VENV)/.serve-stamp
 		--surface-points 8192 --camera all --chunk 12 --out data/select2
 	$(BIN)/parco data generate --scene shifted --sequences 49 --val-sequences 48 --frames 12 --seed 700 \
 		--surface-points 8192 --camera all --chunk 12 --out data/select2_shifted
+	$(BIN)/parco data generate --scene broad --sequences 49 --val-sequences 48 --frames 12 --seed 800 \
+		--surface-points 8192 --camera all --chunk 12 --out data/select3
+	$(BIN)/parco data generate --scene shifted --sequences 49 --val-sequences 48 --frames 12 --seed 900 \
+		--surface-points 8192 --camera all --chunk 12 --out data/select3_shifted
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png
