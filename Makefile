@@ -41,29 +41,26 @@ format: $(VENV)/.dev-stamp
 data: $(VENV)/.serve-stamp
 	$(BIN)/parco data generate --out data/default
 
+# A scored set of 12-frame episodes, 8192 true surface points per frame:
+# $(call scored_set,SCENE,EPISODES,HELD_OUT,SEED,OUT) (the held-out episodes are the ones scored).
+scored_set = $(BIN)/parco data generate --scene $(1) --sequences $(2) --val-sequences $(3) --frames 12 \
+	--seed $(4) --surface-points 8192 --camera all --chunk 12 --out $(5)
+
 # Format v2: the broad training set (320 + 8 held-out episodes x 32 frames; the step-12,500 model trained
-# on episodes 0-151 of a 160-episode run of the same seeds, its fine-tune on all 320) and the two test
-# suites, and the two selection sets (in-distribution and shifted), from seeds the training set never uses.
-# Each is resumable: run it again after an interruption.
+# on episodes 0-151 of a 160-episode run of the same seeds, its fine-tune on all 320), the two test
+# suites, and three draws of the two selection sets (in-distribution and shifted), from seeds the
+# training set never uses. Each is resumable: run it again after an interruption.
 data-broad: $(VENV)/.serve-stamp
 	$(BIN)/parco data generate --scene broad --sequences 328 --val-sequences 8 --frames 32 --seed 100 \
 		--surface-points 2048 --camera all --store-points 2048 --chunk 32 --out data/broad
-	$(BIN)/parco data generate --scene broad --sequences 24 --val-sequences 23 --frames 12 --seed 200 \
-		--surface-points 8192 --camera all --chunk 12 --out data/suite_in
-	$(BIN)/parco data generate --scene shifted --sequences 24 --val-sequences 23 --frames 12 --seed 300 \
-		--surface-points 8192 --camera all --chunk 12 --out data/suite_shifted
-	$(BIN)/parco data generate --scene broad --sequences 49 --val-sequences 48 --frames 12 --seed 400 \
-		--surface-points 8192 --camera all --chunk 12 --out data/select
-	$(BIN)/parco data generate --scene shifted --sequences 49 --val-sequences 48 --frames 12 --seed 500 \
-		--surface-points 8192 --camera all --chunk 12 --out data/select_shifted
-	$(BIN)/parco data generate --scene broad --sequences 49 --val-sequences 48 --frames 12 --seed 600 \
-		--surface-points 8192 --camera all --chunk 12 --out data/select2
-	$(BIN)/parco data generate --scene shifted --sequences 49 --val-sequences 48 --frames 12 --seed 700 \
-		--surface-points 8192 --camera all --chunk 12 --out data/select2_shifted
-	$(BIN)/parco data generate --scene broad --sequences 49 --val-sequences 48 --frames 12 --seed 800 \
-		--surface-points 8192 --camera all --chunk 12 --out data/select3
-	$(BIN)/parco data generate --scene shifted --sequences 49 --val-sequences 48 --frames 12 --seed 900 \
-		--surface-points 8192 --camera all --chunk 12 --out data/select3_shifted
+	$(call scored_set,broad,24,23,200,data/suite_in)
+	$(call scored_set,shifted,24,23,300,data/suite_shifted)
+	$(call scored_set,broad,49,48,400,data/select)
+	$(call scored_set,shifted,49,48,500,data/select_shifted)
+	$(call scored_set,broad,49,48,600,data/select2)
+	$(call scored_set,shifted,49,48,700,data/select2_shifted)
+	$(call scored_set,broad,49,48,800,data/select3)
+	$(call scored_set,shifted,49,48,900,data/select3_shifted)
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png
