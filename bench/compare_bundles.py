@@ -128,7 +128,11 @@ def main() -> None:
         help="of the new one's views, the companion's",
     )
     p.add_argument(
-        "--new-views", type=int, default=None, metavar="N", help="the new one's test-time views (default: 5)"
+        "--new-views",
+        type=int,
+        default=None,
+        metavar="N",
+        help="the new one's test-time views (default: the engine's, EngineConfig.views)",
     )
     p.add_argument("--out", default=None)
     a = p.parse_args()

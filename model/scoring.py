@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from parco.core.frames import ModelFrame
 from parco.core.mesh import Mesh
-from parco.core.metrics import chamfer_distance, fscore
+from parco.core.metrics import chamfer_distance, fscore, nearest_distances
 from parco.core.tube import Tube
 from parco.model.data.dataset import Sequence, ground_truth_mesh
 
@@ -144,7 +144,7 @@ def side_errors(
         out["unseen_abs_mm"] = float(np.abs(signed[~seen]).mean())
     unseen_truth = seen_tree.query(truth.cloud, distance_upper_bound=limit)[0] > limit
     if unseen_truth.any():
-        d = cKDTree(verts).query(truth.cloud[unseen_truth])[0]
+        d = nearest_distances(truth.cloud[unseen_truth], verts)
         out["truth_unseen_mm"] = float(d.mean() * truth.mm_per_unit)
     return out
 
