@@ -48,7 +48,7 @@ scored_set = $(BIN)/parco data generate --scene $(1) --sequences $(2) --val-sequ
 
 # Format v2: the broad training set (320 + 8 held-out episodes x 32 frames; the step-12,500 model trained
 # on episodes 0-151 of a 160-episode run of the same seeds, its fine-tune on all 320), the two test
-# suites, and three draws of the two selection sets (in-distribution and shifted), from seeds the
+# suites, and four draws of the two selection sets (in-distribution and shifted), from seeds the
 # training set never uses. Each is resumable: run it again after an interruption.
 data-broad: $(VENV)/.serve-stamp
 	$(BIN)/parco data generate --scene broad --sequences 328 --val-sequences 8 --frames 32 --seed 100 \
@@ -61,6 +61,8 @@ data-broad: $(VENV)/.serve-stamp
 	$(call scored_set,shifted,49,48,700,data/select2_shifted)
 	$(call scored_set,broad,49,48,800,data/select3)
 	$(call scored_set,shifted,49,48,900,data/select3_shifted)
+	$(call scored_set,broad,49,48,1000,data/select4)
+	$(call scored_set,shifted,49,48,1100,data/select4_shifted)
 
 preview: $(VENV)/.dev-stamp
 	$(BIN)/parco data preview --data data/default --out data/default/preview.png
