@@ -34,7 +34,8 @@ class Settings(BaseSettings):
         description="A second model bundle folder whose surface is averaged with the model's where their "
         "topologies agree and the mean still fits the newest frame (Parco-Companion); twice the work of a "
         "window. Unset: off. It must share the model's frame, anchor, window and point count. The package "
-        "ships one for the bundled model: service/companion/ (stage 14's weights).",
+        "ships one for the bundled model: service/companion/ (stage 7's weights, the default before "
+        "stage 14).",
     )
     companion_views: int = Field(
         0,

@@ -21,8 +21,9 @@ from parco.service.engine.errors import BundleError, BundleIntegrityError
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parents[1] / "bundled"
 """The bundled default model (``service/bundled/``): what the service loads when given no model."""
 COMPANION_MODEL_DIR = Path(__file__).resolve().parents[1] / "companion"
-"""A companion for the bundled model (``service/companion/``: stage 14's weights, a scale frame of power
-0.5), served beside it only when the ``companion_model`` setting names it (``EngineConfig.companion``)."""
+"""A companion for the bundled model (``service/companion/``: stage 7's weights, the default before stage
+14, without a frame of scale), served beside it only when the ``companion_model`` setting names it
+(``EngineConfig.companion``)."""
 
 
 def session_options(threads: int) -> ort.SessionOptions:

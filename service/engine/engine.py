@@ -166,8 +166,8 @@ class EngineConfig:
     with the same refinement and views, is averaged with this bundle's where their guarded surfaces
     have the same topology, the mean's surface keeps it and still fits the newest frame where this
     bundle's does (``Engine._blend``); else this bundle's field alone. Off (None) by default: twice the
-    work of a window. With stage 14's weights beside the bundled model, on ``data/select`` and
-    ``data/select_shifted``: TSR unchanged, CD -0.24 and -0.47 mm (README "A companion model")."""
+    work of a window. With stage 14's weights beside stage 7's (the default then), on ``data/select``
+    and ``data/select_shifted``: TSR unchanged, CD -0.24 and -0.47 mm (README "A companion model")."""
     companion_views: int = 0
     """With a companion: 0 averages its whole served field with this bundle's (above); k > 0 shares the
     test-time views instead: the companion serves the last k of a request's views (at most all but the

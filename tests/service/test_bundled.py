@@ -1,6 +1,9 @@
 """The bundled default model (service/bundled/, what `make serve` loads): it loads with its hashes
 checked, reconstructs the band from partial views, and sparse meshing equals dense on it."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -35,6 +38,24 @@ def test_bundled_model_is_the_trained_parco_default(engine):
     m = engine.manifest
     assert m.method == "parco" and m.window == 4
     assert ModelFrame.from_dict(m.frame) == FRAME
+
+
+def test_bundled_model_is_stage_14_with_its_suites_recorded(engine):
+    """The bundled model is stage 14 (a partial frame of scale), and its manifest carries the served-path
+    figures of its two test suites, the ones committed in results/v2/stage14_alone/ (the README's)."""
+    m = engine.manifest
+    assert m.checkpoint["file"] == "stage14_half.pt"
+    assert (m.scale_reference, m.scale_power) == (0.34, 0.5) and engine.scale_reference == 0.34
+    served = m.metrics["served_evaluation"]
+    assert set(served) == {"suite_in", "suite_shifted"}
+    results = Path(__file__).resolve().parents[2] / "results" / "v2" / "stage14_alone"
+    for suite, entry in served.items():
+        summary = json.loads((results / suite / "summary.json").read_text())
+        assert summary["checkpoint"]["sha256"] == m.checkpoint["sha256"]
+        for kind in ("camera", "masking"):
+            got, want = entry["observations"][kind], summary["observations"][kind]
+            assert got["frames"] == want["frames"] == 69
+            assert (got["tsr"], got["cd_mm_mean"]) == (want["tsr"], want["cd_mm_mean"])
 
 
 def test_bundled_model_reconstructs_the_resting_band(engine, rest_window):

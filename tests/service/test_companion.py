@@ -152,8 +152,10 @@ def test_the_shipped_companion_reads_the_bundled_model_s_windows():
         DEFAULT_MODEL_DIR, EngineConfig(workers=1, encoder_threads=1, companion=str(COMPANION_MODEL_DIR))
     )
     try:
-        assert e.companion is not None and e.companion.scale_reference > 0  # stage 14: a scale frame
-        assert e.companion.manifest.checkpoint["file"] == "stage14_half.pt"
+        # The bundled model is stage 14 (a scale frame), its companion stage 7 (the default before it).
+        assert e.scale_reference > 0 and e.manifest.checkpoint["file"] == "stage14_half.pt"
+        assert e.companion is not None and e.companion.scale_reference == 0
+        assert e.companion.manifest.checkpoint["file"] == "parco_broad.pt"
         assert e.manifest.checkpoint["sha256"] != e.companion.manifest.checkpoint["sha256"]
     finally:
         e.close()
