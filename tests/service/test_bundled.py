@@ -1,5 +1,6 @@
 """The bundled default model (service/bundled/, what `make serve` loads): it loads with its hashes
-checked, reconstructs the band from partial views, and sparse meshing equals dense on it."""
+checked, is stage 14 with its test suites' figures recorded as committed, reconstructs the band from
+partial views, and sparse meshing equals dense on it."""
 
 import json
 from pathlib import Path
